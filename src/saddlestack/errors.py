@@ -1,0 +1,95 @@
+"""Exceptions and the input checks shared by every module.
+
+Every problem with user input raises :class:`InputError` (a ``ValueError``) whose
+message names the offending parameter or file, so that callers can catch either.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["InputError", "check_nside", "check_fwhm", "check_nonnegative", "check_choice"]
+
+
+class InputError(ValueError):
+    """Bad input to a saddlestack function: the message names the problem."""
+
+
+def check_nside(nside, name: str = "nside") -> int:
+    """Return ``nside`` as an int, or raise if it is not a positive power of two."""
+    try:
+        value = int(nside)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be an integer power of two, got {nside!r}") from None
+    if value != nside or value < 1 or value & (value - 1):
+        raise InputError(f"{name} must be a positive power of two (HEALPix), got {nside!r}")
+    if value > 8192:
+        raise InputError(f"{name}={value} is beyond what saddlestack supports (<= 8192)")
+    return value
+
+
+def nside_from_npix(npix: int, what: str = "map") -> int:
+    """Nside of a HEALPix map with ``npix`` pixels; raise if ``npix`` is not 12 nside^2."""
+    nside = int(round(math.sqrt(npix / 12.0)))
+    if 12 * nside * nside != npix or nside < 1 or nside & (nside - 1):
+        raise InputError(
+            f"{what} has {npix} pixels, which is not 12*nside^2 for a power-of-two nside"
+        )
+    return nside
+
+
+def check_fwhm(fwhm, name: str = "fwhm", *, allow_zero: bool = True) -> float:
+    """Return a beam FWHM in radians as float; reject negative, non-finite or absurd values."""
+    try:
+        value = float(fwhm)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number in radians, got {fwhm!r}") from None
+    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        raise InputError(f"{name} must be a finite non-negative angle in radians, got {fwhm!r}")
+    if value > math.radians(20.0):
+        raise InputError(
+            f"{name}={math.degrees(value):.3g} deg is absurd for a CMB beam (radians expected; "
+            "did you pass arcmin or degrees?)"
+        )
+    return value
+
+
+def check_nonnegative(value, name: str) -> float:
+    """Return ``value`` as float, or raise if it is negative or not finite."""
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(out) or out < 0:
+        raise InputError(f"{name} must be finite and >= 0, got {value!r}")
+    return out
+
+
+def check_choice(value, choices, name: str):
+    """Return ``value`` if it is one of ``choices``, else raise naming the valid options."""
+    if value not in choices:
+        raise InputError(f"unknown {name} {value!r}; expected one of {', '.join(map(repr, choices))}")
+    return value
+
+
+def check_finite_maps(maps: np.ndarray, mask=None, what: str = "map") -> None:
+    """Raise if ``maps`` holds UNSEEN or NaN pixels outside ``mask`` (True = usable).
+
+    Spherical-harmonic transforms need a value in every pixel; masked pixels are
+    allowed to be bad because callers fill them before transforming.
+    """
+    from healpy import UNSEEN
+
+    bad = ~np.isfinite(maps) | np.isclose(maps, UNSEEN, rtol=0, atol=1e-5 * abs(UNSEEN))
+    if maps.ndim > 1:
+        bad = bad.any(axis=0)
+    if mask is not None:
+        bad &= mask
+    nbad = int(bad.sum())
+    if nbad:
+        where = "unmasked " if mask is not None else ""
+        raise InputError(
+            f"{what} has {nbad} {where}UNSEEN/NaN pixels; the harmonic transform needs a full sky. "
+            "Pass a mask (True = usable) that excludes them."
+        )

@@ -1,0 +1,115 @@
+"""The :class:`Sky` container: T, Q, U maps in µK on a HEALPix RING grid, with provenance."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import healpy as hp
+import numpy as np
+
+from .errors import InputError, nside_from_npix
+
+__all__ = ["Sky", "POLARIZATION_CONVENTION"]
+
+#: Polarisation convention of every Sky: HEALPix/COSMO (the Planck and healpy default).
+#: IAU differs by the sign of U.
+POLARIZATION_CONVENTION = "COSMO"
+
+
+@dataclass(frozen=True, eq=False)
+class Sky:
+    """A CMB sky: T, Q, U maps in µK, HEALPix RING ordering, COSMO polarisation convention.
+
+    Parameters
+    ----------
+    maps : ndarray, shape (3, npix)
+        T, Q, U in µK (float64).
+    fwhm : float
+        Total Gaussian beam FWHM of the maps, radians (0 for none).
+    mask : ndarray of bool, shape (npix,), optional
+        True where the pixel is usable. None means the full sky is usable.
+    alm : ndarray of complex, shape (3, nalm), optional
+        T, E, B harmonic coefficients of ``maps`` (healpy ordering, mmax = lmax,
+        beam included) when the maps are exactly band-limited, else None.
+    meta : dict
+        Provenance: seed, mode, alpha, pol_noise, source file, package version...
+    """
+
+    maps: np.ndarray
+    fwhm: float = 0.0
+    mask: np.ndarray | None = None
+    alm: np.ndarray | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        maps = np.asarray(self.maps, dtype=np.float64)
+        if maps.ndim != 2 or maps.shape[0] != 3:
+            raise InputError(f"Sky maps must have shape (3, npix) for T, Q, U; got {maps.shape}")
+        nside_from_npix(maps.shape[1], "Sky maps")
+        object.__setattr__(self, "maps", maps)
+        if self.mask is not None:
+            mask = np.asarray(self.mask)
+            if mask.shape != (maps.shape[1],):
+                other = f" (nside {hp.npix2nside(mask.size)})" if hp.isnpixok(mask.size) else ""
+                raise InputError(
+                    f"mask has {mask.size} pixels{other} but the maps have {maps.shape[1]} "
+                    f"(nside {self.nside}); regrade the mask first"
+                )
+            if mask.dtype != bool:
+                if not np.all(np.isfinite(mask)):
+                    raise InputError("mask holds NaN values; expected booleans or 0/1")
+                mask = mask > 0.5
+            object.__setattr__(self, "mask", mask)
+        if self.alm is not None:
+            alm = np.asarray(self.alm, dtype=np.complex128)
+            if alm.ndim != 2 or alm.shape[0] != 3:
+                raise InputError(f"Sky alm must have shape (3, nalm) for T, E, B; got {alm.shape}")
+            lmax = hp.Alm.getlmax(alm.shape[1])
+            if lmax < 0:
+                raise InputError(f"Sky alm length {alm.shape[1]} is not a valid healpy alm size")
+            object.__setattr__(self, "alm", alm)
+        object.__setattr__(self, "meta", dict(self.meta))
+
+    # -- derived quantities -------------------------------------------------
+    @property
+    def nside(self) -> int:
+        """HEALPix Nside of the maps."""
+        return nside_from_npix(self.maps.shape[1])
+
+    @property
+    def npix(self) -> int:
+        return self.maps.shape[1]
+
+    @property
+    def lmax(self) -> int | None:
+        """Band limit of ``alm`` (None when the harmonic coefficients are not known)."""
+        return None if self.alm is None else hp.Alm.getlmax(self.alm.shape[1])
+
+    @property
+    def T(self) -> np.ndarray:
+        return self.maps[0]
+
+    @property
+    def Q(self) -> np.ndarray:
+        return self.maps[1]
+
+    @property
+    def U(self) -> np.ndarray:
+        return self.maps[2]
+
+    def with_mask(self, mask) -> "Sky":
+        """A copy of this sky with ``mask`` (True = usable) attached."""
+        return replace(self, mask=mask)
+
+    def write(self, path, *, overwrite: bool = True) -> None:
+        """Write the sky to a HEALPix FITS file (readable by ``healpy.read_map``), atomically."""
+        from .io import write_sky
+
+        write_sky(self, path, overwrite=overwrite)
+
+    def __repr__(self) -> str:
+        masked = "none" if self.mask is None else f"{self.mask.mean():.1%} usable"
+        return (
+            f"Sky(nside={self.nside}, fwhm={np.degrees(self.fwhm) * 60:.2f} arcmin, "
+            f"lmax={self.lmax}, mask={masked}, meta={self.meta!r})"
+        )
