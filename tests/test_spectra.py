@@ -1,0 +1,151 @@
+"""CAMB spectra, their cache, birefringent rotation and beams."""
+import logging
+
+import numpy as np
+import pytest
+
+import saddlestack as ss
+from saddlestack import spectra as spectra_mod
+
+
+def dl(spec, cl):
+    ell = spec.ell
+    return cl * ell * (ell + 1) / (2 * np.pi)
+
+
+def test_scalar_units_and_first_peak(scalar_spectra):
+    # Independent check against the measured sky: Planck 2018 finds the first TT peak at
+    # l ~ 220 with D_l ~ 5700-5800 µK^2; C_l (not D_l) in µK^2 must reproduce that within 5%.
+    d = dl(scalar_spectra, scalar_spectra.tt)
+    peak = np.argmax(d[100:400]) + 100
+    assert 210 <= peak <= 230
+    assert d[peak] == pytest.approx(5750, rel=0.05)
+    assert scalar_spectra.lensed and scalar_spectra.mode == "scalar"
+    assert scalar_spectra.params["nnu"] == 3.046
+    # Lensing converts E to B: the scalar BB is non-zero but tiny (D_l < 0.2 µK^2).
+    assert 0 < dl(scalar_spectra, scalar_spectra.bb)[2:].max() < 0.2
+    assert np.all(scalar_spectra.tb == 0) and np.all(scalar_spectra.eb == 0)
+
+
+def test_vector_and_tensor_have_primordial_b_modes(scalar_spectra, vector_spectra, tensor_spectra):
+    # Vector and tensor perturbations source B modes directly (Hu & White 1997), scalars only
+    # through lensing: at l ~ 100 the primordial BB exceeds the lensing BB.
+    s, v, t = (dl(x, x.bb)[100] for x in (scalar_spectra, vector_spectra, tensor_spectra))
+    assert v > 100 * s
+    assert t > s
+    # Tensor r=0.1: the temperature quadrupole is a few per cent of the scalar one,
+    # and the tensor TT falls off by >100x between l=10 and l=300 (no acoustic driving).
+    tt = dl(tensor_spectra, tensor_spectra.tt)
+    assert 0.01 < tt[10] / dl(scalar_spectra, scalar_spectra.tt)[10] < 0.2
+    assert tt[300] < tt[10] / 100
+    assert not vector_spectra.lensed and not tensor_spectra.lensed
+
+
+def test_cache_hit_skips_camb(spectra_cache, scalar_spectra, monkeypatch):
+    def boom(*args):
+        raise AssertionError("CAMB must not run on a cache hit")
+
+    monkeypatch.setattr(spectra_mod, "_run_camb", boom)
+    again = ss.camb_spectra("scalar", lmax=scalar_spectra.lmax, cache_path=spectra_cache)
+    np.testing.assert_array_equal(again.tt, scalar_spectra.tt)
+
+
+def test_corrupt_cache_entry_is_recomputed(tmp_path, monkeypatch, caplog):
+    calls = []
+
+    def fake(mode, lmax, lensed, cosmo):
+        calls.append(mode)
+        cl = np.zeros((lmax + 1, 4))
+        cl[2:, 0] = 1.0 / np.arange(2, lmax + 1) ** 2
+        return cl
+
+    monkeypatch.setattr(spectra_mod, "_run_camb", fake)
+    first = ss.camb_spectra("tensor", lmax=50, cache_path=tmp_path)
+    (entry,) = tmp_path.glob("camb-tensor-*.npz")
+    data = entry.read_bytes()
+    entry.write_bytes(data[: len(data) // 2])  # a truncated entry
+    with caplog.at_level(logging.WARNING, logger="saddlestack.spectra"):
+        second = ss.camb_spectra("tensor", lmax=50, cache_path=tmp_path)
+    assert calls == ["tensor", "tensor"]
+    assert "corrupt" in caplog.text
+    np.testing.assert_array_equal(first.tt, second.tt)
+    # A bit flip that keeps the file a valid npz is caught by the checksum.
+    spec = ss.Spectra.load(entry)
+    tampered = ss.Spectra(ell=spec.ell, tt=spec.tt * 1.001, ee=spec.ee, bb=spec.bb, te=spec.te)
+    with np.load(entry) as data:
+        arrays = dict(data)
+    arrays["tt"] = tampered.tt
+    np.savez(entry, **arrays)
+    with pytest.raises(ss.InputError, match="checksum"):
+        ss.Spectra.load(entry)
+
+
+def test_rotation_formulas_and_composition(scalar_spectra):
+    alpha = np.radians(7.0)
+    r = scalar_spectra.rotated(alpha)
+    s = scalar_spectra
+    # Paper eq. (biref_spec), written out independently of the implementation.
+    np.testing.assert_allclose(r.tb, s.te * np.sin(2 * alpha), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(r.te, s.te * np.cos(2 * alpha), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(r.eb, 0.5 * (s.ee - s.bb) * np.sin(4 * alpha), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(r.ee, s.ee * np.cos(2 * alpha) ** 2 + s.bb * np.sin(2 * alpha) ** 2, rtol=1e-12)
+    np.testing.assert_allclose(r.bb, s.ee * np.sin(2 * alpha) ** 2 + s.bb * np.cos(2 * alpha) ** 2, rtol=1e-12)
+    # Rotations form a group: two rotations compose into one (1e-10: float round-off only).
+    two = s.rotated(np.radians(3.0)).rotated(np.radians(4.0))
+    for name in ("te", "tb", "ee", "bb", "eb"):
+        np.testing.assert_allclose(getattr(two, name), getattr(r, name), rtol=1e-10, atol=1e-12)
+    assert two.params["alpha"] == pytest.approx(alpha)
+
+
+def test_with_beam_gaussian(scalar_spectra):
+    fwhm = np.radians(30 / 60)
+    sigma = fwhm / np.sqrt(8 * np.log(2))
+    b = scalar_spectra.with_beam(fwhm)
+    ell = scalar_spectra.ell
+    # Temperature window of a Gaussian beam: exp(-l(l+1) sigma^2), squared in C_l.
+    np.testing.assert_allclose(b.tt, scalar_spectra.tt * np.exp(-ell * (ell + 1) * sigma**2), rtol=1e-10)
+    assert b.params["fwhm"] == pytest.approx(fwhm)
+
+
+def test_save_load_roundtrip(tmp_path, scalar_spectra):
+    r = scalar_spectra.rotated(0.01)
+    r.save(tmp_path / "s.npz")
+    back = ss.Spectra.load(tmp_path / "s.npz")
+    for name in ("tt", "ee", "bb", "te", "tb", "eb"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(r, name))
+    assert back.mode == r.mode and back.lensed == r.lensed
+    assert back.params["alpha"] == pytest.approx(0.01)
+
+
+def test_sum_of_components(scalar_spectra, tensor_spectra):
+    total = scalar_spectra + tensor_spectra
+    np.testing.assert_allclose(total.bb, scalar_spectra.bb + tensor_spectra.bb)
+    assert total.mode == "scalar+tensor"
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"mode": "axion"}, "unknown mode"),
+        ({"mode": "scalar", "params": {"mnu": 0.06}}, "massive neutrinos"),
+        ({"mode": "scalar", "params": {"hubble": 70}}, "unknown cosmological parameter"),
+        ({"mode": "scalar", "params": {"H0": -1}}, "H0"),
+        ({"mode": "scalar", "lmax": 1}, "lmax"),
+        ({"mode": "scalar", "lmax": 2.5}, "lmax"),
+        ({"mode": "tensor", "r": -0.1}, "tensor-to-scalar ratio"),
+    ],
+)
+def test_bad_camb_input(kwargs, match, tmp_path):
+    with pytest.raises(ss.InputError, match=match):
+        ss.camb_spectra(cache_path=tmp_path, **kwargs)
+
+
+def test_bad_spectra_and_rotation(scalar_spectra):
+    with pytest.raises(ss.InputError, match="non-negative"):
+        ss.Spectra(ell=np.arange(10), tt=-np.ones(10), ee=np.zeros(10), bb=np.zeros(10), te=np.zeros(10))
+    with pytest.raises(ss.InputError, match="shape"):
+        ss.Spectra(ell=np.arange(10), tt=np.ones(9), ee=np.zeros(10), bb=np.zeros(10), te=np.zeros(10))
+    with pytest.raises(ss.InputError, match="alpha"):
+        scalar_spectra.rotated(np.nan)
+    with pytest.raises(ss.InputError, match="corrupt|does not exist"):
+        ss.Spectra.load("/nonexistent/spectra.npz")
