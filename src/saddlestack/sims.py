@@ -1,0 +1,213 @@
+"""Gaussian CMB skies in µK: T, Q, U HEALPix maps from :class:`~saddlestack.spectra.Spectra`.
+
+Harmonic coefficients are drawn from a ``numpy.random.Generator`` in a fixed order
+(T, E, B signal first, then E, B noise), so the same seed gives the same sky on any
+machine, and adding noise or birefringence never changes the signal realisation.
+Transforms use ducc0.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+from importlib import metadata
+
+import numpy as np
+
+from .errors import InputError, check_fwhm, check_nonnegative, check_nside
+from .sky import Sky
+from .spectra import Spectra, beam_window
+
+__all__ = ["simulate_sky", "synthesize", "alm_ell", "rotate_eb", "n_threads"]
+
+log = logging.getLogger(__name__)
+ARCMIN = math.pi / (180 * 60)
+
+
+def n_threads(nthreads: int | None = None) -> int:
+    """Threads for ducc0: ``nthreads`` if given, else ``$SADDLESTACK_THREADS``, else all cores."""
+    if nthreads is not None:
+        return max(int(nthreads), 1)
+    env = os.environ.get("SADDLESTACK_THREADS")
+    return max(int(env), 1) if env else (os.cpu_count() or 1)
+
+
+def alm_ell(lmax: int) -> np.ndarray:
+    """ℓ of every coefficient in healpy's m-major alm ordering (mmax = lmax)."""
+    m = np.arange(lmax + 1)
+    counts = lmax + 1 - m
+    starts = np.repeat(np.cumsum(counts) - counts, counts)
+    ell = np.arange(counts.sum()) - starts + np.repeat(m, counts)
+    return ell
+
+
+def _gaussian_alm(rng: np.random.Generator, lmax: int) -> np.ndarray:
+    """Unit-variance complex alm: real N(0,1) at m = 0, (N + iN)/√2 for m > 0."""
+    nalm = (lmax + 1) * (lmax + 2) // 2
+    z = rng.standard_normal(2 * nalm).view(np.complex128)
+    z *= math.sqrt(0.5)
+    z[: lmax + 1] = z[: lmax + 1].real * math.sqrt(2.0)
+    return z
+
+
+def _cholesky3(spec: Spectra, lmax: int) -> np.ndarray:
+    """Per-ℓ lower Cholesky factor of the T, E, B covariance, shape (6, lmax+1).
+
+    Written out in closed form (no LAPACK) so the factor is bit-identical everywhere.
+    Rows: L00, L10, L11, L20, L21, L22. Zero-variance directions get zero columns.
+    """
+    tt, ee, bb = spec.tt[: lmax + 1], spec.ee[: lmax + 1], spec.bb[: lmax + 1]
+    te, tb, eb = spec.te[: lmax + 1], spec.tb[: lmax + 1], spec.eb[: lmax + 1]
+
+    def safe_div(a, b):
+        return np.divide(a, b, out=np.zeros_like(a), where=b > 0)
+
+    l00 = np.sqrt(tt)
+    l10 = safe_div(te, l00)
+    d11 = ee - l10**2
+    l20 = safe_div(tb, l00)
+    if np.any(d11 < -1e-6 * np.maximum(ee, 1e-300)) :
+        bad = int(np.argmax(d11 < -1e-6 * ee))
+        raise InputError(f"spectra are not positive definite at ell={bad} (TE^2 > TT*EE)")
+    l11 = np.sqrt(np.maximum(d11, 0))
+    l21 = safe_div(eb - l20 * l10, l11)
+    d22 = bb - l20**2 - l21**2
+    if np.any(d22 < -1e-6 * np.maximum(bb, 1e-300) - 1e-12 * np.maximum(ee, 0)):
+        bad = int(np.argmax(d22 < -1e-6 * bb - 1e-12 * ee))
+        raise InputError(f"spectra are not positive definite at ell={bad} (TB/EB too large)")
+    l22 = np.sqrt(np.maximum(d22, 0))
+    return np.array([l00, l10, l11, l20, l21, l22])
+
+
+def rotate_eb(alm: np.ndarray, alpha: float) -> np.ndarray:
+    """Birefringence rotation of (T, E, B) alm in place: E + iB → (E + iB) e^{2iα}."""
+    c, s = math.cos(2 * alpha), math.sin(2 * alpha)
+    e, b = alm[1].copy(), alm[2]
+    alm[1] = c * e - s * b
+    alm[2] = s * e + c * b
+    return alm
+
+
+def synthesize(alm: np.ndarray, nside: int, *, nthreads: int | None = None) -> np.ndarray:
+    """HEALPix RING maps in µK from harmonic coefficients (ducc0).
+
+    ``alm`` of shape (nalm,) gives one spin-0 map; shape (3, nalm) with T, E, B gives
+    T, Q, U (HEALPix/COSMO convention, identical to ``healpy.alm2map(..., pol=True)``).
+    """
+    import ducc0
+
+    alm = np.asarray(alm, dtype=np.complex128)
+    single = alm.ndim == 1
+    alm = np.atleast_2d(alm)
+    lmax = _lmax_of(alm.shape[-1])
+    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
+    nth = n_threads(nthreads)
+    maps = np.empty((alm.shape[0], 12 * nside * nside))
+    ducc0.sht.synthesis(alm=alm[:1], map=maps[:1], lmax=lmax, spin=0, nthreads=nth, **info)
+    if alm.shape[0] == 3:
+        ducc0.sht.synthesis(alm=alm[1:], map=maps[1:], lmax=lmax, spin=2, nthreads=nth, **info)
+    elif alm.shape[0] != 1:
+        raise InputError(f"alm must have 1 (T) or 3 (T, E, B) rows, got {alm.shape[0]}")
+    return maps[0] if single else maps
+
+
+def _lmax_of(nalm: int) -> int:
+    lmax = int((math.sqrt(8 * nalm + 1) - 3) / 2 + 0.5)
+    if (lmax + 1) * (lmax + 2) // 2 != nalm:
+        raise InputError(f"alm length {nalm} is not (lmax+1)(lmax+2)/2")
+    return lmax
+
+
+def simulate_sky(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: int | None = None,
+                 alpha: float = 0.0, pol_noise: float = 0.0, pixwin: bool = False,
+                 nthreads: int | None = None) -> Sky:
+    """Gaussian T, Q, U sky in µK (HEALPix RING, COSMO) from ``spectra``.
+
+    Parameters
+    ----------
+    spectra : Spectra
+        Unbeamed C_ℓ in µK² (TT, EE, BB, TE and, if present, TB, EB).
+    nside : int
+        HEALPix resolution (power of two).
+    fwhm : float
+        Gaussian beam FWHM in radians, applied in harmonic space to the signal.
+    rng : numpy.random.Generator, int or None
+        Random stream or seed.
+    lmax : int, optional
+        Band limit; default ``min(3 nside - 1, spectra.lmax)``.
+    alpha : float
+        Uniform birefringence angle in radians: E + iB → (E + iB) e^{2iα} on the
+        signal, so C^TB = C^TE sin 2α (paper eq. biref_spec).
+    pol_noise : float
+        White polarisation noise in µK·arcmin on Q and U: N_ℓ^EE = N_ℓ^BB =
+        (pol_noise · arcmin)², up to lmax, not beam-smoothed (noise of the observed map).
+    pixwin : bool
+        Also apply the HEALPix pixel window of ``nside`` to the signal.
+    nthreads : int, optional
+        ducc0 threads (default: all cores, or ``$SADDLESTACK_THREADS``).
+
+    Returns
+    -------
+    Sky
+        With ``alm`` the exact T, E, B coefficients of the maps (beam, rotation and noise
+        included), so later stages can differentiate without re-analysing pixels.
+    """
+    if not isinstance(spectra, Spectra):
+        raise InputError(f"spectra must be a saddlestack.Spectra, got {type(spectra).__name__}")
+    nside = check_nside(nside)
+    fwhm = check_fwhm(fwhm)
+    pol_noise = check_nonnegative(pol_noise, "pol_noise (µK·arcmin)")
+    alpha = float(alpha)
+    if not math.isfinite(alpha) or abs(alpha) > math.pi / 2:
+        raise InputError(f"alpha must be a birefringence angle in radians with |alpha| <= pi/2, got {alpha!r}")
+    if lmax is None:
+        lmax = min(3 * nside - 1, spectra.lmax)
+    if int(lmax) != lmax or not 2 <= lmax <= spectra.lmax:
+        raise InputError(f"lmax must be an integer in 2..{spectra.lmax} (the spectra's lmax), got {lmax!r}")
+    lmax = int(lmax)
+    if lmax > 4 * nside:
+        raise InputError(f"lmax={lmax} is far beyond what nside={nside} can represent (<= 4*nside)")
+    seed = rng if isinstance(rng, (int, np.integer)) else None
+    rng = np.random.default_rng(rng)
+
+    chol = _cholesky3(spectra, lmax)
+    ell = alm_ell(lmax)
+    alm = np.empty((3, ell.size), dtype=np.complex128)
+    z = [_gaussian_alm(rng, lmax) for _ in range(3)]
+    alm[0] = chol[0][ell] * z[0]
+    alm[1] = chol[1][ell] * z[0] + chol[2][ell] * z[1]
+    alm[2] = chol[3][ell] * z[0] + chol[4][ell] * z[1] + chol[5][ell] * z[2]
+    del z
+    bt, bp = beam_window(fwhm, lmax, pixwin_nside=nside if pixwin else None)
+    alm[0] *= bt[ell]
+    alm[1:] *= bp[ell]
+    if alpha:
+        rotate_eb(alm, alpha)
+    if pol_noise > 0:
+        sigma = pol_noise * ARCMIN
+        for i in (1, 2):
+            noise = _gaussian_alm(rng, lmax)
+            noise[ell < 2] = 0
+            alm[i] += sigma * noise
+    for i in (1, 2):  # E and B have no monopole or dipole
+        alm[i, ell < 2] = 0
+    maps = synthesize(alm, nside, nthreads=nthreads)
+    meta = {
+        "source": "simulation",
+        "mode": spectra.mode,
+        "lensed": spectra.lensed,
+        "seed": seed,
+        "lmax": lmax,
+        "alpha": alpha,
+        "pol_noise": pol_noise,
+        "pixwin": bool(pixwin),
+        "version": _version(),
+    }
+    return Sky(maps=maps, fwhm=fwhm, alm=alm, meta=meta)
+
+
+def _version() -> str:
+    try:
+        return metadata.version("saddlestack")
+    except metadata.PackageNotFoundError:
+        return "unknown"

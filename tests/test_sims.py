@@ -1,0 +1,164 @@
+"""Simulated skies: spectra within cosmic variance, B modes, birefringence, noise, seeds."""
+import healpy as hp
+import numpy as np
+import pytest
+
+import saddlestack as ss
+from conftest import amplitude_fit, band_chi2, chi2_ok
+
+NSIDE = 128
+LMAX = 2 * NSIDE  # map2alm with iterations is accurate to ~1e-6 here, far below cosmic variance
+FWHM = np.radians(30 / 60)
+
+
+def measured_cls(sky):
+    """All six spectra of the *maps* (not the stored alm), from an independent analysis."""
+    alm = hp.map2alm(sky.maps, lmax=LMAX, iter=3, pol=True)
+    return hp.alm2cl(alm)  # TT, EE, BB, TE, EB, TB
+
+
+def check_spectrum(measured, cxx, cyy, cxy, lmin=2):
+    """Band χ² of a measured cross-spectrum against theory with Gaussian cosmic variance
+    var(Ĉ^XY_l) = (C^XX C^YY + (C^XY)^2) / (2l+1) on the full sky."""
+    ell = np.arange(LMAX + 1)
+    var = (cxx * cyy + cxy**2) / (2 * ell + 1)
+    chi2, dof = band_chi2(measured, cxy, var, lmin, LMAX - 7)
+    assert chi2_ok(chi2, dof), (chi2, dof)
+    if np.any(cxy[lmin:] != 0):
+        # Overall amplitude within 5 sigma (~0.55% for TT at lmax=256): catches a few-per-cent
+        # normalisation error that the band chi2 alone would let through.
+        amp, err = amplitude_fit(measured, cxy, var, lmin, LMAX)
+        assert abs(amp - 1) < 5 * err, (amp, err)
+
+
+def beamed(spec):
+    return spec.with_beam(FWHM).truncated(LMAX)
+
+
+def test_scalar_sky_matches_input_spectra(scalar_spectra):
+    sky = ss.simulate_sky(scalar_spectra, NSIDE, fwhm=FWHM, rng=1, lmax=LMAX)
+    th = beamed(scalar_spectra)
+    tt, ee, bb, te, eb, tb = measured_cls(sky)
+    check_spectrum(tt, th.tt, th.tt, th.tt)
+    check_spectrum(ee, th.ee, th.ee, th.ee)
+    check_spectrum(te, th.tt, th.ee, th.te)
+    check_spectrum(bb, th.bb, th.bb, th.bb)
+    # Parity-even sky: TB and EB consistent with zero.
+    check_spectrum(tb, th.tt, th.bb, np.zeros(LMAX + 1))
+    assert sky.maps.shape == (3, 12 * NSIDE**2) and sky.fwhm == FWHM
+    assert sky.lmax == LMAX and sky.meta["seed"] == 1
+
+
+def test_stored_alm_are_the_maps(scalar_spectra):
+    sky = ss.simulate_sky(scalar_spectra, 64, fwhm=FWHM, rng=3, lmax=128)
+    # healpy's own synthesis of the stored alm reproduces the maps to round-off (1e-9 µK).
+    np.testing.assert_allclose(hp.alm2map(sky.alm, 64, pol=True), sky.maps, atol=1e-9)
+
+
+@pytest.mark.parametrize("which", ["vector", "tensor"])
+def test_vector_tensor_b_modes(which, vector_spectra, tensor_spectra):
+    spec = vector_spectra if which == "vector" else tensor_spectra
+    sky = ss.simulate_sky(spec, NSIDE, fwhm=FWHM, rng=11, lmax=LMAX)
+    th = beamed(spec)
+    tt, ee, bb, te, eb, tb = measured_cls(sky)
+    check_spectrum(bb, th.bb, th.bb, th.bb)
+    check_spectrum(tt, th.tt, th.tt, th.tt)
+    # The B-mode power is really there: several times its cosmic-variance error at l < 150.
+    sl = slice(2, 150)
+    assert bb[sl].sum() > 0.5 * th.bb[sl].sum()
+
+
+def test_birefringence_tb_eb(scalar_spectra):
+    alpha = np.radians(10.0)
+    sky = ss.simulate_sky(scalar_spectra, NSIDE, fwhm=FWHM, rng=5, lmax=LMAX, alpha=alpha)
+    th = beamed(scalar_spectra)
+    tt, ee, bb, te, eb, tb = measured_cls(sky)
+    expected_tb = th.te * np.sin(2 * alpha)
+    expected_eb = 0.5 * (th.ee - th.bb) * np.sin(4 * alpha)
+    rot = beamed(scalar_spectra.rotated(alpha))
+    check_spectrum(tb, rot.tt, rot.bb, expected_tb)
+    check_spectrum(eb, rot.ee, rot.bb, expected_eb)
+    check_spectrum(te, rot.tt, rot.ee, th.te * np.cos(2 * alpha))
+    # The same seed without rotation gives the same temperature: rotation acts on E, B only.
+    plain = ss.simulate_sky(scalar_spectra, NSIDE, fwhm=FWHM, rng=5, lmax=LMAX)
+    np.testing.assert_array_equal(plain.maps[0], sky.maps[0])
+    # And Q + iU is the unrotated one times e^{2i alpha} (1e-9: synthesis round-off).
+    p0 = plain.maps[1] + 1j * plain.maps[2]
+    np.testing.assert_allclose(sky.maps[1] + 1j * sky.maps[2], p0 * np.exp(2j * alpha), atol=1e-9)
+
+
+def test_noise_level(scalar_spectra):
+    noise = 40.0  # µK arcmin
+    clean = ss.simulate_sky(scalar_spectra, NSIDE, fwhm=FWHM, rng=9, lmax=LMAX)
+    noisy = ss.simulate_sky(scalar_spectra, NSIDE, fwhm=FWHM, rng=9, lmax=LMAX, pol_noise=noise)
+    # The signal realisation does not depend on the noise: T is identical.
+    np.testing.assert_array_equal(clean.maps[0], noisy.maps[0])
+    diff = noisy.maps - clean.maps
+    n_ell = np.radians(noise / 60) ** 2
+    cl = hp.alm2cl(hp.map2alm(diff, lmax=LMAX, iter=3, pol=True))
+    ell = np.arange(2, LMAX + 1)
+    nmodes = (2 * ell + 1).sum()
+    # Mean white-noise power over l = 2..lmax: relative error sqrt(2/nmodes) ~ 0.6%; allow 5 sigma.
+    for spec in (cl[1], cl[2]):
+        measured = np.sum((2 * ell + 1) * spec[2:]) / nmodes
+        assert measured == pytest.approx(n_ell, rel=5 * np.sqrt(2 / nmodes))
+    # Pixel variance of band-limited white noise: sum_l (2l+1)/(4 pi) N_l.
+    var = n_ell * nmodes / (4 * np.pi)
+    assert diff[1].var() == pytest.approx(var, rel=5 * np.sqrt(2 / nmodes))
+    assert np.all(diff[0] == 0)
+
+
+def test_seeds_are_reproducible(scalar_spectra):
+    a = ss.simulate_sky(scalar_spectra, 32, fwhm=FWHM, rng=123, lmax=64)
+    b = ss.simulate_sky(scalar_spectra, 32, fwhm=FWHM, rng=np.random.default_rng(123), lmax=64)
+    c = ss.simulate_sky(scalar_spectra, 32, fwhm=FWHM, rng=124, lmax=64)
+    np.testing.assert_array_equal(a.maps, b.maps)
+    assert not np.allclose(a.maps, c.maps)
+
+
+def test_pixwin_applied(scalar_spectra, monkeypatch):
+    # healpy fetches pixel windows over the network; a stand-in window checks the plumbing:
+    # T alm scale by w_T(l), E/B by w_P(l).
+    ell = np.arange(65.0)
+    fake_t, fake_p = 1 - ell / 200, 1 - ell / 300
+    monkeypatch.setattr(hp, "pixwin", lambda nside, pol, lmax, datapath=None: (fake_t[: lmax + 1], fake_p[: lmax + 1]))
+    a = ss.simulate_sky(scalar_spectra, 32, fwhm=FWHM, rng=2, lmax=64)
+    b = ss.simulate_sky(scalar_spectra, 32, fwhm=FWHM, rng=2, lmax=64, pixwin=True)
+    idx = hp.Alm.getidx(64, 50, 3)
+    assert (b.alm[0, idx] / a.alm[0, idx]).real == pytest.approx(fake_t[50], rel=1e-12)
+    assert (b.alm[1, idx] / a.alm[1, idx]).real == pytest.approx(fake_p[50], rel=1e-12)
+    assert b.meta["pixwin"] is True
+
+
+def test_pixwin_unavailable_is_a_named_error(scalar_spectra, monkeypatch):
+    def offline(*args, **kwargs):
+        raise OSError("no network")
+
+    monkeypatch.setattr(hp, "pixwin", offline)
+    with pytest.raises(ss.InputError, match="pixel window"):
+        ss.simulate_sky(scalar_spectra, 32, fwhm=FWHM, rng=2, lmax=64, pixwin=True)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"nside": 100}, "power of two"),
+        ({"nside": 0}, "power of two"),
+        ({"pol_noise": -1.0}, "pol_noise"),
+        ({"fwhm": -0.01}, "fwhm"),
+        ({"fwhm": 10.0}, "absurd"),
+        ({"lmax": 5000}, "lmax"),
+        ({"alpha": 3.0}, "alpha"),
+    ],
+)
+def test_bad_simulation_input(kwargs, match, scalar_spectra):
+    args = {"nside": 32, "fwhm": FWHM, "rng": 0}
+    args.update(kwargs)
+    nside = args.pop("nside")
+    with pytest.raises(ss.InputError, match=match):
+        ss.simulate_sky(scalar_spectra, nside, **args)
+
+
+def test_bad_spectra_type():
+    with pytest.raises(ss.InputError, match="Spectra"):
+        ss.simulate_sky(np.ones((4, 100)), 32, fwhm=FWHM)
