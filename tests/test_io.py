@@ -1,0 +1,372 @@
+"""Tests for saddlestack.io: Sky FITS round trips and Planck PR3 map reading."""
+from __future__ import annotations
+
+import os
+
+import healpy as hp
+import numpy as np
+import pytest
+from astropy.io import fits
+
+from saddlestack.errors import InputError
+from saddlestack.io import PLANCK_NATIVE_FWHM, read_planck, read_planck_halfdiff, read_sky, write_sky
+from saddlestack.sky import Sky
+
+NSIDE = 64
+LMAX = 2 * NSIDE  # map2alm (iter=3) is accurate for a sky band-limited at 2*nside
+NPIX = 12 * NSIDE**2
+ARCMIN = np.radians(1 / 60)
+
+
+# -- synthetic data ----------------------------------------------------------------------
+def gauss_alm(rng, lmax=LMAX):
+    """Correlated Gaussian T, E, B a_lm in µK (power-law spectra; TE correlation 0.5).
+
+    Drawn here from a numpy Generator because healpy.synalm only uses the global
+    np.random state.
+    """
+    ell, m = hp.Alm.getlm(lmax)
+    g = (rng.standard_normal((3, ell.size)) + 1j * rng.standard_normal((3, ell.size))) / np.sqrt(2)
+    g[:, m == 0] = g[:, m == 0].real * np.sqrt(2)
+    tt = np.zeros(lmax + 1)
+    L = np.arange(2, lmax + 1)
+    tt[2:] = 2 * np.pi * 1e3 / (L * (L + 1))
+    ee, bb, rho = 0.05 * tt, 0.01 * tt, 0.5
+    alm = np.empty((3, ell.size), complex)
+    alm[0] = np.sqrt(tt[ell]) * g[0]
+    alm[1] = np.sqrt(ee[ell]) * (rho * g[0] + np.sqrt(1 - rho**2) * g[1])
+    alm[2] = np.sqrt(bb[ell]) * g[2]
+    return alm
+
+
+def beamed(alm, fwhm, lmax=LMAX):
+    b = hp.gauss_beam(fwhm, lmax=lmax, pol=True)
+    return np.array([hp.almxfl(alm[i], b[:, i]) for i in range(3)])
+
+
+def write_pr3(path, maps_k_nest, tmask, pmask, *, unit="K_CMB", ordering="NESTED", nside=NSIDE,
+              drop=(), extra=()):
+    """Write maps (K_CMB, NESTED, float32) in the Planck PR3 COM_CMB_IQU layout."""
+    cols = [fits.Column(name=n, format="E", unit=unit, array=m) for n, m in
+            zip(("I_STOKES", "Q_STOKES", "U_STOKES"), maps_k_nest)]
+    cols += [fits.Column(name="TMASK", format="E", array=tmask.astype(np.float32)),
+             fits.Column(name="PMASK", format="E", array=pmask.astype(np.float32))]
+    cols += [fits.Column(name=f"{s}_STOKES_INP", format="E", unit=unit, array=maps_k_nest[i])
+             for i, s in enumerate("IQU")]
+    cols = [c for c in cols if c.name not in drop]
+    hdr = fits.Header([("EXTNAME", "COMP-MAP"), ("PIXTYPE", "HEALPIX"), ("COORDSYS", "GALACTIC"),
+                       ("POLCCONV", "COSMO"), ("ORDERING", ordering), ("NSIDE", nside),
+                       ("FIRSTPIX", 0), ("LASTPIX", 12 * nside**2 - 1), ("INDXSCHM", "IMPLICIT"),
+                       ("BAD_DATA", hp.UNSEEN), *extra])
+    if ordering is None:
+        del hdr["ORDERING"]
+    fits.HDUList([fits.PrimaryHDU(), fits.BinTableHDU.from_columns(cols, header=hdr)]).writeto(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def pr3(tmp_path_factory):
+    """A band-limited 5'-beam sky written as a PR3 SMICA file, with its ingredients."""
+    rng = np.random.default_rng(20240601)
+    alm = gauss_alm(rng)
+    maps_uk = hp.alm2map(beamed(alm, PLANCK_NATIVE_FWHM), NSIDE, lmax=LMAX, pol=True)
+    maps_k_nest = hp.reorder(maps_uk * 1e-6, r2n=True).astype(np.float32)
+    theta, _ = hp.pix2ang(NSIDE, np.arange(NPIX), nest=True)
+    tmask = np.abs(np.degrees(theta) - 90) > 15  # a galactic cut, in NESTED order
+    pmask = rng.random(NPIX) > 0.1
+    path = write_pr3(tmp_path_factory.mktemp("pr3") / "COM_CMB_IQU-smica_64_R3.00_full.fits",
+                     maps_k_nest, tmask, pmask)
+    return dict(path=path, alm=alm, maps_k_nest=maps_k_nest, tmask=tmask, pmask=pmask)
+
+
+def expected_ring_uk(maps_k_nest):
+    return hp.reorder(maps_k_nest, n2r=True).astype(np.float64) * 1e6
+
+
+def ring_mask(pr3):
+    return hp.reorder((pr3["tmask"] & pr3["pmask"]).astype(float), n2r=True) > 0.5
+
+
+# -- write_sky / read_sky ----------------------------------------------------------------
+def make_sky(seed=3, *, mask=True, alm=True):
+    rng = np.random.default_rng(seed)
+    a = beamed(gauss_alm(rng, 40), np.radians(1.3), 40)
+    maps = hp.alm2map(a, 16, lmax=40, pol=True)
+    meta = {"seed": seed, "mode": "gaussian", "alpha": 0.1 + 0.2, "unit": "µK",
+            "quote": "it's  two  spaces ", "nested": {"x": [1, 2.5e-300, None, True]}, "long": "a'b&c  " * 60}
+    return Sky(maps=maps, fwhm=np.radians(1.3) * (1 + 2**-50),
+               mask=rng.random(maps.shape[1]) > 0.3 if mask else None, alm=a if alm else None, meta=meta)
+
+
+def test_write_read_sky_roundtrip_is_exact(tmp_path):
+    sky = make_sky()
+    path = tmp_path / "sky.fits"
+    write_sky(sky, path)
+    back = read_sky(path)
+    np.testing.assert_array_equal(back.maps, sky.maps)
+    np.testing.assert_array_equal(back.alm, sky.alm)
+    np.testing.assert_array_equal(back.mask, sky.mask)
+    assert back.fwhm == sky.fwhm
+    assert back.meta == sky.meta
+    # healpy reads the same file: maps, and the T alm from HDU2
+    np.testing.assert_array_equal(hp.read_map(path, field=(0, 1, 2)), sky.maps)
+    np.testing.assert_array_equal(hp.read_alm(path, hdu=2), sky.alm[0])
+    with fits.open(path) as hdul:
+        hdr = hdul[1].header
+        assert hdul[1].columns.names == ["I_STOKES", "Q_STOKES", "U_STOKES", "MASK"]
+        assert [hdr[k] for k in ("PIXTYPE", "ORDERING", "NSIDE", "INDXSCHM", "POLCCONV")] == \
+            ["HEALPIX", "RING", 16, "IMPLICIT", "COSMO"]
+        assert hdr["TUNIT1"] == "uK_CMB" and hdr["LASTPIX"] == sky.npix - 1
+        assert hdr["FWHM"] == pytest.approx(1.3, rel=1e-12) and hdr["SS_VERS"]
+        assert hdul["ALM_TEB"].header["LMAX"] == 40
+
+
+def test_write_sky_without_mask_or_alm(tmp_path):
+    sky = make_sky(mask=False, alm=False)
+    path = tmp_path / "sub" / "plain.fits"
+    sky.write(path)
+    back = read_sky(path)
+    assert back.mask is None and back.alm is None and back.meta == sky.meta
+    np.testing.assert_array_equal(back.maps, sky.maps)
+    with fits.open(path) as hdul:
+        assert len(hdul) == 2 and "MASK" not in hdul[1].columns.names
+
+
+def test_read_sky_plain_healpy_file(tmp_path):
+    sky = make_sky(mask=False, alm=False)
+    path = tmp_path / "healpy.fits"
+    hp.write_map(path, hp.reorder(sky.maps, r2n=True), nest=True, column_units="uK_CMB")
+    back = read_sky(path)
+    np.testing.assert_array_equal(back.maps, sky.maps)
+    assert back.fwhm == 0 and back.alm is None and back.mask is None
+    assert back.meta == {"source": str(path)}
+
+
+def test_write_overwrite_false_refuses(tmp_path):
+    path = tmp_path / "sky.fits"
+    write_sky(make_sky(1), path)
+    before = path.read_bytes()
+    with pytest.raises(InputError, match="already exists.*overwrite=True"):
+        write_sky(make_sky(2), path, overwrite=False)
+    assert path.read_bytes() == before
+    write_sky(make_sky(2), path)  # the default replaces it
+    assert read_sky(path).meta["seed"] == 2
+
+
+def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
+    path = tmp_path / "sky.fits"
+
+    def write_then_crash(self, name, *args, **kwargs):
+        real_writeto(self, name, *args, **kwargs)  # a (temporary) file now exists ...
+        raise RuntimeError("disk full")            # ... and the write fails after it
+
+    real_writeto = fits.HDUList.writeto
+    monkeypatch.setattr(fits.HDUList, "writeto", write_then_crash)
+    with pytest.raises(RuntimeError, match="disk full"):
+        write_sky(make_sky(), path)
+    assert os.listdir(tmp_path) == []
+
+
+def test_unserialisable_meta_raises_before_writing(tmp_path):
+    sky = Sky(maps=np.zeros((3, 12 * 4**2)), meta={"bad": object()})
+    with pytest.raises(InputError, match="meta cannot be stored as JSON"):
+        write_sky(sky, tmp_path / "x.fits")
+    assert os.listdir(tmp_path) == []
+
+
+# -- read_planck -------------------------------------------------------------------------
+def test_read_planck_native_is_exact(pr3):
+    sky = read_planck(pr3["path"])
+    np.testing.assert_array_equal(sky.maps, expected_ring_uk(pr3["maps_k_nest"]))
+    np.testing.assert_array_equal(sky.mask, ring_mask(pr3))
+    assert sky.fwhm == PLANCK_NATIVE_FWHM and sky.alm is None
+    meta = sky.meta
+    assert (meta["method"], meta["split"], meta["release"], meta["nside"]) == ("smica", "full", "3.00", NSIDE)
+    assert meta["ordering_in"] == "NESTED" and meta["coordsys"] == "GALACTIC" and meta["has_pol"]
+    assert meta["units"]["I_STOKES"] == "K_CMB -> uK_CMB" and meta["masks"] == ["TMASK&PMASK"]
+    assert meta["fwhm_arcmin"] == pytest.approx(5.0) and meta["smoothed"] is False
+    assert read_planck(pr3["path"], field_mask=False).mask is None
+
+
+def test_read_planck_resmooth_matches_direct_synthesis(pr3):
+    fwhm = 30 * ARCMIN
+    sky = read_planck(pr3["path"], fwhm=fwhm, lmax=LMAX)
+    target = beamed(pr3["alm"], fwhm)
+    ref = hp.alm2map(target, NSIDE, lmax=LMAX, pol=True)
+    # Measured with this seed (healpy 1.20, iter=3, no pixel weights): max|alm - target| /
+    # max|target| = 3.6e-7 (T), 6.8e-7 (E), 1.5e-6 (B) and max|map - ref| / rms(ref) = 3.2e-5 (T),
+    # 1.5e-4 (Q), 2.4e-4 (U). That is the quadrature residual of map2alm at lmax = 2*nside: the
+    # same pipeline on float64 maps gives the same numbers to 1e-9, so the float32 storage does
+    # not matter. Tolerances sit 3-4x above it (5e-6, 1e-3) and still fail for real mistakes:
+    # forgetting to divide by the native beam (1.6e-4 on alm, 3e-3 on maps), the T beam applied
+    # to E/B (2.7e-5 on alm), a 31' target (3.8e-4), a 4.9' native beam (6.2e-6).
+    alm_err = np.abs(sky.alm - target).max(axis=1) / np.abs(target).max(axis=1)
+    assert np.all(alm_err < 5e-6), alm_err
+    map_err = np.abs(sky.maps - ref).max(axis=1) / ref.std(axis=1)
+    assert np.all(map_err < 1e-3), map_err
+    assert sky.fwhm == fwhm and sky.lmax == LMAX
+    assert sky.meta["fwhm_arcmin"] == pytest.approx(30) and sky.meta["smoothed"] is True
+    assert sky.meta["native_fwhm_arcmin"] == pytest.approx(5) and sky.meta["lmax"] == LMAX
+    np.testing.assert_array_equal(sky.mask, ring_mask(pr3))
+
+
+def test_read_planck_default_lmax(pr3):
+    sky = read_planck(pr3["path"], fwhm=PLANCK_NATIVE_FWHM)
+    assert sky.lmax == 3 * NSIDE - 1
+
+
+def test_halfdiff_is_half_the_difference(pr3, tmp_path):
+    rng = np.random.default_rng(7)
+    noise = (rng.standard_normal((3, NPIX)) * 1e-5).astype(np.float32)
+    a = pr3["maps_k_nest"] + noise
+    b = pr3["maps_k_nest"] - noise
+    tm, pm = pr3["tmask"], pr3["pmask"]
+    pa = write_pr3(tmp_path / "COM_CMB_IQU-smica_64_R3.00_hm1.fits", a, tm, pm)
+    pb = write_pr3(tmp_path / "COM_CMB_IQU-smica_64_R3.00_hm2.fits", b, tm, pm & (rng.random(NPIX) > 0.5))
+    half = read_planck_halfdiff(pa, pb)
+    expected = (expected_ring_uk(a) - expected_ring_uk(b)) / 2
+    np.testing.assert_array_equal(half.maps, expected)
+    np.testing.assert_array_equal(half.mask, read_planck(pa).mask & read_planck(pb).mask)
+    assert "half-difference" in half.meta["halfdiff"] and half.meta["product"][1].endswith("hm2")
+    smooth = read_planck_halfdiff(pa, pb, fwhm=20 * ARCMIN, lmax=LMAX)
+    each = [read_planck(p, fwhm=20 * ARCMIN, lmax=LMAX) for p in (pa, pb)]
+    # smoothing is linear: only rounding (1e-12 of the map scale) separates the two orders
+    np.testing.assert_allclose(smooth.maps, (each[0].maps - each[1].maps) / 2, rtol=0, atol=1e-9)
+
+
+def test_halfdiff_nside_mismatch(pr3, tmp_path):
+    small = hp.ud_grade(pr3["maps_k_nest"], 32, order_in="NESTED", order_out="NESTED")
+    ones = np.ones(12 * 32**2, bool)
+    other = write_pr3(tmp_path / "hm2.fits", small.astype(np.float32), ones, ones, nside=32)
+    with pytest.raises(InputError, match="differ in Nside.*64.*32"):
+        read_planck_halfdiff(pr3["path"], other)
+
+
+def test_mask_file_nested_is_converted(pr3, tmp_path):
+    theta, phi = hp.pix2ang(NSIDE, np.arange(NPIX), nest=True)
+    common = (phi > 1.0).astype(np.float32)  # NESTED, like COM_Mask_CMB-common-Mask-Int
+    path = tmp_path / "common.fits"
+    hp.write_map(path, common, nest=True, column_names=["TMASK"])
+    sky = read_planck(pr3["path"], mask=path)
+    np.testing.assert_array_equal(sky.mask, ring_mask(pr3) & (hp.reorder(common, n2r=True) > 0.5))
+    assert sky.meta["masks"] == ["TMASK&PMASK", f"file:{path}"]
+    ring = hp.reorder(common, n2r=True) > 0.5
+    np.testing.assert_array_equal(read_planck(pr3["path"], mask=ring, field_mask=False).mask, ring)
+
+
+def test_temperature_only_healpy_file(tmp_path):
+    t = hp.alm2map(gauss_alm(np.random.default_rng(5))[0], NSIDE, lmax=LMAX)
+    path = tmp_path / "t.fits"
+    hp.write_map(path, t * 1e-3, column_units="mK_CMB")
+    sky = read_planck(path)
+    np.testing.assert_array_equal(sky.T, t * 1e-3 * 1e3)
+    assert np.all(sky.Q == 0) and np.all(sky.U == 0)
+    assert sky.meta["has_pol"] is False and sky.mask is None and sky.meta["ordering_in"] == "RING"
+
+
+def test_unit_keyword_fills_missing_tunit(pr3, tmp_path):
+    path = write_pr3(tmp_path / "nounit.fits", pr3["maps_k_nest"], pr3["tmask"], pr3["pmask"], unit=None)
+    np.testing.assert_array_equal(read_planck(path, unit="K_CMB").maps, expected_ring_uk(pr3["maps_k_nest"]))
+    with pytest.raises(InputError, match="contradicts TUNIT"):
+        read_planck(pr3["path"], unit="uK_CMB")
+
+
+# -- bad input ---------------------------------------------------------------------------
+@pytest.fixture
+def bad_pixel_file(pr3, tmp_path):
+    """The PR3 sky with UNSEEN and NaN pixels at known (RING) places; file masks all ones."""
+    maps = pr3["maps_k_nest"].copy()
+    ring_bad = np.array([10, 500, 20000])
+    nest_bad = hp.ring2nest(NSIDE, ring_bad)
+    maps[0, nest_bad[:2]] = hp.UNSEEN
+    maps[1, nest_bad[2]] = np.nan
+    ones = np.ones(NPIX, bool)
+    return write_pr3(tmp_path / "bad.fits", maps, ones, ones), ring_bad
+
+
+def test_bad_pixels_need_a_mask(bad_pixel_file):
+    path, ring_bad = bad_pixel_file
+    with pytest.raises(InputError, match="3 unmasked UNSEEN/NaN pixels.*Pass a mask"):
+        read_planck(path, fwhm=30 * ARCMIN, lmax=LMAX)
+    with pytest.raises(InputError, match="3 UNSEEN/NaN pixels"):
+        read_planck(path, fwhm=30 * ARCMIN, lmax=LMAX, field_mask=False)
+    mask = np.ones(NPIX, bool)
+    mask[ring_bad[:2]] = False
+    with pytest.raises(InputError, match="1 unmasked UNSEEN/NaN"):
+        read_planck(path, fwhm=30 * ARCMIN, lmax=LMAX, mask=mask)
+    mask[ring_bad] = False
+    sky = read_planck(path, fwhm=30 * ARCMIN, lmax=LMAX, mask=mask)
+    assert np.all(np.isfinite(sky.maps)) and sky.meta["n_bad_pixels_filled"] == 3
+    native = read_planck(path, mask=mask)
+    assert np.all(native.maps[:, ring_bad] == 0)
+
+
+def test_missing_column(pr3, tmp_path):
+    args = (pr3["maps_k_nest"], pr3["tmask"], pr3["pmask"])
+    path = write_pr3(tmp_path / "nou.fits", *args, drop=("U_STOKES",))
+    with pytest.raises(InputError, match="no U_STOKES column.*columns present: I_STOKES, Q_STOKES, TMASK"):
+        read_planck(path)
+    path = write_pr3(tmp_path / "noi.fits", *args, drop=("I_STOKES",))
+    with pytest.raises(InputError, match="no I_STOKES column"):
+        read_planck(path)
+
+
+def test_nest_contradicting_header(pr3):
+    with pytest.raises(InputError, match="NESTED vs RING"):
+        read_planck(pr3["path"], nest=False)
+
+
+def test_missing_ordering_needs_nest(pr3, tmp_path):
+    path = write_pr3(tmp_path / "noord.fits", pr3["maps_k_nest"], pr3["tmask"], pr3["pmask"], ordering=None)
+    with pytest.raises(InputError, match="no ORDERING.*nest=True or nest=False"):
+        read_planck(path)
+    np.testing.assert_array_equal(read_planck(path, nest=True).maps, expected_ring_uk(pr3["maps_k_nest"]))
+
+
+def test_mask_of_another_nside(pr3, tmp_path):
+    path = tmp_path / "mask32.fits"
+    hp.write_map(path, np.ones(12 * 32**2), nest=True)
+    with pytest.raises(InputError, match="Nside 32 but the maps have Nside 64"):
+        read_planck(pr3["path"], mask=path)
+    with pytest.raises(InputError, match=r"\(Nside 32\) but the maps have Nside 64"):
+        read_planck(pr3["path"], mask=np.ones(12 * 32**2, bool))
+
+
+def test_fwhm_smaller_than_native(pr3):
+    with pytest.raises(InputError, match="fwhm=3 arcmin is smaller than the native 5.0 arcmin beam"):
+        read_planck(pr3["path"], fwhm=3 * ARCMIN)
+    with pytest.raises(InputError, match="lmax only applies"):
+        read_planck(pr3["path"], lmax=100)
+
+
+def test_truncated_and_non_fits_files(pr3, tmp_path):
+    data = pr3["path"].read_bytes()
+    half = tmp_path / "half.fits"
+    half.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match="half.fits is truncated"):
+        read_planck(half)
+    header_cut = tmp_path / "cut.fits"
+    header_cut.write_bytes(data[:4000])  # ends inside the table header
+    with pytest.raises(InputError, match="cut.fits"):
+        read_planck(header_cut)
+    text = tmp_path / "notes.fits"
+    text.write_text("not a FITS file\n" * 20)
+    with pytest.raises(InputError, match="notes.fits is not a readable FITS file"):
+        read_sky(text)
+    with pytest.raises(InputError, match="missing.fits does not exist"):
+        read_planck(tmp_path / "missing.fits")
+
+
+def test_nside_not_power_of_two(tmp_path):
+    nside = 48
+    maps = np.zeros((3, 12 * nside**2), np.float32)
+    ones = np.ones(12 * nside**2, bool)
+    path = write_pr3(tmp_path / "n48.fits", maps, ones, ones, ordering="RING", nside=nside)
+    with pytest.raises(InputError, match="NSIDE in the header of .*n48.fits must be a positive power of two"):
+        read_planck(path)
+
+
+def test_unknown_unit(pr3, tmp_path):
+    path = write_pr3(tmp_path / "rj.fits", pr3["maps_k_nest"], pr3["tmask"], pr3["pmask"], unit="K_RJ")
+    with pytest.raises(InputError, match="unknown unit 'K_RJ' for column I_STOKES"):
+        read_planck(path)
