@@ -1,0 +1,31 @@
+"""saddlestack: saddle points, extrema and oriented stacks of CMB maps.
+
+Implements Jow, Contreras, Scott & Bunn, "Taller in the saddle: constraining CMB physics
+using saddle points". Conventions: HEALPix RING, µK, radians, COSMO polarisation.
+"""
+from importlib import metadata as _metadata
+
+from .errors import InputError
+from .io import read_planck, read_planck_halfdiff, read_sky, write_sky
+from .sims import simulate_sky
+from .sky import POLARIZATION_CONVENTION, Sky
+from .spectra import FIDUCIAL_PARAMS, Spectra, camb_spectra
+
+try:
+    __version__ = _metadata.version("saddlestack")
+except _metadata.PackageNotFoundError:  # running from a source tree
+    __version__ = "0+unknown"
+
+__all__ = [
+    "InputError",
+    "Sky",
+    "Spectra",
+    "FIDUCIAL_PARAMS",
+    "POLARIZATION_CONVENTION",
+    "camb_spectra",
+    "simulate_sky",
+    "read_sky",
+    "write_sky",
+    "read_planck",
+    "read_planck_halfdiff",
+]

@@ -1,0 +1,111 @@
+"""The ``saddlestack`` command line: ``simulate``, ``info`` and ``run``.
+
+Angles are given in arcmin or degrees here and converted to radians for the library.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+
+from .errors import InputError
+
+log = logging.getLogger("saddlestack")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="saddlestack", description=(
+        "Saddle points, extrema and oriented stacks of CMB maps (Jow et al., 'Taller in the saddle')."))
+    p.add_argument("-q", "--quiet", action="store_true", help="only print errors and the final summary")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("simulate", help="simulate a Gaussian T, Q, U sky from CAMB spectra")
+    sim.add_argument("--mode", default="scalar", choices=["scalar", "vector", "tensor"])
+    sim.add_argument("--nside", type=int, default=1024)
+    sim.add_argument("--fwhm-arcmin", type=float, default=10.0, help="Gaussian beam FWHM [arcmin]")
+    sim.add_argument("--seed", type=int, default=None)
+    sim.add_argument("--lmax", type=int, default=None, help="band limit (default min(3 nside - 1, 3000))")
+    sim.add_argument("--alpha-deg", type=float, default=0.0, help="birefringence angle [deg]")
+    sim.add_argument("--pol-noise", type=float, default=0.0, help="white Q/U noise [µK arcmin]")
+    sim.add_argument("--r", type=float, default=0.1, help="tensor-to-scalar ratio (tensor mode)")
+    sim.add_argument("--unlensed", action="store_true", help="unlensed scalar spectra")
+    sim.add_argument("--pixwin", action="store_true", help="apply the HEALPix pixel window")
+    sim.add_argument("--out", required=True, help="output FITS file")
+
+    info = sub.add_parser("info", help="describe a sky FITS file")
+    info.add_argument("path")
+
+    run = sub.add_parser("run", help="run the main job (default: the paper's simulated scalar sky)")
+    run.add_argument("--out", default="saddlestack-out", help="output directory")
+    run.add_argument("--mode", default="scalar", choices=["scalar", "vector", "tensor"])
+    run.add_argument("--nside", type=int, default=1024)
+    run.add_argument("--fwhm-arcmin", type=float, default=10.0)
+    run.add_argument("--seed", type=int, default=42)
+    run.add_argument("--alpha-deg", type=float, default=0.0)
+    run.add_argument("--pol-noise", type=float, default=0.0)
+    run.add_argument("--lmax", type=int, default=None)
+    run.add_argument("--sky", default=None, help="use this sky FITS instead of simulating")
+    return p
+
+
+def _simulate(args) -> int:
+    from .sims import simulate_sky
+    from .spectra import camb_spectra
+
+    lmax = args.lmax if args.lmax is not None else min(3 * args.nside - 1, 3000)
+    spec = camb_spectra(args.mode, lmax=max(lmax, 2), lensed=not args.unlensed, r=args.r)
+    sky = simulate_sky(spec, args.nside, fwhm=math.radians(args.fwhm_arcmin / 60), rng=args.seed, lmax=lmax,
+                       alpha=math.radians(args.alpha_deg), pol_noise=args.pol_noise, pixwin=args.pixwin)
+    sky.write(args.out)
+    print(f"wrote {args.out}: {sky!r}")
+    return 0
+
+
+def _info(args) -> int:
+    from .io import read_sky
+    from .pipeline import sky_summary
+
+    summary = sky_summary(read_sky(args.path))
+    print(f"{args.path}")
+    print(f"  nside {summary['nside']}  npix {summary['npix']}  fwhm {summary['fwhm_arcmin']:.2f} arcmin  "
+          f"lmax {summary['lmax']}  usable {summary['usable_fraction']:.1%}")
+    rms = summary["rms_uK"]
+    print(f"  rms T {rms['T']:.2f} µK  Q {rms['Q']:.3f} µK  U {rms['U']:.3f} µK")
+    for key, value in summary["meta"].items():
+        print(f"  {key}: {value}")
+    return 0
+
+
+def _run(args) -> int:
+    from .pipeline import RunConfig, run_pipeline
+
+    config = RunConfig(out=args.out, mode=args.mode, nside=args.nside, fwhm_arcmin=args.fwhm_arcmin,
+                       seed=args.seed, alpha_deg=args.alpha_deg, pol_noise=args.pol_noise, lmax=args.lmax,
+                       sky=args.sky)
+    summary = run_pipeline(config)
+    sky = summary["sky"]
+    print(f"saddlestack run -> {config.out}/")
+    print(f"  sky: nside {sky['nside']}, fwhm {sky['fwhm_arcmin']:.1f} arcmin, lmax {sky['lmax']}, "
+          f"rms T {sky['rms_uK']['T']:.1f} µK, Q {sky['rms_uK']['Q']:.2f} µK, U {sky['rms_uK']['U']:.2f} µK")
+    print("  timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in summary["timings_s"].items()))
+    print("  outputs: " + ", ".join(summary["outputs"]))
+    return 0
+
+
+def main(argv=None) -> int:
+    """Entry point; returns the exit status (2 for bad input, with the reason on stderr)."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    handlers = {"simulate": _simulate, "info": _info, "run": _run}
+    try:
+        return handlers[args.command](args)
+    except InputError as exc:
+        print(f"saddlestack {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,55 @@
+"""The command line: main([...]) in-process, and one real subprocess run."""
+import json
+import subprocess
+import sys
+
+import healpy as hp
+import numpy as np
+import pytest
+
+import saddlestack as ss
+from saddlestack.cli import main
+
+
+def test_simulate_and_info(tmp_path, capsys):
+    out = tmp_path / "sky.fits"
+    assert main(["-q", "simulate", "--nside", "32", "--fwhm-arcmin", "60", "--seed", "7", "--lmax", "64",
+                 "--out", str(out)]) == 0
+    sky = ss.read_sky(out)
+    assert sky.nside == 32 and sky.meta["seed"] == 7
+    assert sky.fwhm == pytest.approx(np.radians(1.0))
+    # healpy reads what we wrote.
+    np.testing.assert_allclose(hp.read_map(out, field=0), sky.maps[0])
+    # The same command through the API gives the same sky (the CLI only converts units).
+    spec = ss.camb_spectra("scalar", lmax=64)
+    direct = ss.simulate_sky(spec, 32, fwhm=np.radians(1.0), rng=7, lmax=64)
+    np.testing.assert_array_equal(direct.maps, sky.maps)
+    capsys.readouterr()
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "nside 32" in text and "fwhm 60.00 arcmin" in text
+
+
+def test_run_writes_outputs(tmp_path, capsys):
+    out = tmp_path / "job"
+    assert main(["-q", "run", "--nside", "32", "--lmax", "64", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["sky"]["nside"] == 32
+    assert (out / "sky.fits").exists()
+    assert "saddlestack run" in capsys.readouterr().out
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary files left
+
+
+def test_bad_input_exit_code(tmp_path, capsys):
+    assert main(["-q", "simulate", "--nside", "33", "--out", str(tmp_path / "x.fits")]) == 2
+    assert "power of two" in capsys.readouterr().err
+    assert not (tmp_path / "x.fits").exists()
+
+
+def test_subprocess_simulate(tmp_path):
+    out = tmp_path / "sky.fits"
+    proc = subprocess.run([sys.executable, "-m", "saddlestack", "-q", "simulate", "--nside", "16", "--lmax", "32",
+                           "--fwhm-arcmin", "120", "--seed", "1", "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert out.exists() and "wrote" in proc.stdout
