@@ -1,0 +1,223 @@
+"""Exact first and second covariant derivatives of a band-limited scalar field on the sphere.
+
+Everything is computed directly from the harmonic coefficients a_ℓm with ducc0 (no
+pixel-space re-analysis), in the orthonormal frame (e_θ, e_φ):
+
+* value f: spin-0 synthesis of a_ℓm;
+* gradient (∂_θ f, ∂_φ f / sin θ): spin-1 synthesis of √(ℓ(ℓ+1)) a_ℓm (gradient mode);
+* Laplacian ∇²f = H_θθ + H_φφ: spin-0 synthesis of −ℓ(ℓ+1) a_ℓm;
+* traceless part (H_θθ − H_φφ, 2 H_θφ) = (Re, Im) of ð²f: spin-2 synthesis of
+  −√((ℓ−1)ℓ(ℓ+1)(ℓ+2)) a_ℓm (gradient mode; the minus sign undoes healpy's
+  Q + iU = −Σ (a_E + i a_B) ₂Y_ℓm convention).
+
+H is the covariant Hessian of the paper's section 3.1,
+H_θθ = ∂²_θ f, H_φφ = ∂²_φ f / sin²θ + cot θ ∂_θ f,
+H_θφ = ∂_θ∂_φ f / sin θ − cos θ / sin²θ ∂_φ f.
+Units: f in µK, gradient in µK/rad, Hessian in µK/rad².
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError, check_choice, check_nside, nside_from_npix
+from .sims import _lmax_of, alm_ell, n_threads
+from .sky import Sky
+
+__all__ = ["Derivatives", "derivatives", "field_alm", "evaluate", "FIELDS"]
+
+log = logging.getLogger(__name__)
+
+FIELDS = ("T", "E", "B")
+
+
+@dataclass(frozen=True, eq=False)
+class Derivatives:
+    """Value, gradient and covariant Hessian of a scalar field on a HEALPix RING grid.
+
+    Attributes
+    ----------
+    value : ndarray, shape (npix,)
+        f in µK.
+    grad : ndarray, shape (2, npix)
+        (∂_θ f, ∂_φ f / sin θ) in µK/rad.
+    hessian : ndarray, shape (3, npix)
+        (H_θθ, H_φφ, H_θφ) in µK/rad².
+    field : str
+        Which field ("T", "E", "B" or "scalar" for raw alm).
+    lmax : int
+        Band limit of the coefficients used.
+    """
+
+    value: np.ndarray
+    grad: np.ndarray
+    hessian: np.ndarray
+    field: str
+    lmax: int
+
+    @property
+    def nside(self) -> int:
+        return nside_from_npix(self.value.size)
+
+    @property
+    def grad2(self) -> np.ndarray:
+        """|∇f|² in µK²/rad²."""
+        return self.grad[0] ** 2 + self.grad[1] ** 2
+
+    @property
+    def laplacian(self) -> np.ndarray:
+        """∇²f in µK/rad²."""
+        return self.hessian[0] + self.hessian[1]
+
+    @property
+    def det(self) -> np.ndarray:
+        """det H in µK²/rad⁴."""
+        return self.hessian[0] * self.hessian[1] - self.hessian[2] ** 2
+
+
+def field_alm(sky_or_alm, *, field: str = "T", lmax: int | None = None) -> np.ndarray:
+    """Harmonic coefficients (µK, healpy ordering, mmax = lmax) of one scalar field.
+
+    ``sky_or_alm`` is a :class:`Sky` (its stored ``alm`` when known, else an analysis of its
+    maps with masked pixels set to zero) or a 1-d alm array. For ``field="E"``/``"B"`` the
+    scalar E/B field is built from the spin-2 (Q, U) coefficients: E(n̂) = Σ a^E_ℓm Y_ℓm.
+    """
+    check_choice(field, FIELDS, "field")
+    if isinstance(sky_or_alm, Sky):
+        sky = sky_or_alm
+        if field != "T" and not _has_pol(sky):
+            raise InputError(f"field={field!r} needs polarisation, but this sky is temperature-only (Q = U = 0)")
+        row = FIELDS.index(field)
+        if sky.alm is not None:
+            alm = sky.alm[row]
+        else:
+            alm = _analyse(sky, field, lmax)
+    else:
+        alm = np.asarray(sky_or_alm)
+        if alm.ndim != 1 or not np.iscomplexobj(alm):
+            raise InputError("sky_or_alm must be a Sky or a 1-d complex alm array (healpy ordering)")
+    have = _lmax_of(alm.shape[-1])
+    if lmax is None:
+        return np.ascontiguousarray(alm, dtype=np.complex128)
+    if int(lmax) != lmax or not 0 <= lmax <= have:
+        raise InputError(f"lmax={lmax!r} outside 0..{have}, the band limit of the coefficients")
+    return _truncate(np.asarray(alm, np.complex128), have, int(lmax))
+
+
+def _has_pol(sky: Sky) -> bool:
+    if sky.meta.get("has_pol") is False:
+        return False
+    if sky.alm is not None:
+        return bool(np.any(sky.alm[1:] != 0))
+    return bool(np.any(sky.maps[1:] != 0))
+
+
+def _analyse(sky: Sky, field: str, lmax: int | None) -> np.ndarray:
+    import healpy as hp
+
+    lmax = 3 * sky.nside - 1 if lmax is None else int(lmax)
+    maps = sky.maps if sky.mask is None else np.where(sky.mask, sky.maps, 0.0)
+    from .errors import check_finite_maps
+
+    check_finite_maps(maps, sky.mask, "sky")
+    log.info("no alm stored with the sky: analysing the %s map (lmax %d, 3 iterations)", field, lmax)
+    if field == "T":
+        return hp.map2alm(maps[0], lmax=lmax, iter=3)
+    return hp.map2alm(maps, lmax=lmax, iter=3, pol=True)[FIELDS.index(field)]
+
+
+def _truncate(alm: np.ndarray, have: int, lmax: int) -> np.ndarray:
+    if lmax == have:
+        return alm
+    out = np.empty((lmax + 1) * (lmax + 2) // 2, np.complex128)
+    src = dst = 0
+    for m in range(lmax + 1):
+        n = lmax + 1 - m
+        out[dst : dst + n] = alm[src : src + n]
+        src += have + 1 - m
+        dst += n
+    return out
+
+
+def _derivative_alms(alm: np.ndarray):
+    """Coefficients whose spin-0/1/2 syntheses give ∇²f, ∇f and ð²f."""
+    lmax = _lmax_of(alm.size)
+    ell = alm_ell(lmax).astype(np.float64)
+    l1 = ell * (ell + 1)
+    lap = alm * -l1
+    grad = alm * np.sqrt(l1)
+    spin2 = alm * -np.sqrt(np.maximum((ell - 1) * l1 * (ell + 2), 0.0))
+    return lmax, lap, grad, spin2
+
+
+def derivatives(sky_or_alm, nside: int | None = None, *, field: str = "T", lmax: int | None = None,
+                nthreads: int | None = None) -> Derivatives:
+    """Value (µK), gradient (µK/rad) and covariant Hessian (µK/rad²) on a HEALPix RING grid.
+
+    Parameters
+    ----------
+    sky_or_alm : Sky or ndarray
+        A sky (``field`` selects T, E or B) or the 1-d alm of any scalar field.
+    nside : int, optional
+        Output resolution; defaults to the sky's (required for raw alm).
+    field : {"T", "E", "B"}
+    lmax : int, optional
+        Truncate the coefficients at this band limit.
+    nthreads : int, optional
+        ducc0 threads (default: all cores).
+    """
+    import ducc0
+
+    if nside is None:
+        if not isinstance(sky_or_alm, Sky):
+            raise InputError("nside is required when derivatives are taken of raw alm")
+        nside = sky_or_alm.nside
+    nside = check_nside(nside)
+    alm = field_alm(sky_or_alm, field=field, lmax=lmax)
+    lmax, lap_alm, grad_alm, spin2_alm = _derivative_alms(alm)
+    if lmax > 4 * nside:
+        raise InputError(f"lmax={lmax} is far beyond what nside={nside} can represent (<= 4*nside)")
+    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
+    nth = n_threads(nthreads)
+    npix = 12 * nside * nside
+    value = np.empty((1, npix))
+    grad = np.empty((2, npix))
+    hess = np.empty((3, npix))
+    common = dict(lmax=lmax, nthreads=nth, **info)
+    ducc0.sht.synthesis(alm=alm[None], map=value, spin=0, **common)
+    ducc0.sht.synthesis(alm=grad_alm[None], map=grad, spin=1, mode="GRAD_ONLY", **common)
+    del grad_alm
+    # hess[2] temporarily holds the Laplacian; hess[0:2] the traceless part (Re, Im of ð²f).
+    ducc0.sht.synthesis(alm=lap_alm[None], map=hess[2:3], spin=0, **common)
+    ducc0.sht.synthesis(alm=spin2_alm[None], map=hess[0:2], spin=2, mode="GRAD_ONLY", **common)
+    lap = hess[2].copy()
+    hess[2] = 0.5 * hess[1]          # H_θφ
+    hess[1] = 0.5 * (lap - hess[0])  # H_φφ
+    hess[0] = lap - hess[1]          # H_θθ
+    name = field if isinstance(sky_or_alm, Sky) else "scalar"
+    return Derivatives(value=value[0], grad=grad, hessian=hess, field=name, lmax=lmax)
+
+
+def evaluate(alm: np.ndarray, theta, phi, *, epsilon: float = 1e-10, nthreads: int | None = None,
+             value: bool = True):
+    """Value, gradient and Hessian of a band-limited field at arbitrary points.
+
+    Uses ``ducc0.sht.synthesis_general`` (non-uniform transform to accuracy ``epsilon``).
+    Returns ``(value (N,), grad (2, N), hessian (3, N))`` in µK, µK/rad, µK/rad², in the
+    (e_θ, e_φ) frame at each point; ``value`` is None when ``value=False`` (saves a transform).
+    """
+    import ducc0
+
+    alm = np.ascontiguousarray(alm, dtype=np.complex128)
+    lmax, lap_alm, grad_alm, spin2_alm = _derivative_alms(alm)
+    loc = np.ascontiguousarray(np.stack([np.asarray(theta, float).ravel(), np.asarray(phi, float).ravel()], -1))
+    nth = n_threads(nthreads)
+    common = dict(lmax=lmax, loc=loc, epsilon=epsilon, nthreads=nth)
+    val = ducc0.sht.synthesis_general(alm=alm[None], spin=0, **common)[0] if value else None
+    lap = ducc0.sht.synthesis_general(alm=lap_alm[None], spin=0, **common)[0]
+    grad = ducc0.sht.synthesis_general(alm=grad_alm[None], spin=1, mode="GRAD_ONLY", **common)
+    tl = ducc0.sht.synthesis_general(alm=spin2_alm[None], spin=2, mode="GRAD_ONLY", **common)
+    hess = np.array([0.5 * (lap + tl[0]), 0.5 * (lap - tl[0]), 0.5 * tl[1]])
+    return val, grad, hess

@@ -1,0 +1,142 @@
+"""Exact harmonic-space derivatives against analytic Y_lm, healpy's route and sum rules."""
+import healpy as hp
+import numpy as np
+import pytest
+from scipy.special import sph_harm_y
+
+import saddlestack as ss
+from saddlestack.derivatives import derivatives, evaluate
+
+
+def ylm_field(lmax, terms):
+    """alm of f = sum 2 Re[c Y_lm] (m > 0) or c Y_l0, and f itself as a function."""
+    alm = np.zeros(hp.Alm.getsize(lmax), complex)
+    for l, m, c in terms:
+        alm[hp.Alm.getidx(lmax, l, m)] = c
+
+    def f(theta, phi):
+        out = np.zeros(np.broadcast(theta, phi).shape)
+        for l, m, c in terms:
+            y = c * sph_harm_y(l, m, theta, phi)
+            out += 2 * y.real if m > 0 else y.real
+        return out
+
+    return alm, f
+
+
+def finite_difference_derivatives(f, theta, phi, h=1e-4):
+    """Covariant gradient and Hessian by central differences (paper section 3.1 formulas).
+    Truncation error ~ h^2 l^4 f ~ 1e-5 relative for l <= 12."""
+    ft = (f(theta + h, phi) - f(theta - h, phi)) / (2 * h)
+    fp = (f(theta, phi + h) - f(theta, phi - h)) / (2 * h)
+    ftt = (f(theta + h, phi) - 2 * f(theta, phi) + f(theta - h, phi)) / h**2
+    fpp = (f(theta, phi + h) - 2 * f(theta, phi) + f(theta, phi - h)) / h**2
+    ftp = (f(theta + h, phi + h) - f(theta + h, phi - h) - f(theta - h, phi + h) + f(theta - h, phi - h)) / (4 * h**2)
+    s, c = np.sin(theta), np.cos(theta)
+    grad = np.array([ft, fp / s])
+    hess = np.array([ftt, fpp / s**2 + c / s * ft, ftp / s - c / s**2 * fp])
+    return grad, hess
+
+
+def test_analytic_ylm_derivatives_with_signs():
+    rng = np.random.default_rng(0)
+    terms = [(7, 3, 1.0 + 0.5j), (4, 0, -0.7 + 0j), (12, 11, 0.3 - 0.8j), (2, 1, 0.5j)]
+    alm, f = ylm_field(12, terms)
+    theta = np.arccos(rng.uniform(-0.95, 0.95, 200))
+    phi = rng.uniform(0, 2 * np.pi, 200)
+    value, grad, hess = evaluate(alm, theta, phi)
+    g_ref, h_ref = finite_difference_derivatives(f, theta, phi)
+    np.testing.assert_allclose(value, f(theta, phi), atol=1e-10)
+    # 1e-5 of the field's derivative scale: the finite-difference truncation error bound.
+    np.testing.assert_allclose(grad, g_ref, atol=1e-5 * np.abs(g_ref).max())
+    np.testing.assert_allclose(hess, h_ref, atol=1e-5 * np.abs(h_ref).max())
+    # Laplacian eigenvalue: each term is an eigenfunction, -l(l+1).
+    single, fs = ylm_field(12, [(7, 3, 1.0 + 0.5j)])
+    _, _, h = evaluate(single, theta, phi)
+    np.testing.assert_allclose(h[0] + h[1], -56 * fs(theta, phi), atol=1e-9)
+
+
+def test_grid_derivatives_match_pointwise_evaluation():
+    alm, _ = ylm_field(12, [(7, 3, 1.0 + 0.5j), (9, 2, -0.4 + 0.1j)])
+    d = derivatives(alm, 16)
+    theta, phi = hp.pix2ang(16, np.arange(hp.nside2npix(16)))
+    value, grad, hess = evaluate(alm, theta, phi)
+    # Two different ducc0 transforms of the same alm: agreement to their 1e-10 accuracy.
+    np.testing.assert_allclose(d.value, value, atol=1e-10)
+    np.testing.assert_allclose(d.grad, grad, atol=1e-9)
+    np.testing.assert_allclose(d.hessian, hess, atol=1e-8)
+
+
+def test_agrees_with_healpy_successive_derivatives(scalar_spectra):
+    """healpy's route (alm2map_der1, re-analyse, alm2map_der1 again) on a smooth map.
+
+    That route is approximate: d_theta f and d_phi f / sin(theta) are components of a spin-1
+    field, not band-limited spin-0 maps, so re-analysing them is inexact, worst near the
+    poles. Away from the polar caps (|cos theta| < 0.8) it agrees with the exact route to
+    ~1e-3 of the rms for H_tt (its worst component); we allow 5e-3."""
+    nside, lmax = 64, 64
+    sky = ss.simulate_sky(scalar_spectra, nside, fwhm=np.radians(2.0), rng=4, lmax=lmax)
+    d = derivatives(sky)
+    _, gt, gp = hp.alm2map_der1(sky.alm[0], nside, lmax=lmax)
+    big = 3 * nside - 1
+    _, gtt, gtp = hp.alm2map_der1(hp.map2alm(gt, lmax=big, iter=10), nside, lmax=big)
+    _, gpt, gpp = hp.alm2map_der1(hp.map2alm(gp, lmax=big, iter=10), nside, lmax=big)
+    theta, _ = hp.pix2ang(nside, np.arange(hp.nside2npix(nside)))
+    cot = np.cos(theta) / np.sin(theta)
+    band = np.abs(np.cos(theta)) < 0.8
+    refs = {"g_theta": (d.grad[0], gt), "g_phi": (d.grad[1], gp), "H_tt": (d.hessian[0], gtt),
+            "H_pp": (d.hessian[1], gpp + cot * gt), "H_tp": (d.hessian[2], gpt),
+            "H_tp (other order)": (d.hessian[2], gtp - cot * gp)}
+    for name, (ours, ref) in refs.items():
+        rel = np.sqrt(np.mean((ours - ref)[band] ** 2) / np.mean(ref[band] ** 2))
+        assert rel < 5e-3, (name, rel)
+    # First derivatives are a single exact transform in both routes: round-off only.
+    np.testing.assert_allclose(d.grad, np.array([gt, gp]), atol=1e-10 * np.abs(gt).max())
+
+
+def test_sum_rules_on_a_simulation(scalar_spectra):
+    nside, lmax = 128, 256
+    sky = ss.simulate_sky(scalar_spectra, nside, fwhm=np.radians(0.5), rng=8, lmax=lmax)
+    d = derivatives(sky)
+    cl = hp.alm2cl(sky.alm[0])
+    ell = np.arange(lmax + 1)
+    w = (2 * ell + 1) / (4 * np.pi)
+    # Exact for this realisation (Parseval on the sphere); the residual is HEALPix quadrature
+    # error of a band-2*lmax integrand, < 1e-3 here.
+    assert d.grad2.mean() == pytest.approx(np.sum(w * ell * (ell + 1) * cl), rel=1e-3)
+    assert np.mean(d.laplacian**2) == pytest.approx(np.sum(w * (ell * (ell + 1)) ** 2 * cl), rel=1e-3)
+    eps2 = (d.hessian[0] - d.hessian[1]) ** 2 + 4 * d.hessian[2] ** 2
+    assert eps2.mean() == pytest.approx(np.sum(w * (ell - 1) * ell * (ell + 1) * (ell + 2) * cl), rel=1e-3)
+    # Against the input spectrum: cosmic variance of the l(l+1)-weighted sum, ~2/sqrt(N_modes
+    # near the peak) ~ 1%; allow 5%.
+    th = scalar_spectra.with_beam(np.radians(0.5)).truncated(lmax)
+    assert d.grad2.mean() == pytest.approx(np.sum(w * ell * (ell + 1) * th.tt), rel=0.05)
+
+
+def test_e_field_from_polarisation(scalar_spectra):
+    sky = ss.simulate_sky(scalar_spectra, 32, fwhm=np.radians(2.0), rng=1, lmax=64)
+    e = derivatives(sky, field="E")
+    direct = derivatives(sky.alm[1], 32)
+    np.testing.assert_array_equal(e.hessian, direct.hessian)
+    assert e.field == "E"
+    # Without stored alm, the E field is re-derived from the Q/U maps (map2alm, 1e-3 of rms).
+    bare = ss.Sky(maps=sky.maps, fwhm=sky.fwhm)
+    e2 = derivatives(bare, field="E", lmax=64)
+    assert np.sqrt(np.mean((e2.value - e.value) ** 2)) < 1e-3 * e.value.std()
+
+
+def test_bad_input(scalar_spectra):
+    sky = ss.simulate_sky(scalar_spectra, 16, fwhm=np.radians(3.0), rng=1, lmax=32)
+    with pytest.raises(ss.InputError, match="unknown field"):
+        derivatives(sky, field="X")
+    with pytest.raises(ss.InputError, match="nside is required"):
+        derivatives(sky.alm[0])
+    with pytest.raises(ss.InputError, match="lmax"):
+        derivatives(sky, lmax=100)
+    t_only = ss.Sky(maps=np.stack([sky.maps[0], 0 * sky.maps[0], 0 * sky.maps[0]]), meta={"has_pol": False})
+    with pytest.raises(ss.InputError, match="temperature-only"):
+        derivatives(t_only, field="E")
+    nan = sky.maps.copy()
+    nan[0, 5] = np.nan
+    with pytest.raises(ss.InputError, match="UNSEEN/NaN"):
+        derivatives(ss.Sky(maps=nan))
