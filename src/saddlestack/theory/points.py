@@ -1,0 +1,458 @@
+r"""Expected numbers of saddles, maxima and minima of an isotropic Gaussian field on the sphere.
+
+Exact on the sphere (Kac–Rice formula with the covariant Hessian), with the flat-sky limit
+as an option; everything is a one-dimensional quadrature (scipy), no Monte Carlo.
+
+Setup
+-----
+The field f (T, E or B) has spectrum C_ℓ b_ℓ² (Gaussian beam b_ℓ, times the HEALPix pixel
+window if asked), ℓ = 0..lmax; with w_ℓ = (2ℓ+1)/(4π) C_ℓ b_ℓ² and L = ℓ(ℓ+1),
+
+* σ0² = Σ w_ℓ = ⟨f²⟩,
+* σ1² = Σ w_ℓ L = ⟨|∇f|²⟩ = −⟨f ∇²f⟩,
+* σκ² = Σ w_ℓ L² = ⟨κ²⟩, κ ≡ ∇²f = H_θθ + H_φφ,
+* σε² = Σ w_ℓ (ℓ−1)ℓ(ℓ+1)(ℓ+2) = Σ w_ℓ L(L−2) = ⟨|ε|²⟩, with ε = (H_θθ − H_φφ) + 2i H_θφ
+  the spin-2 (trace-free) part of the covariant Hessian H in an orthonormal frame
+  (ε = ðð f, and ðð Y_ℓm = √((ℓ−1)ℓ(ℓ+1)(ℓ+2)) ₂Y_ℓm).
+
+At one point, rotations about that point give f, κ spin 0, ∇f spin 1 and ε spin 2, so by
+isotropy the gradient (two components, each of variance σ1²/2) is independent of (f, κ, ε),
+ε is a circular complex Gaussian (Re, Im each of variance σε²/2) independent of (f, κ), and
+(f, κ) are bivariate Gaussian with correlation −ρ, ρ = σ1²/(σ0 σκ). Hence, with ν = f/σ0 and
+x = κ/σκ, ν | x ~ N(−ρx, 1 − ρ²) and X ≡ |ε|² ~ Exponential(mean σε²).
+
+The Hessian has det H = (κ² − |ε|²)/4 and eigenvalues λ± = (κ ± |ε|)/2. A critical point is a
+saddle if |ε| > |κ|, a maximum if |ε| < |κ| and κ < 0, a minimum if |ε| < |κ| and κ > 0.
+
+Kac–Rice: the expected number of critical points of one kind with ν in (ν_min, ν_max) over the
+whole sphere is N = 4π p_∇(0) E[|det H| 1(kind) 1(ν)], with p_∇(0) = 1/(π σ1²), since H and f
+are independent of ∇f. Averages *over critical points* carry the same |det H| weight (paper
+App. B): ⟨λ±⟩ = E[λ± |det H| 1] / E[|det H| 1]. The inner average over X is closed form,
+
+* E[(X − κ²) 1(X > κ²) | κ] = σε² e^{−κ²/σε²},
+* E[(κ² − X) 1(X < κ²) | κ] = κ² − σε² (1 − e^{−κ²/σε²}),
+* E[|ε|(X − κ²) 1(X > κ²) | κ] = σε³ A(k), A(k) = (3/2) k e^{−k²} + √π erfc(k) (3/4 − k²/2),
+* E[|ε|(κ² − X) 1(X < κ²) | κ] = σε³ B(k), B(k) = √π (k²/2 − 3/4) + A(k),
+
+with k = |κ|/σε, and the threshold enters as P(x) = Pr(ν_min < ν < ν_max | x)
+= Φ((ν_max + ρx)/√(1−ρ²)) − Φ((ν_min + ρx)/√(1−ρ²)). What is left is one integral over x
+against the standard normal density, done with :func:`scipy.integrate.quad`.
+
+Checks built into the algebra (and tested): N_max + N_min − N_saddle = 4 E[det H]/σ1²
+= (σκ² − σε²)/σ1² = 2 exactly on the sphere, because ℓ²(ℓ+1)² − (ℓ−1)ℓ(ℓ+1)(ℓ+2) = 2ℓ(ℓ+1)
+(Morse theory: the Euler characteristic of S²). With a threshold ν > u the same combination
+is the expected Euler characteristic of the excursion set (Gaussian kinematic formula),
+2 (1 − Φ(u)) + (σ1²/σ0²) u φ(u).
+
+Flat-sky limit (``flat=True``): σε² → σκ² (large ℓ), so E[det H] = 0, the Euler
+characteristic vanishes, N_saddle = N_max + N_min and the saddle fraction is exactly 1/2; then
+N_max = N_min = σκ²/(2√3 σ1²), the classic 2-D density n_max = σκ²/(8√3 π σ1²) per steradian
+(Longuet-Higgins 1957; Bond & Efstathiou 1987 with θ* = √2 σ1/σκ: n_max = 1/(4√3 π θ*²)).
+Conditioning on a critical point *at* the origin without the |det H| weight gives instead the
+"naive" saddle fraction E[e^{−κ²/σε²}] = 1/√3 (reported as ``saddle_fraction_naive``).
+
+Units of the paper
+------------------
+The paper's flat-sky covariance (its eq. XX) has var(∂xx f) = 3σ²/a⁴ and var(∂xy f) = σ²/a⁴,
+so var(∇²f) = 8σ²/a⁴, i.e. σ/a² = σκ/√8; ``mean_eigenvalues_flat_units`` uses that unit.
+In it the flat-sky saddle eigenvalues are ⟨λ±⟩ = ±(10 + 3√2 arccot√2)/(2√(3π)) σ/a²
+= ±2.054 σ/a², twice the paper's 1.027: App. B of the paper takes var(h0) = 2,
+var(h+) = var(h×) = 1 where eq. XX gives 8, 4, 4, so its σ/a² there is σκ/√2.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field as dc_field
+from typing import Any
+
+import numpy as np
+from scipy import integrate, special
+
+from ..errors import InputError, check_choice, check_fwhm, check_nside
+from ..spectra import Spectra, beam_window
+
+__all__ = ["KINDS", "HessianMoments", "PointStatistics", "hessian_moments", "point_counts"]
+
+#: The three kinds of non-degenerate critical points of a function on a surface.
+KINDS = ("saddle", "max", "min")
+
+#: Spectrum attribute and beam (0: temperature b_T, 1: polarisation b_P) of each field.
+_FIELDS = {"T": ("tt", 0), "E": ("ee", 1), "B": ("bb", 1)}
+
+#: Relative tolerance asked of every quadrature. QUADPACK refuses tighter than ~1e-14; at
+#: 1e-13 the separately integrated counts still cancel to ~1e-9 in the Euler characteristic
+#: of a sky with ~1e5 critical points.
+_EPSREL = 1e-13
+#: Below this conditional standard deviation of ν given κ (spectra concentrated on a few
+#: multipoles, ρ → 1) the threshold probability is treated as a step, to relative error ~ it.
+_MIN_CONDITIONAL_SD = 1e-6
+_SQRT_PI = math.sqrt(math.pi)
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+
+
+@dataclass(frozen=True)
+class HessianMoments:
+    """Spectral moments of a field, in µK, µK/rad and µK/rad² (see the module docstring).
+
+    Attributes
+    ----------
+    sigma0 : float
+        rms of the field, µK.
+    sigma1 : float
+        rms of |∇f|, µK/rad.
+    sigma_kappa : float
+        rms of κ = ∇²f, µK/rad².
+    sigma_eps : float
+        rms of |ε|, the modulus of the spin-2 part of the Hessian, µK/rad².
+    rho : float
+        −corr(f, ∇²f) = σ1²/(σ0 σκ), dimensionless, in [0, 1] (1 for a single multipole).
+    lmax : int
+        Highest multipole summed.
+    field : str
+        "T", "E" or "B".
+    """
+
+    sigma0: float
+    sigma1: float
+    sigma_kappa: float
+    sigma_eps: float
+    rho: float
+    lmax: int
+    field: str
+
+    @property
+    def flat_unit(self) -> float:
+        """The paper's σ/a² = σκ/√8 (its eq. XX), µK/rad²."""
+        return self.sigma_kappa / math.sqrt(8.0)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The moments, ρ and σ/a² as a flat dict (µK, µK/rad, µK/rad²)."""
+        return {"sigma0": self.sigma0, "sigma1": self.sigma1, "sigma_kappa": self.sigma_kappa,
+                "sigma_eps": self.sigma_eps, "rho": self.rho, "flat_unit": self.flat_unit,
+                "lmax": self.lmax, "field": self.field}
+
+
+@dataclass(frozen=True)
+class PointStatistics:
+    """Expected critical-point counts over the whole sphere (numbers) and mean Hessians (µK/rad²).
+
+    Attributes
+    ----------
+    n_saddle, n_max, n_min : float
+        Expected numbers over 4π sr of saddles, maxima and minima with ν in (nu_min, nu_max).
+    saddle_fraction_naive : float
+        Saddle fraction from conditioning on a critical point *at* a point, without the
+        |det H| weight (1/√3 in the flat limit); kept to show the paper's App. B error.
+    mean_eigenvalues : dict
+        kind -> (⟨λ+⟩, ⟨λ−⟩), mean Hessian eigenvalues over points of that kind, µK/rad²
+        (NaN for a kind with no points).
+    mean_abs_eps : dict
+        kind -> ⟨|ε|⟩ = ⟨λ+ − λ−⟩, µK/rad².
+    moments : HessianMoments
+    nu_min, nu_max : float
+        Thresholds on ν = f/σ0 (±inf when unbounded).
+    flat : bool
+        Whether the flat-sky limit σε² = σκ² was used.
+    """
+
+    n_saddle: float
+    n_max: float
+    n_min: float
+    saddle_fraction_naive: float
+    mean_eigenvalues: dict = dc_field(repr=False)
+    mean_abs_eps: dict = dc_field(repr=False)
+    moments: HessianMoments = dc_field(repr=False)
+    nu_min: float = -math.inf
+    nu_max: float = math.inf
+    flat: bool = False
+
+    @property
+    def n_extrema(self) -> float:
+        """Expected number of maxima plus minima."""
+        return self.n_max + self.n_min
+
+    @property
+    def n_critical(self) -> float:
+        """Expected number of critical points of all kinds."""
+        return self.n_saddle + self.n_max + self.n_min
+
+    @property
+    def euler(self) -> float:
+        """n_max + n_min − n_saddle: 2 on the sphere, 0 flat (without thresholds)."""
+        return self.n_max + self.n_min - self.n_saddle
+
+    @property
+    def saddle_fraction(self) -> float:
+        """Fraction of critical points that are saddles (|det H|-weighted, the right one).
+
+        NaN when no critical point is expected (a threshold far in the tail)."""
+        total = self.n_critical
+        return self.n_saddle / total if total > 0 else math.nan
+
+    @property
+    def mean_eigenvalues_flat_units(self) -> dict:
+        """kind -> (⟨λ+⟩, ⟨λ−⟩) in units of the paper's σ/a² = σκ/√8 (dimensionless)."""
+        unit = self.moments.flat_unit
+        return {k: (lp / unit, lm / unit) for k, (lp, lm) in self.mean_eigenvalues.items()}
+
+    @property
+    def mean_half_splitting(self) -> dict:
+        """kind -> ⟨(λ+ − λ−)/2⟩ = ⟨|ε|⟩/2, µK/rad² (sets the quadrupole of oriented stacks)."""
+        return {k: v / 2 for k, v in self.mean_abs_eps.items()}
+
+    def as_dict(self) -> dict[str, Any]:
+        """Every number (and the moments, prefixed ``moments_``) as one flat dict, for logging,
+        JSON or a table row; eigenvalues in µK/rad² and, suffixed ``_flat_units``, in σ/a²."""
+        out = {"n_saddle": self.n_saddle, "n_max": self.n_max, "n_min": self.n_min,
+               "n_extrema": self.n_extrema, "euler": self.euler,
+               "saddle_fraction": self.saddle_fraction,
+               "saddle_fraction_naive": self.saddle_fraction_naive,
+               "nu_min": self.nu_min, "nu_max": self.nu_max, "flat": self.flat}
+        flat_units = self.mean_eigenvalues_flat_units
+        for kind in KINDS:
+            lp, lm = self.mean_eigenvalues[kind]
+            out[f"lambda_plus_{kind}"], out[f"lambda_minus_{kind}"] = lp, lm
+            fp, fm = flat_units[kind]
+            out[f"lambda_plus_{kind}_flat_units"], out[f"lambda_minus_{kind}_flat_units"] = fp, fm
+            out[f"abs_eps_{kind}"] = self.mean_abs_eps[kind]
+        out.update({f"moments_{k}": v for k, v in self.moments.as_dict().items()})
+        return out
+
+
+# -- public functions ----------------------------------------------------------
+def hessian_moments(spectra: Spectra, fwhm: float = 0.0, *, field: str = "T",
+                    lmax: int | None = None, pixwin_nside: int | None = None) -> HessianMoments:
+    """Spectral moments σ0 (µK), σ1 (µK/rad), σκ, σε (µK/rad²) of a beam-smoothed field.
+
+    Parameters
+    ----------
+    spectra : Spectra
+        C_ℓ in µK².
+    fwhm : float
+        Gaussian beam FWHM in radians (0: no beam).
+    field : {"T", "E", "B"}
+        Which auto-spectrum: ``tt`` with the temperature beam, ``ee``/``bb`` with the
+        polarisation beam.
+    lmax : int, optional
+        Highest multipole to sum (default: all of ``spectra``).
+    pixwin_nside : int, optional
+        Also apply the HEALPix pixel window of this Nside.
+
+    Returns
+    -------
+    HessianMoments
+    """
+    if not isinstance(spectra, Spectra):
+        raise InputError(f"spectra must be a saddlestack Spectra, got {type(spectra).__name__}")
+    check_choice(field, tuple(_FIELDS), "field")
+    lmax = _check_lmax(lmax, spectra.lmax)
+    fwhm = check_fwhm(fwhm)
+    if pixwin_nside is not None:
+        pixwin_nside = check_nside(pixwin_nside, "pixwin_nside")
+    name, beam_index = _FIELDS[field]
+    beam = beam_window(fwhm, lmax, pixwin_nside=pixwin_nside)[beam_index]
+    ell = np.arange(lmax + 1, dtype=np.float64)
+    w = (2 * ell + 1) / (4 * np.pi) * getattr(spectra, name)[: lmax + 1] * beam**2
+    big_l = ell * (ell + 1)
+    s0, s1 = w.sum(), (w * big_l).sum()
+    sk, se = (w * big_l**2).sum(), (w * big_l * (big_l - 2)).sum()
+    if not s1 > 0:
+        raise InputError(f"spectra.{name} has no power at ell >= 1 (up to lmax={lmax}), "
+                         f"so field {field!r} has no critical points to count")
+    # 1 − ρ² = Var_w(L)/E_w(L²) (weights w): two-pass, so that ρ is exactly 1 for a single
+    # multipole instead of 1 − O(1e-16), which would make ν | κ a needlessly steep step.
+    mean_l = s1 / s0
+    one_minus_rho2 = (w * (big_l - mean_l) ** 2).sum() / sk
+    rho = math.sqrt(min(1.0, max(0.0, 1.0 - one_minus_rho2)))
+    return HessianMoments(sigma0=math.sqrt(s0), sigma1=math.sqrt(s1), sigma_kappa=math.sqrt(sk),
+                          sigma_eps=math.sqrt(max(se, 0.0)), rho=rho, lmax=lmax, field=field)
+
+
+def point_counts(spectra: Spectra, fwhm: float = 0.0, *, field: str = "T", lmax: int | None = None,
+                 nu_min: float | None = None, nu_max: float | None = None,
+                 pixwin_nside: int | None = None, flat: bool = False) -> PointStatistics:
+    """Expected numbers of saddles, maxima, minima on the whole sky and their mean Hessian eigenvalues (µK/rad²).
+
+    Kac–Rice on the sphere for an isotropic Gaussian field; see the module docstring.
+
+    Parameters
+    ----------
+    spectra : Spectra
+        C_ℓ in µK².
+    fwhm : float
+        Gaussian beam FWHM in radians.
+    field : {"T", "E", "B"}
+        Field whose critical points are counted.
+    lmax : int, optional
+        Highest multipole (default: all of ``spectra``).
+    nu_min, nu_max : float, optional
+        Keep only points with nu_min < f/σ0 < nu_max (None: unbounded), for every kind.
+    pixwin_nside : int, optional
+        Also apply the HEALPix pixel window of this Nside.
+    flat : bool
+        Use the flat-sky limit σε² = σκ² (Euler characteristic 0, saddle fraction 1/2).
+
+    Returns
+    -------
+    PointStatistics
+    """
+    lo = _check_threshold(nu_min, "nu_min", -math.inf)
+    hi = _check_threshold(nu_max, "nu_max", math.inf)
+    if not lo < hi:
+        raise InputError(f"nu_min={nu_min!r} must be smaller than nu_max={nu_max!r}")
+    moments = hessian_moments(spectra, fwhm, field=field, lmax=lmax, pixwin_nside=pixwin_nside)
+    q = 1.0 if flat else (moments.sigma_eps / moments.sigma_kappa) ** 2
+    res = _integrals(q, moments.rho, lo, hi)
+
+    sk = moments.sigma_kappa
+    prefactor = 4.0 * sk**2 / moments.sigma1**2  # 4π p_∇(0) σκ², the weights being in σκ²
+    counts, eigen, abs_eps = {}, {}, {}
+    for kind in KINDS:
+        j, jk, je = res[kind]
+        counts[kind] = prefactor * j
+        if j > 0:
+            eigen[kind] = (sk * (jk + je) / (2 * j), sk * (jk - je) / (2 * j))
+            abs_eps[kind] = sk * je / j
+        else:
+            eigen[kind] = (math.nan, math.nan)
+            abs_eps[kind] = math.nan
+    naive_num, naive_den = res["naive"]
+    naive = naive_num / naive_den if naive_den > 0 else math.nan
+    return PointStatistics(n_saddle=counts["saddle"], n_max=counts["max"], n_min=counts["min"],
+                           saddle_fraction_naive=naive, mean_eigenvalues=eigen,
+                           mean_abs_eps=abs_eps, moments=moments, nu_min=lo, nu_max=hi,
+                           flat=bool(flat))
+
+
+# -- input checks ----------------------------------------------------------------
+def _check_lmax(lmax, available: int) -> int:
+    if lmax is None:
+        return available
+    if isinstance(lmax, bool) or not isinstance(lmax, (int, np.integer)):
+        raise InputError(f"lmax must be an integer, got {lmax!r}")
+    if not 2 <= int(lmax) <= available:
+        raise InputError(f"lmax={lmax} outside 2..{available} of these spectra")
+    return int(lmax)
+
+
+def _check_threshold(value, name: str, default: float) -> float:
+    if value is None:
+        return default
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number (a threshold on f/sigma0), got {value!r}") from None
+    if math.isnan(out):
+        raise InputError(f"{name} must not be NaN")
+    return out
+
+
+# -- the kernel: integrals over x = κ/σκ in units σκ = 1 -------------------------
+def _integrals(q: float, rho: float, lo: float, hi: float) -> dict:
+    """E[w 1(kind) 1(ν)], E[x w ...], E[|ε| w ...] for each kind, and the naive fraction.
+
+    ``q`` = σε²/σκ², ``rho`` = σ1²/(σ0 σκ); weights w = |det H| in units σκ², |ε| in σκ.
+    Returns kind -> (J, J_x, J_eps) and "naive" -> (numerator, denominator).
+    """
+    s = math.sqrt(max(0.0, 1.0 - rho * rho))
+    if s < _MIN_CONDITIONAL_SD:  # ν is (to that accuracy) a function of κ: use the step
+        s = 0.0
+    sqrt_q = math.sqrt(q)
+
+    def prob(x):  # Pr(lo < ν < hi | x), with ν | x ~ N(−ρx, 1 − ρ²)
+        m = -rho * x
+        if s == 0.0:  # ρ = 1 (a single multipole): ν = −x exactly
+            return 1.0 if lo < m < hi else 0.0
+        za, zb = (lo - m) / s, (hi - m) / s
+        if za > 0:  # both in the upper tail: difference of survival functions
+            return 0.5 * (math.erfc(za / math.sqrt(2)) - math.erfc(zb / math.sqrt(2)))
+        if zb < 0:
+            return 0.5 * (math.erfc(-zb / math.sqrt(2)) - math.erfc(-za / math.sqrt(2)))
+        return 1.0 - 0.5 * (math.erfc(zb / math.sqrt(2)) + math.erfc(-za / math.sqrt(2)))
+
+    unbounded = lo == -math.inf and hi == math.inf
+
+    def density(x):
+        g = _INV_SQRT_2PI * math.exp(-0.5 * x * x)
+        return g if unbounded else g * prob(x)
+
+    if q > 0:
+        def w_saddle(x):
+            return 0.25 * q * math.exp(-x * x / q)
+
+        def w_extremum(x):
+            return 0.25 * q * _h(x * x / q)
+
+        def e_saddle(x):
+            return 0.25 * q * sqrt_q * _a(abs(x) / sqrt_q)
+
+        def e_extremum(x):
+            return 0.25 * q * sqrt_q * _b(abs(x) / sqrt_q)
+    else:  # no power at ℓ >= 2 (a dipole): no saddles, every critical point an extremum
+        def w_saddle(x):
+            return 0.0
+
+        def w_extremum(x):
+            return 0.25 * x * x
+
+        e_saddle = e_extremum = w_saddle
+
+    # Break the line where the integrand changes fastest: 0 (max/min boundary), where the
+    # threshold cuts (x = −ν/ρ) and around the conditional mean x = −ρν of each threshold.
+    points = {0.0}
+    for nu in (lo, hi):
+        if math.isfinite(nu):
+            points.add(-rho * nu)
+            if rho > 0:
+                points.add(-nu / rho)
+    points = sorted(p for p in points if abs(p) < 60.0)
+    neg = [-math.inf] + [p for p in points if p < 0] + [0.0]
+    pos = [0.0] + [p for p in points if p > 0] + [math.inf]
+
+    def integral(f, edges):
+        total = 0.0
+        for a, b in zip(edges[:-1], edges[1:]):
+            val, _ = integrate.quad(lambda x: density(x) * f(x), a, b, epsabs=0.0,
+                                    epsrel=_EPSREL, limit=200)
+            total += val
+        return total
+
+    every = neg[:-1] + pos
+    out = {}
+    for kind, edges, w, e in (("saddle", every, w_saddle, e_saddle),
+                              ("max", neg, w_extremum, e_extremum),
+                              ("min", pos, w_extremum, e_extremum)):
+        out[kind] = (integral(w, edges), integral(lambda x, w=w: x * w(x), edges), integral(e, edges))
+    if q > 0:
+        numerator = integral(lambda x: math.exp(-x * x / q), every)
+    else:
+        numerator = 0.0
+    out["naive"] = (numerator, integral(lambda x: 1.0, every))
+    return out
+
+
+def _h(k2: float) -> float:
+    """k² − (1 − e^{−k²}), accurate for small k² (series) and large."""
+    if k2 < 1e-3:
+        return k2 * k2 * (0.5 - k2 * (1.0 / 6.0 - k2 / 24.0))
+    return k2 + math.expm1(-k2)
+
+
+def _a(k: float) -> float:
+    """A(k) = ∫_k^∞ 2t² (t² − k²) e^{−t²} dt, via erfcx (no cancellation at large k)."""
+    return math.exp(-k * k) * (1.5 * k + _SQRT_PI * float(special.erfcx(k)) * (0.75 - 0.5 * k * k))
+
+
+_B_TERMS = 30
+
+
+def _b(k: float) -> float:
+    """B(k) = ∫_0^k 2t² (k² − t²) e^{−t²} dt, by its power series below k = 1 (cancellation)."""
+    if k >= 1.0:
+        return _SQRT_PI * (0.5 * k * k - 0.75) + _a(k)
+    k2 = k * k
+    total, term = 0.0, 4.0 * k2 * k2 * k  # 4 k^{2n+5} (−1)^n / n!
+    for n in range(_B_TERMS):
+        total += term / ((2 * n + 3) * (2 * n + 5))
+        term *= -k2 / (n + 1)
+    return total
