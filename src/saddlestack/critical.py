@@ -1,0 +1,420 @@
+"""Critical points of a scalar sky: saddles, maxima and minima, on the grid or refined exactly.
+
+Methods (paper sections 3.1 and 5, Appendix A):
+
+* ``"gradient"`` (the paper's): pixels where |∇f|² is below all 8 HEALPix neighbours;
+  saddle if det H < 0, else maximum if ∇²f < 0, minimum if ∇²f > 0.
+* ``"neighbour"``: the usual hot/cold spots, pixels above/below all 8 neighbours of f.
+  (No saddles: a pixel comparison of f cannot see them.)
+
+``refine=True`` (gradient method) Newton-iterates every candidate to the true zero of ∇f
+off the grid (:mod:`saddlestack.refine`), so the catalogue holds genuine critical points.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from ._atomic import atomic_path
+from .derivatives import Derivatives, derivatives
+from .errors import InputError, check_choice
+from .sky import Sky
+
+__all__ = ["CriticalPoints", "find_critical_points", "KINDS", "hessian_frame", "sky_fingerprint"]
+
+log = logging.getLogger(__name__)
+
+KINDS = ("saddle", "max", "min")
+SELECTIONS = KINDS + ("extrema",)
+METHODS = ("gradient", "neighbour")
+_ARRAYS = ("theta", "phi", "kind", "pix", "value", "nu", "grad2", "hessian", "eigenvalues", "angle",
+           "laplacian", "converged")
+
+
+def hessian_frame(hessian: np.ndarray):
+    """Eigenvalues and orientation of 2×2 symmetric Hessians.
+
+    Parameters
+    ----------
+    hessian : ndarray, shape (N, 3)
+        (H_θθ, H_φφ, H_θφ) in µK/rad².
+
+    Returns
+    -------
+    eigenvalues : ndarray, shape (N, 2)
+        (λ₊, λ₋) with λ₊ ≥ λ₋.
+    angle : ndarray, shape (N,)
+        Direction of the λ₊ eigenvector, radians from e_θ towards e_φ, in (−π/2, π/2]:
+        rotating the (e_θ, e_φ) frame by ``angle`` makes H diagonal with H_xx − H_yy ≥ 0.
+    """
+    h = np.asarray(hessian, dtype=np.float64).reshape(-1, 3)
+    half_trace = 0.5 * (h[:, 0] + h[:, 1])
+    half_diff = 0.5 * (h[:, 0] - h[:, 1])
+    radius = np.hypot(half_diff, h[:, 2])
+    eig = np.stack([half_trace + radius, half_trace - radius], axis=1)
+    angle = 0.5 * np.arctan2(h[:, 2], half_diff)
+    angle = np.where(angle <= -0.5 * np.pi, angle + np.pi, angle)
+    return eig, angle
+
+
+def _classify(hessian: np.ndarray) -> np.ndarray:
+    det = hessian[:, 0] * hessian[:, 1] - hessian[:, 2] ** 2
+    lap = hessian[:, 0] + hessian[:, 1]
+    return np.where(det < 0, "saddle", np.where(lap < 0, "max", "min")).astype("<U6")
+
+
+@dataclass(frozen=True, eq=False)
+class CriticalPoints:
+    """A catalogue of critical points (struct of arrays, one row per point).
+
+    Attributes
+    ----------
+    theta, phi : ndarray (N,)
+        Position, radians (colatitude, longitude).
+    kind : ndarray of str (N,)
+        "saddle", "max" or "min".
+    pix : ndarray of int (N,)
+        HEALPix RING pixel holding the point at ``meta["nside"]``.
+    value : ndarray (N,)
+        f at the point, µK.
+    nu : ndarray (N,)
+        f / σ_f, with σ_f the rms of f over the usable sky (``meta["sigma"]``).
+    grad2 : ndarray (N,)
+        |∇f|² at the point, µK²/rad² (≈ 0 after refinement).
+    hessian : ndarray (N, 3)
+        (H_θθ, H_φφ, H_θφ), µK/rad².
+    eigenvalues : ndarray (N, 2)
+        (λ₊, λ₋), λ₊ ≥ λ₋, µK/rad².
+    angle : ndarray (N,)
+        Orientation of the λ₊ eigenvector from e_θ towards e_φ, radians (see
+        :func:`hessian_frame`): the paper's orientation rule, right-handed frame.
+    laplacian : ndarray (N,)
+        ∇²f, µK/rad².
+    converged : ndarray of bool (N,) or None
+        Newton convergence (refined catalogues only).
+    meta : dict
+        nside, field, method, refine, sigma, lmax, sky fingerprint, mask settings.
+    """
+
+    theta: np.ndarray
+    phi: np.ndarray
+    kind: np.ndarray
+    pix: np.ndarray
+    value: np.ndarray
+    nu: np.ndarray
+    grad2: np.ndarray
+    hessian: np.ndarray
+    eigenvalues: np.ndarray
+    angle: np.ndarray
+    laplacian: np.ndarray
+    converged: np.ndarray | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        n = np.asarray(self.theta).size
+        for name in _ARRAYS:
+            value = getattr(self, name)
+            if value is None:
+                continue
+            arr = np.asarray(value)
+            if name == "kind":
+                arr = arr.astype("<U6")
+            elif name == "pix":
+                arr = arr.astype(np.int64)
+            elif name == "converged":
+                arr = arr.astype(bool)
+            else:
+                arr = arr.astype(np.float64)
+            if arr.shape[:1] != (n,):
+                raise InputError(f"CriticalPoints.{name} has {arr.shape[:1]} rows, expected {n}")
+            object.__setattr__(self, name, arr)
+        object.__setattr__(self, "meta", dict(self.meta))
+
+    def __len__(self) -> int:
+        return self.theta.size
+
+    def __getitem__(self, index) -> "CriticalPoints":
+        """Subset by boolean mask or integer indices."""
+        kw = {name: (None if getattr(self, name) is None else getattr(self, name)[index]) for name in _ARRAYS}
+        return CriticalPoints(**kw, meta=self.meta)
+
+    def counts(self) -> dict[str, int]:
+        """Number of points of each kind."""
+        return {k: int(np.count_nonzero(self.kind == k)) for k in KINDS}
+
+    @property
+    def euler(self) -> int:
+        """N_max + N_min − N_saddle (2 for a complete catalogue of a full, smooth sky)."""
+        c = self.counts()
+        return c["max"] + c["min"] - c["saddle"]
+
+    def select(self, kind: str) -> "CriticalPoints":
+        """Points of one kind: "saddle", "max", "min" or "extrema" (max and min)."""
+        check_choice(kind, SELECTIONS, "kind")
+        keep = np.isin(self.kind, ("max", "min")) if kind == "extrema" else self.kind == kind
+        out = self[keep]
+        out.meta["selection"] = kind
+        return out
+
+    def __repr__(self) -> str:
+        c = self.counts()
+        return (f"CriticalPoints({len(self)} points: {c['saddle']} saddles, {c['max']} max, {c['min']} min; "
+                f"field={self.meta.get('field')}, method={self.meta.get('method')}, "
+                f"refined={self.meta.get('refine', False)})")
+
+    # -- persistence ---------------------------------------------------------
+    def save(self, path, *, overwrite: bool = True) -> None:
+        """Write the catalogue as a FITS binary table (atomically); meta goes in the header."""
+        import json
+        from pathlib import Path
+
+        from astropy.io import fits
+
+        if not overwrite and Path(path).exists():
+            raise InputError(f"{path} exists and overwrite=False")
+        cols = [
+            fits.Column("THETA", "D", unit="rad", array=self.theta),
+            fits.Column("PHI", "D", unit="rad", array=self.phi),
+            fits.Column("KIND", "6A", array=self.kind),
+            fits.Column("PIX", "K", array=self.pix),
+            fits.Column("VALUE", "D", unit="uK", array=self.value),
+            fits.Column("NU", "D", array=self.nu),
+            fits.Column("GRAD2", "D", unit="uK2/rad2", array=self.grad2),
+            fits.Column("HESSIAN", "3D", unit="uK/rad2", array=self.hessian),
+            fits.Column("EIGENVALUES", "2D", unit="uK/rad2", array=self.eigenvalues),
+            fits.Column("ANGLE", "D", unit="rad", array=self.angle),
+            fits.Column("LAPLACIAN", "D", unit="uK/rad2", array=self.laplacian),
+        ]
+        if self.converged is not None:
+            cols.append(fits.Column("CONVERGED", "L", array=self.converged))
+        hdu = fits.BinTableHDU.from_columns(cols, name="POINTS")
+        hdu.header["SS_META"] = json.dumps(self.meta, default=str)
+        hdu.header["NPOINTS"] = len(self)
+        with atomic_path(path, suffix=".fits") as tmp:
+            fits.HDUList([fits.PrimaryHDU(), hdu]).writeto(tmp)
+
+    @classmethod
+    def load(cls, path) -> "CriticalPoints":
+        """Read a catalogue written by :meth:`save`."""
+        import json
+
+        from astropy.io import fits
+
+        try:
+            with fits.open(path, memmap=False) as hdul:
+                hdu = hdul["POINTS"]
+                data, header = hdu.data, hdu.header
+                names = [c.upper() for c in hdu.columns.names]
+                need = ["THETA", "PHI", "KIND", "PIX", "VALUE", "NU", "GRAD2", "HESSIAN", "EIGENVALUES",
+                        "ANGLE", "LAPLACIAN"]
+                missing = [c for c in need if c not in names]
+                if missing:
+                    raise InputError(f"{path} is not a saddlestack catalogue: missing columns {missing}")
+                kw = {c.lower(): np.array(data[c]) for c in need}
+                kw["kind"] = np.char.strip(kw["kind"].astype(str))
+                kw["converged"] = np.array(data["CONVERGED"]) if "CONVERGED" in names else None
+                meta = json.loads(header.get("SS_META", "{}"))
+        except InputError:
+            raise
+        except (OSError, KeyError, ValueError) as exc:
+            raise InputError(f"cannot read a critical-point catalogue from {path}: {exc}") from None
+        n = kw["theta"].size
+        kw["hessian"] = kw["hessian"].reshape(n, 3)
+        kw["eigenvalues"] = kw["eigenvalues"].reshape(n, 2)
+        return cls(**kw, meta=meta)
+
+
+def sky_fingerprint(sky: Sky) -> str:
+    """A short hash identifying a sky's maps (used to match catalogues and stacks to skies)."""
+    step = max(sky.npix // 4096, 1)
+    h = hashlib.sha1(np.ascontiguousarray(sky.maps[:, ::step]).tobytes())
+    h.update(str(sky.nside).encode())
+    return h.hexdigest()[:16]
+
+
+# -- detection on the grid ----------------------------------------------------------------------
+def _ring_layout(nside: int):
+    import ducc0
+
+    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
+    return info["ringstart"].astype(np.int64), info["nphi"].astype(np.int64)
+
+
+def _grid_minima(values: np.ndarray, nside: int):
+    """Pixels strictly below all their HEALPix neighbours; returns (pixels, neighbours (N, 8))."""
+    import ducc0
+
+    v = values
+    npix = v.size
+    # Cheap prefilter with the two same-ring (west/east) neighbours, which are pixels p∓1
+    # in RING ordering except across a ring's ends.
+    cand = np.zeros(npix, bool)
+    cand[1:-1] = (v[1:-1] < v[:-2]) & (v[1:-1] < v[2:])
+    start, nphi = _ring_layout(nside)
+    end = start + nphi - 1
+    for edge, other, inner in ((start, end, start + 1), (end, start, end - 1)):
+        cand[edge] = (v[edge] < v[other]) & (v[edge] < v[inner])
+    pix = np.flatnonzero(cand)
+    nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(pix)
+    nbv = np.where(nb >= 0, v[np.maximum(nb, 0)], np.inf)
+    keep = np.all(v[pix, None] < nbv, axis=1)
+    return pix[keep], nb[keep]
+
+
+def _disc_coverage(usable: np.ndarray, radius: float, pix: np.ndarray) -> np.ndarray:
+    """Fraction of usable sky within ``radius`` of each pixel centre (top-hat smoothing of the
+    mask in harmonic space; accurate to ~1% for discs spanning many pixels)."""
+    import healpy as hp
+    from scipy.special import eval_legendre
+
+    nside = hp.npix2nside(usable.size)
+    lmax = int(min(3 * nside - 1, max(64, 40 * math.pi / radius)))
+    x = math.cos(radius)
+    p = eval_legendre(np.arange(lmax + 2), x)
+    ell = np.arange(1, lmax + 1)
+    window = np.ones(lmax + 1)  # disc average: b_l = [P_{l-1}(x) - P_{l+1}(x)] / ((2l+1)(1-x))
+    window[1:] = (p[ell - 1] - p[ell + 1]) / ((2 * ell + 1) * (1 - x))
+    alm = hp.map2alm(usable.astype(np.float64), lmax=lmax, iter=1)
+    alm = hp.almxfl(alm, window)
+    cov = hp.alm2map(alm, nside, lmax=lmax)
+    return np.clip(cov[pix], 0.0, 1.0)
+
+
+def find_critical_points(sky, *, field: str = "T", method: str = "gradient", refine: bool = False, mask=None,
+                         nu_min: float | None = None, nu_max: float | None = None,
+                         min_coverage: float | None = None, coverage_radius: float | None = None,
+                         lmax: int | None = None, nthreads: int | None = None,
+                         derivs: Derivatives | None = None) -> CriticalPoints:
+    """Saddles, maxima and minima of one field of a sky (positions in radians, values in µK).
+
+    Parameters
+    ----------
+    sky : Sky
+        The sky; its ``mask`` (if any) is combined with ``mask``.
+    field : {"T", "E", "B"}
+    method : {"gradient", "neighbour"}
+        See the module docstring.
+    refine : bool or "exhaustive"
+        Newton-refine to exact zeros of ∇f (:mod:`saddlestack.refine`): minima of |∇f|² that
+        are not zeros are dropped, duplicates merged, and close pairs the grid misses
+        recovered. ``"exhaustive"`` seeds every pixel: slower, Morse-complete on tests.
+    mask : ndarray of bool (npix,), optional
+        True = usable. A point is kept only if its pixel and all its neighbours are usable.
+    nu_min, nu_max : float, optional
+        Keep points with nu_min <= f/σ_f <= nu_max (σ_f: rms of f over the usable sky).
+    min_coverage, coverage_radius : float, optional
+        Also require at least this usable fraction within ``coverage_radius`` (radians) of the
+        point, e.g. the half-size of the stacking patch.
+    lmax : int, optional
+        Band limit of the derivatives.
+    derivs : Derivatives, optional
+        Precomputed derivatives of this field (skips the transforms).
+
+    Returns
+    -------
+    CriticalPoints
+        Possibly empty, never None.
+    """
+    if not isinstance(sky, Sky):
+        raise InputError(f"sky must be a saddlestack.Sky, got {type(sky).__name__}")
+    check_choice(field, ("T", "E", "B"), "field")
+    check_choice(method, METHODS, "method")
+    if refine not in (False, True, "exhaustive"):
+        raise InputError(f"refine must be False, True or 'exhaustive', got {refine!r}")
+    if refine and method != "gradient":
+        raise InputError("refine=True needs method='gradient' (it refines zeros of the gradient)")
+    usable = _usable(sky, mask)
+    if nu_min is not None and nu_max is not None and not nu_min < nu_max:
+        raise InputError(f"nu_min={nu_min} must be below nu_max={nu_max}")
+    if (min_coverage is None) != (coverage_radius is None):
+        raise InputError("min_coverage and coverage_radius go together")
+    if min_coverage is not None and not (0 < min_coverage <= 1 and 0 < coverage_radius < math.pi):
+        raise InputError("min_coverage must be in (0, 1] and coverage_radius in (0, pi) radians")
+    if derivs is None:
+        derivs = derivatives(sky, field=field, lmax=lmax, nthreads=nthreads)
+    elif derivs.nside != sky.nside:
+        raise InputError(f"derivs are at nside {derivs.nside}, the sky at nside {sky.nside}")
+    nside = sky.nside
+    sigma = float(np.std(derivs.value[usable])) if usable is not None else float(np.std(derivs.value))
+
+    grad2 = derivs.grad2
+    if method == "gradient":
+        pix, nb = _grid_minima(grad2, nside)
+    else:
+        pmax, nbmax = _grid_minima(-derivs.value, nside)
+        pmin, nbmin = _grid_minima(derivs.value, nside)
+        pix, nb = np.concatenate([pmax, pmin]), np.concatenate([nbmax, nbmin])
+    order = np.argsort(pix, kind="stable")
+    pix = pix[order]
+
+    meta = {"nside": nside, "field": field, "method": method, "refine": refine, "sigma": sigma,
+            "lmax": derivs.lmax, "sky": sky_fingerprint(sky), "masked": usable is not None,
+            "nu_min": nu_min, "nu_max": nu_max, "min_coverage": min_coverage,
+            "coverage_radius": coverage_radius}
+    if refine:
+        from .refine import refine_points
+
+        from .derivatives import field_alm
+
+        points = refine_points(field_alm(sky, field=field, lmax=lmax), derivs, pix, sigma=sigma,
+                               usable=None, meta=meta, nthreads=nthreads, exhaustive=refine == "exhaustive")
+    else:
+        import healpy as hp
+
+        theta, phi = hp.pix2ang(nside, pix)
+        hess = derivs.hessian[:, pix].T
+        if method == "gradient":
+            kind = _classify(hess)
+        else:
+            kind = np.where(np.isin(pix, pmax), "max", "min")
+            if np.intersect1d(pmax, pmin).size:  # cannot happen for strict comparisons
+                raise RuntimeError("a pixel is both a maximum and a minimum")
+        eig, angle = hessian_frame(hess)
+        points = CriticalPoints(theta=theta, phi=phi, kind=kind, pix=pix, value=derivs.value[pix],
+                                nu=derivs.value[pix] / sigma, grad2=grad2[pix], hessian=hess,
+                                eigenvalues=eig, angle=angle, laplacian=hess[:, 0] + hess[:, 1], meta=meta)
+    keep = np.ones(len(points), bool)
+    if usable is not None:
+        keep &= _clear_of_mask(usable, points.pix, nside)
+    if nu_min is not None:
+        keep &= points.nu >= nu_min
+    if nu_max is not None:
+        keep &= points.nu <= nu_max
+    if min_coverage is not None:
+        base = usable if usable is not None else np.ones(12 * nside * nside, bool)
+        keep &= _disc_coverage(base, coverage_radius, points.pix) >= min_coverage
+    if not keep.all():
+        points = points[keep]
+    log.info("%r", points)
+    return points
+
+
+def _clear_of_mask(usable: np.ndarray, pix: np.ndarray, nside: int) -> np.ndarray:
+    """True where the pixel and all its HEALPix neighbours are usable."""
+    import ducc0
+
+    nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(pix)
+    return usable[pix] & np.all(np.where(nb >= 0, usable[np.maximum(nb, 0)], True), axis=1)
+
+
+def _usable(sky: Sky, mask) -> np.ndarray | None:
+    usable = sky.mask
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != (sky.npix,):
+            import healpy as hp
+
+            other = f" (nside {hp.npix2nside(mask.size)})" if hp.isnpixok(mask.size) else ""
+            raise InputError(f"mask has {mask.size} pixels{other}, the sky {sky.npix} (nside {sky.nside})")
+        mask = mask.astype(bool) if mask.dtype == bool else mask > 0.5
+        usable = mask if usable is None else usable & mask
+    if usable is None:
+        from .errors import check_finite_maps
+
+        check_finite_maps(sky.maps, None, "sky")
+    return usable

@@ -1,0 +1,183 @@
+"""Critical points: grid detection against brute force, Morse theory, Kac-Rice statistics."""
+import healpy as hp
+import numpy as np
+import pytest
+
+import saddlestack as ss
+from saddlestack import theory
+from saddlestack.critical import CriticalPoints, find_critical_points, hessian_frame
+from saddlestack.derivatives import derivatives
+
+# A sky small enough for exhaustive refinement in a few seconds: Nside 128, 40' beam,
+# lmax 383 (~24,000 saddles). Its beam spans only ~1.5 pixels, so the grid misses many
+# close pairs: a hard case for the refinement.
+NSIDE, FWHM, LMAX = 128, np.radians(40 / 60), 383
+
+
+@pytest.fixture(scope="module")
+def sky(scalar_spectra):
+    return ss.simulate_sky(scalar_spectra, NSIDE, fwhm=FWHM, rng=3, lmax=LMAX)
+
+
+@pytest.fixture(scope="module")
+def derivs(sky):
+    return derivatives(sky)
+
+
+@pytest.fixture(scope="module")
+def exact(sky, derivs):
+    return find_critical_points(sky, refine="exhaustive", derivs=derivs)
+
+
+@pytest.fixture(scope="module")
+def expected(scalar_spectra):
+    return theory.point_counts(scalar_spectra, FWHM, lmax=LMAX)
+
+
+def brute_minima(values, nside):
+    """Pixels strictly below all their neighbours, with healpy's neighbour lists."""
+    nb = hp.get_all_neighbours(nside, np.arange(values.size))
+    nbv = np.where(nb >= 0, values[np.maximum(nb, 0)], np.inf)
+    return np.flatnonzero(np.all(values[None, :] < nbv, axis=0))
+
+
+def test_grid_method_matches_brute_force(sky, derivs):
+    pts = find_critical_points(sky, derivs=derivs)
+    np.testing.assert_array_equal(pts.pix, brute_minima(derivs.grad2, NSIDE))
+    # Classification by det H and the Laplacian, recomputed from the derivative maps.
+    det = derivs.det[pts.pix]
+    lap = derivs.laplacian[pts.pix]
+    assert np.all((pts.kind == "saddle") == (det < 0))
+    assert np.all((pts.kind == "max") == ((det > 0) & (lap < 0)))
+    assert np.all((pts.kind == "min") == ((det > 0) & (lap > 0)))
+    theta, phi = hp.pix2ang(NSIDE, pts.pix)
+    np.testing.assert_array_equal(pts.theta, theta)
+
+
+def test_neighbour_method_matches_brute_force(sky, derivs):
+    pts = find_critical_points(sky, method="neighbour", derivs=derivs)
+    np.testing.assert_array_equal(np.sort(pts.select("max").pix), brute_minima(-derivs.value, NSIDE))
+    np.testing.assert_array_equal(np.sort(pts.select("min").pix), brute_minima(derivs.value, NSIDE))
+    assert pts.counts()["saddle"] == 0
+
+
+def test_hessian_frame_orientation_rule():
+    rng = np.random.default_rng(2)
+    psi = rng.uniform(-np.pi / 2, np.pi / 2, 500)
+    lam = np.sort(rng.normal(size=(500, 2)), axis=1)[:, ::-1]  # lam+ >= lam-
+    c, s = np.cos(psi), np.sin(psi)
+    # H = R(psi) diag(lam+, lam-) R(psi)^T, R rotating e_theta towards e_phi.
+    h = np.stack([lam[:, 0] * c * c + lam[:, 1] * s * s, lam[:, 0] * s * s + lam[:, 1] * c * c,
+                  (lam[:, 0] - lam[:, 1]) * c * s], axis=1)
+    eig, angle = hessian_frame(h)
+    np.testing.assert_allclose(eig, lam, atol=1e-12)
+    np.testing.assert_allclose(angle, psi, atol=1e-9)
+    # Rotating the frame by the angle diagonalises H with H_xx - H_yy >= 0.
+    hxx = h[:, 0] * c * c + 2 * h[:, 2] * c * s + h[:, 1] * s * s
+    hyy = h[:, 0] * s * s - 2 * h[:, 2] * c * s + h[:, 1] * c * c
+    hxy = (h[:, 1] - h[:, 0]) * c * s + h[:, 2] * (c * c - s * s)
+    assert np.all(hxx - hyy >= -1e-12)
+    np.testing.assert_allclose(hxy, 0, atol=1e-12)
+
+
+def test_exhaustive_refinement_satisfies_morse(exact):
+    # Morse theory on the sphere: N_max + N_min - N_saddle = 2 for every smooth sky.
+    assert exact.euler == 2
+    # Every point is a zero of the gradient: |grad f| < 1e-6 of the typical |grad f|
+    # (Newton stopped at steps < 1e-9 rad).
+    assert np.sqrt(exact.grad2.max()) < 1e-6 * 1e4
+    assert exact.converged.all()
+
+
+def test_counts_and_eigenvalues_match_kac_rice(exact, expected):
+    counts = exact.counts()
+    # Counts: 5 Poisson sigma, conservative (critical points are sub-Poissonian).
+    for kind, n_th in (("saddle", expected.n_saddle), ("max", expected.n_max), ("min", expected.n_min)):
+        assert abs(counts[kind] - n_th) < 5 * np.sqrt(n_th), (kind, counts[kind], n_th)
+    # Saddle fraction 1/2 (Appendix B), not the naive 1/sqrt(3) = 0.577.
+    frac = counts["saddle"] / len(exact)
+    assert abs(frac - expected.saddle_fraction) < 5 * np.sqrt(0.25 / len(exact))
+    assert abs(frac - expected.saddle_fraction_naive) > 0.05
+    # Mean Hessian eigenvalues per kind under the |det H| weighting: 5 standard errors.
+    for kind in ("saddle", "max", "min"):
+        eig = exact.select(kind).eigenvalues
+        mean, err = eig.mean(0), eig.std(0) / np.sqrt(len(eig))
+        th = np.array(expected.mean_eigenvalues[kind])
+        assert np.all(np.abs(mean - th) < 5 * err), (kind, mean, th, err)
+
+
+def test_default_refinement(sky, derivs, exact):
+    grid = find_critical_points(sky, derivs=derivs)
+    fast = find_critical_points(sky, refine=True, derivs=derivs)
+    # All refined points are zeros of the gradient.
+    assert np.sqrt(fast.grad2.max()) < 1e-2
+    # ... and a subset of the exact catalogue (matched within 1e-6 rad).
+    from scipy.spatial import cKDTree
+
+    def unit(p):
+        return hp.ang2vec(p.theta, p.phi)
+
+    dist, _ = cKDTree(unit(exact)).query(unit(fast))
+    assert np.all(dist < 1e-6)
+    # On this hard (1.5 pixels per beam) sky it finds > 90% of all points, the grid
+    # method's own classification is wrong for the rest; the grid over-counts zeros.
+    assert len(fast) > 0.9 * len(exact)
+    assert fast.meta["n_grid_not_zeros"] > 0
+    assert grid.meta["refine"] is False and fast.meta["refine"] is True
+
+
+def test_mask_and_thresholds(sky, derivs):
+    theta, _ = hp.pix2ang(NSIDE, np.arange(hp.nside2npix(NSIDE)))
+    mask = np.abs(np.cos(theta)) > 0.2  # a +-11.5 deg Galactic-like cut
+    pts = find_critical_points(sky, derivs=derivs, mask=mask)
+    nb = hp.get_all_neighbours(NSIDE, pts.pix)
+    assert mask[pts.pix].all() and mask[nb[nb >= 0]].all()
+    full = find_critical_points(sky, derivs=derivs)
+    assert 0.7 * len(full) < len(pts) < 0.85 * len(full)
+    # sigma_f measured on the usable sky only.
+    assert pts.meta["sigma"] == pytest.approx(np.std(derivs.value[mask]))
+    hot = find_critical_points(sky, derivs=derivs, nu_min=1.0, nu_max=3.0)
+    assert np.all((hot.nu >= 1.0) & (hot.nu <= 3.0)) and len(hot) > 0
+    np.testing.assert_allclose(hot.nu, hot.value / hot.meta["sigma"])
+    # Coverage: points near the cut lose their 5-degree discs.
+    covered = find_critical_points(sky, derivs=derivs, mask=mask, min_coverage=0.99,
+                                   coverage_radius=np.radians(5))
+    lat = 90 - np.degrees(covered.theta)
+    assert len(covered) < len(pts) and np.all(np.abs(lat) > 11.5 + 4.0)
+
+
+def test_save_load_and_empty(tmp_path, sky, derivs):
+    pts = find_critical_points(sky, derivs=derivs)
+    pts.save(tmp_path / "p.fits")
+    back = CriticalPoints.load(tmp_path / "p.fits")
+    for name in ("theta", "phi", "kind", "pix", "value", "nu", "grad2", "hessian", "eigenvalues", "angle"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(pts, name))
+    assert back.meta == pts.meta
+    empty = find_critical_points(sky, derivs=derivs, nu_min=50)
+    assert isinstance(empty, CriticalPoints) and len(empty) == 0
+    empty.save(tmp_path / "e.fits")
+    assert len(CriticalPoints.load(tmp_path / "e.fits")) == 0
+    assert len(empty.select("saddle")) == 0
+
+
+def test_bad_input(sky, derivs, tmp_path):
+    with pytest.raises(ss.InputError, match="unknown method"):
+        find_critical_points(sky, method="watershed")
+    with pytest.raises(ss.InputError, match="unknown kind"):
+        find_critical_points(sky, derivs=derivs).select("ridge")
+    with pytest.raises(ss.InputError, match="refine"):
+        find_critical_points(sky, method="neighbour", refine=True)
+    with pytest.raises(ss.InputError, match="nside 64"):
+        find_critical_points(sky, mask=np.ones(hp.nside2npix(64), bool))
+    maps = sky.maps.copy()
+    maps[0, 10] = hp.UNSEEN
+    with pytest.raises(ss.InputError, match="UNSEEN/NaN"):
+        find_critical_points(ss.Sky(maps=maps))
+    t_only = ss.Sky(maps=np.stack([sky.maps[0], 0 * sky.maps[0], 0 * sky.maps[0]]), meta={"has_pol": False})
+    with pytest.raises(ss.InputError, match="temperature-only"):
+        find_critical_points(t_only, field="E")
+    with pytest.raises(ss.InputError, match="nu_min"):
+        find_critical_points(sky, derivs=derivs, nu_min=2, nu_max=1)
+    with pytest.raises(ss.InputError, match="not a saddlestack catalogue|cannot read"):
+        sky.write(tmp_path / "sky.fits")
+        CriticalPoints.load(tmp_path / "sky.fits")
