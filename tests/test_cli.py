@@ -53,3 +53,21 @@ def test_subprocess_simulate(tmp_path):
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert out.exists() and "wrote" in proc.stdout
+
+
+def test_points_command(tmp_path, capsys):
+    sky_path, out = tmp_path / "sky.fits", tmp_path / "points.fits"
+    assert main(["-q", "simulate", "--nside", "32", "--fwhm-arcmin", "180", "--seed", "2", "--lmax", "64",
+                 "--out", str(sky_path)]) == 0
+    capsys.readouterr()
+    assert main(["-q", "points", str(sky_path), "--refine", "--exhaustive", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    points = ss.CriticalPoints.load(out)
+    rows = {line.split()[0]: line.split()[1:] for line in text.splitlines() if line.strip().startswith(("saddle", "max", "min"))}
+    for kind, n in points.counts().items():
+        assert int(rows[kind][0]) == n  # the printed count is the catalogue's
+    # A complete catalogue of a full sky: Morse's Euler characteristic.
+    assert "Euler characteristic N_max + N_min - N_saddle = 2" in text
+    assert points.euler == 2
+    assert main(["-q", "points", str(sky_path), "--exhaustive", "--out", str(out)]) == 2
+    assert "--exhaustive only applies with --refine" in capsys.readouterr().err

@@ -9,6 +9,9 @@ from .errors import InputError
 from .io import read_planck, read_planck_halfdiff, read_sky, write_sky
 from .sims import simulate_sky
 from .sky import POLARIZATION_CONVENTION, Sky
+from . import theory
+from .critical import CriticalPoints, find_critical_points
+from .derivatives import Derivatives, derivatives
 from .spectra import FIDUCIAL_PARAMS, Spectra, camb_spectra
 
 try:
@@ -28,4 +31,9 @@ __all__ = [
     "write_sky",
     "read_planck",
     "read_planck_halfdiff",
+    "Derivatives",
+    "derivatives",
+    "CriticalPoints",
+    "find_critical_points",
+    "theory",
 ]

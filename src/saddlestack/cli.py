@@ -1,14 +1,15 @@
-"""The ``saddlestack`` command line: ``simulate``, ``info`` and ``run``.
+"""The ``saddlestack`` command line: ``simulate``, ``info``, ``points`` and ``run``.
 
 Angles are given in arcmin or degrees here and converted to radians for the library.
 """
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import sys
+
+import numpy as np
 
 from .errors import InputError
 
@@ -33,6 +34,17 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--unlensed", action="store_true", help="unlensed scalar spectra")
     sim.add_argument("--pixwin", action="store_true", help="apply the HEALPix pixel window")
     sim.add_argument("--out", required=True, help="output FITS file")
+
+    pts = sub.add_parser("points", help="find saddles, maxima and minima of a sky")
+    pts.add_argument("sky", help="sky FITS file (saddlestack or healpy layout)")
+    pts.add_argument("--field", default="T", choices=["T", "E", "B"])
+    pts.add_argument("--method", default="gradient", choices=["gradient", "neighbour"])
+    pts.add_argument("--refine", action="store_true", help="Newton-refine to exact zeros of the gradient")
+    pts.add_argument("--exhaustive", action="store_true", help="with --refine: seed every pixel (slow, complete)")
+    pts.add_argument("--mask", default=None, help="HEALPix mask FITS (1 = usable)")
+    pts.add_argument("--nu-min", type=float, default=None)
+    pts.add_argument("--nu-max", type=float, default=None)
+    pts.add_argument("--out", required=True, help="output catalogue (FITS table)")
 
     info = sub.add_parser("info", help="describe a sky FITS file")
     info.add_argument("path")
@@ -60,6 +72,42 @@ def _simulate(args) -> int:
                        alpha=math.radians(args.alpha_deg), pol_noise=args.pol_noise, pixwin=args.pixwin)
     sky.write(args.out)
     print(f"wrote {args.out}: {sky!r}")
+    return 0
+
+
+def _points(args) -> int:
+    from . import theory
+    from .critical import find_critical_points
+    from .io import read_mask, read_sky
+    from .spectra import camb_spectra
+
+    sky = read_sky(args.sky)
+    mask = read_mask(args.mask, sky.nside) if args.mask else None
+    refine = ("exhaustive" if args.exhaustive else True) if args.refine else False
+    if args.exhaustive and not args.refine:
+        raise InputError("--exhaustive only applies with --refine")
+    points = find_critical_points(sky, field=args.field, method=args.method, refine=refine, mask=mask,
+                                  nu_min=args.nu_min, nu_max=args.nu_max)
+    points.save(args.out)
+    counts = points.counts()
+    lmax = sky.lmax if sky.lmax is not None else 3 * sky.nside - 1
+    mode = sky.meta.get("mode", "scalar") if sky.meta.get("mode") in ("scalar", "vector", "tensor") else "scalar"
+    spec = camb_spectra(mode, lmax=max(lmax, 2))
+    expected = theory.point_counts(spec, sky.fwhm, field=args.field, lmax=min(lmax, spec.lmax),
+                                   nu_min=args.nu_min, nu_max=args.nu_max)
+    usable_map = np.ones(sky.npix, bool)
+    for m in (sky.mask, mask):
+        if m is not None:
+            usable_map &= m
+    usable = float(usable_map.mean())
+    print(f"{args.out}: {len(points)} points ({args.field}, {args.method}"
+          f"{', refined' if refine else ''}{', exhaustive' if refine == 'exhaustive' else ''})")
+    print(f"  {'kind':<8}{'found':>10}{'expected':>12}   (Kac-Rice, {mode} fiducial spectra, signal only"
+          f"{f', scaled to {usable:.1%} of the sky' if usable < 1 else ''})")
+    for kind, n_exp in (("saddle", expected.n_saddle), ("max", expected.n_max), ("min", expected.n_min)):
+        print(f"  {kind:<8}{counts[kind]:>10}{n_exp * usable:>12.0f}")
+    if usable == 1.0 and args.nu_min is None and args.nu_max is None and args.method == "gradient":
+        print(f"  Euler characteristic N_max + N_min - N_saddle = {points.euler} (2 for a complete catalogue)")
     return 0
 
 
@@ -99,7 +147,7 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
-    handlers = {"simulate": _simulate, "info": _info, "run": _run}
+    handlers = {"simulate": _simulate, "info": _info, "run": _run, "points": _points}
     try:
         return handlers[args.command](args)
     except InputError as exc:

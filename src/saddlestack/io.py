@@ -41,7 +41,7 @@ from ._atomic import atomic_path
 from .errors import InputError, check_finite_maps, check_fwhm, check_nside, nside_from_npix
 from .sky import POLARIZATION_CONVENTION, Sky
 
-__all__ = ["write_sky", "read_sky", "read_planck", "read_planck_halfdiff", "PLANCK_NATIVE_FWHM"]
+__all__ = ["write_sky", "read_sky", "read_planck", "read_planck_halfdiff", "read_mask", "PLANCK_NATIVE_FWHM"]
 
 log = logging.getLogger(__name__)
 
@@ -251,6 +251,15 @@ def _finish(raw: _Raw, *, mask, fwhm, lmax, native) -> Sky:
         meta.update(lmax=lmax, map2alm=method)
     meta.update(fwhm_arcmin=(native if fwhm is None else fwhm) / _ARCMIN, smoothed=fwhm is not None)
     return Sky(maps=maps, fwhm=native if fwhm is None else fwhm, mask=usable, alm=alm, meta=meta)
+
+
+def read_mask(mask, nside: int) -> np.ndarray:
+    """A RING boolean mask (True = usable) of ``nside`` from a HEALPix FITS file or an array.
+
+    The file's ORDERING is honoured (NESTED masks are converted); UNSEEN/NaN count as masked.
+    A mask of another Nside raises :class:`InputError`.
+    """
+    return _user_mask(mask, check_nside(nside))[0]
 
 
 def _user_mask(mask, nside):
