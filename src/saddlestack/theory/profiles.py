@@ -1,0 +1,732 @@
+r"""Mean T, E, B, Q, U, Q_r, U_r profiles (µK) around critical points of T or E, flat or curved.
+
+The profile is the conditional mean of a Gaussian field Z given the local variables of the
+constrained field f (T, E or B) at the point, averaged over the points of one kind with the
+|det H| weight of Kac–Rice (:mod:`saddlestack.theory.points`). This is the bias formalism of
+Marcos-Caballero et al. 2016 (MC2016, b_ν, b_κ, b_ε) and, for saddles in the flat sky, eqs.
+(TEBk)–(QrUrprof) of Jow et al. ("Taller in the saddle") with the prefactor corrected.
+
+Conditional mean
+----------------
+At the point (the origin of the patch, see Conventions), with κ = ∇²f and the spin-2 part of
+the Hessian ε = (H_xx − H_yy) + 2i H_xy = ε₁ + iε₂, the variables (f, κ), ∇f, ε₁, ε₂ are
+four independent Gaussian blocks: var ε₁ = var ε₂ = σε²/2, (f, κ) has covariance
+Σ = [[σ0², −σ1²], [−σ1², σκ²]] (moments of :func:`~saddlestack.theory.points.hessian_moments`).
+Given them (and ∇f = 0, which adds nothing to a mean), Z is Gaussian with mean
+
+    Z̄(r) = [cov(Z(r), f(0)), cov(Z(r), κ(0))] Σ⁻¹ (f, κ)ᵀ + cov(Z(r), ε₁(0)) 2ε₁/σε²
+           + cov(Z(r), ε₂(0)) 2ε₂/σε²,
+
+linear in the constrained values, so the average over points replaces them by their
+|det H|-weighted means. The patch is oriented with the eigenvector of λ+ (the larger
+eigenvalue) along x, so that H_xy = 0, ε₂ = 0 and ε₁ = λ+ − λ− = |ε| ≥ 0 at every point;
+then ⟨ε₁⟩ = ⟨λ+⟩ − ⟨λ−⟩ and ⟨κ⟩ = ⟨λ+⟩ + ⟨λ−⟩ (``point_counts(...).mean_eigenvalues``), and
+⟨ν⟩ = ⟨f⟩/σ0 is computed here by quadrature with the same weight (below). With
+A_f, A_κ = Σ⁻¹ (⟨f⟩, ⟨κ⟩) and A_ε = 2⟨ε₁⟩/σε²,
+
+    Z̄(r) = A_f cov(Z(r), f(0)) + A_κ cov(Z(r), κ(0)) + A_ε cov(Z(r), ε₁(0)).
+
+In MC2016's notation b_ν = A_f (1/µK), b_κ = −A_κ (rad²/µK; their κ is −∇²f/σκ) and
+b_ε = ⟨ε₁⟩/σε² = A_ε/2 (rad²/µK); see :class:`ProfileBiases`. For saddles without thresholds
+the weight is even in κ, so ⟨κ⟩ = ⟨ν⟩ = 0 and b_ν = b_κ = 0 *exactly* (on the sphere too):
+only the quadrupole survives. Un-oriented stacks (:func:`extremum_profile`) average the ε
+term away (ε₁ has a uniformly random phase), leaving the m = 0 part.
+
+Self-consistency (tested): applying the Hessian to the model T̄ of T-points at r = 0 gives
+T̄(0) = ⟨f⟩, ∇²T̄(0) = ⟨κ⟩ and (∂xx − ∂yy)T̄(0) = A_ε σε²/2 = ⟨ε₁⟩, because
+cov(ε₁(0), ε₁(0)) = σε²/2. This pins the normalisation independently of the paper.
+
+*The paper's prefactor.* In the paper's units σ/a² = σκ/√8 (its eq. XX: var ∂xx T = 3σ²/a⁴),
+the flat-sky saddle means are ⟨λ±⟩ = ±λ̄ with λ̄ = (10 + 3√2 arccot√2)/(2√(3π)) σ/a² = 2.054 σ/a²
+(App. B takes var h0 = 2 instead of 8), and σε² = σκ² = 8σ²/a⁴, so
+A_ε = 2·2λ̄/σκ² = λ̄/(2σ²/a⁴): eq. (TEBk) reads T̄(ℓ) = −1.027 (a²/σ) (ℓx² − ℓy²) P_TT(ℓ),
+not 0.513 (:attr:`ProfileBiases.paper_prefactor`). The paper's closed form
+(10 + 3√2 arccot√2)/(4√(3π)) = 1.027 is this prefactor, mislabelled as λ̄.
+
+Conventions
+-----------
+Patch coordinates (x, y), radians: x along the λ+ eigenvector, y completing a right-handed
+frame with the outward normal (on the sphere (e_θ, e_φ) at the point); r is the angular
+distance (the stacker's azimuthal-equidistant radius) and ψ the angle from x towards y.
+Polarisation is COSMO (healpy): Q + iU is spin 2 in the (x, y) basis, Q_r + iU_r =
+(Q + iU) e^{−2iψ}, Q_r > 0 for radial polarisation; on the sphere Q_r + iU_r is (Q + iU) in
+the local (e_θ, e_φ) frame of the sky with the point moved to the north pole. E and B
+follow healpy, Q + iU = −Σ (a_E + i a_B) ₂Y_ℓm, which in the flat sky is (measured with
+healpy.alm2map on an axisymmetric a_E(ℓ, 0) > 0 at the pole, and tested)
+
+    Q + iU = + ∫ d²ℓ/(2π)² [E(ℓ) + iB(ℓ)] e^{2iφ_ℓ} e^{iℓ·x},
+
+so a positive E spot is ringed by *tangential* polarisation: Q_r = −∫ℓdℓ/2π E(ℓ) J2(ℓr).
+The paper's eq. (QrUrprof) has the E terms of this convention but the opposite sign of B
+(it is Q_r + iU_r = ∫(E − iB)e^{2i(φ−ψ)}…), which flips the sign of TB-driven U_r: use the
+healpy form for maps made with healpy.
+
+Kernels
+-------
+With w_ℓ = (2ℓ+1)/(4π) C^{Zf}_ℓ b^Z_ℓ b^f_ℓ (b_T for T maps, b_P for E, B, Q, U; times the
+pixel window if asked), L = ℓ(ℓ+1), M_ℓ = √((ℓ−1)ℓ(ℓ+1)(ℓ+2)) and c_ℓ = C^{Ef} + iC^{Bf}
+(beamed) for polarisation:
+
+=====================  ==================================  ==========================================
+covariance             flat sky (k = √L)                   sphere
+=====================  ==================================  ==========================================
+cov(Z, f(0))           Σ w J0(kr)                          Σ w P_ℓ(cos r)
+cov(Z, κ(0))           −Σ w L J0(kr)                       −Σ w L P_ℓ(cos r)
+cov(Z, ε₁(0))          cos 2ψ Σ w L J2(kr)                 cos 2ψ Σ w P_ℓ²(cos r)
+cov(P_r, f(0))         −Σ w_c J2(kr)                       −Σ w_c d^ℓ_20(r)
+cov(P_r, κ(0))         +Σ w_c L J2(kr)                     +Σ w_c L d^ℓ_20(r)
+cov(P_r, ε₁(0))        −½ Σ w_c L [e^{−2iψ}J0 + e^{2iψ}J4] −½ Σ w_c M [e^{−2iψ}d^ℓ_22 + e^{2iψ}d^ℓ_{2,−2}]
+=====================  ==================================  ==========================================
+
+(P_r = Q_r + iU_r, w_c the complex w with c_ℓ.) The flat sky uses k = √(ℓ(ℓ+1)) and the
+measure Σ_ℓ (2ℓ+1)/(4π) = ∫ k dk/(2π) exactly (annuli ℓ ≤ k < ℓ+1), so its moments (σκ² =
+Σ w L² etc.) are those of :mod:`~saddlestack.theory.points`, with σε² → σκ² (``flat=True``).
+k = √(ℓ(ℓ+1)) ≈ ℓ + ½ also makes the flat kernels the leading (Hilb) asymptotics of the
+spherical ones: for tensor spectra the flat T profile is off by 0.5 % at 10° and 2 % at 20°,
+where k = ℓ would be off by 5 % and 11 %.
+On the sphere the spin-2 kernels follow from the addition theorem for ₛY_ℓm with the point at
+the pole: only m = 0 (f, κ) and m = ∓2 (ε, ε̄) survive, giving the Wigner d^ℓ_{2,0}, d^ℓ_{2,2},
+d^ℓ_{2,−2}; P_ℓ²(x) = M_ℓ d^ℓ_20 and, with MC2016's functions,
+P_ℓ^+ = (M²/4)(d^ℓ_22 + d^ℓ_{2,−2}), P_ℓ^− = (M²/4)(d^ℓ_{2,−2} − d^ℓ_22): the paper's eqs.
+(x2)–(pl+_pl-) agree with the table (checked numerically), they are just singular at r = 0,
+which the d-function recursion is not. The flat and curved kernels agree for r ≪ 1
+(d^ℓ_{m'm}(r) → J_{m−m'}(kr)); every sign is tested against healpy maps.
+
+Radial modes: a real field is Z(r, ψ) = Z_0 + 2 Re Σ_{m>0} Z_m e^{imψ}, Z_m = (1/2π)∫Z e^{−imψ}dψ
+(the paper's f_m). With TB = 0, Q_r = q(r) cos 2ψ and U_r = u(r) sin 2ψ for saddles with two
+*different* radial functions (q ∝ Σ w L C^TE (J0 + J4), u ∝ Σ w L C^TE (J4 − J0)): U_r's m = 2
+mode does not vanish, it is imaginary (the i of the paper's eq. ur2). TB ≠ 0 rotates the
+pattern: since P̄ is linear in C^{TE} + iC^{TB}, the profiles of ``spectra.rotated(α)`` around
+T points are exactly (Q_r + iU_r) e^{2iα} (whatever BB, TB were), and around E points when
+BB = EB = 0 (and cos 2α > 0).
+
+Thresholds: ⟨ν⟩ = E[ν w 1(kind) 1(ν)]/E[w 1(kind) 1(ν)] with w = |det H|; given x = κ/σκ,
+ν ~ N(−ρx, 1 − ρ²), so E[ν 1(ν_min < ν < ν_max) | x] = m P + s(φ(z_min) − φ(z_max)) (truncated
+normal, m = −ρx, s = √(1−ρ²)), integrated over x like the counts of ``points`` (one quad).
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field as dc_field
+from typing import Any
+
+import numpy as np
+from scipy import integrate, special
+
+from ..errors import InputError, check_choice
+from ..spectra import Spectra, beam_window
+from .points import KINDS, HessianMoments, point_counts
+
+__all__ = ["PROFILE_FIELDS", "ProfileBiases", "profile_biases", "saddle_profile",
+           "extremum_profile", "model_stack"]
+
+#: Fields whose mean profile can be computed (T, E, B scalars; Q, U in the patch basis;
+#: Q_r, U_r radial Stokes parameters).
+PROFILE_FIELDS = ("T", "E", "B", "Q", "U", "Qr", "Ur")
+_SCALARS = ("T", "E", "B")
+_POLAR = ("Q", "U", "Qr", "Ur")
+#: Beam index of each scalar field in ``beam_window``'s (b_T, b_P).
+_BEAM = {"T": 0, "E": 1, "B": 1}
+#: Spectrum attribute of each (unordered) pair of scalar fields.
+_PAIR = {frozenset("T"): "tt", frozenset("E"): "ee", frozenset("B"): "bb",
+         frozenset("TE"): "te", frozenset("TB"): "tb", frozenset("EB"): "eb"}
+
+_EPSREL = 1e-12
+_MIN_CONDITIONAL_SD = 1e-6  # as in points: below it ν is a step function of κ
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+#: Below this Bessel argument J2, J4 come from scipy.special.jv; above, from j0, j1 by the
+#: upward recurrence, which is accurate to 2e-15 absolute there (and 10x faster).
+_JV_SWITCH = 2.0
+#: Kernel matrices ((lmax+1) x distinct radii, float64) are cached up to this many bytes in
+#: all; a radius set whose matrices would exceed it is done in uncached chunks instead.
+_CACHE_BYTES = 256 * 2**20
+#: Elements per kernel matrix in one uncached chunk (bounds the working memory, ~32 MB).
+_CHUNK_ELEMENTS = 4 * 2**20
+_kernel_cache: OrderedDict = OrderedDict()
+_cache_lock = threading.Lock()
+
+
+@dataclass(frozen=True)
+class ProfileBiases:
+    """Mean constrained variables and MC2016 biases of one kind of critical point (µK, rad).
+
+    Attributes
+    ----------
+    kind : str
+        "saddle", "max" or "min".
+    field : str
+        The field whose critical points are selected ("T", "E" or "B").
+    mean_nu : float
+        ⟨ν⟩ = ⟨f⟩/σ0 over the points (dimensionless).
+    mean_kappa : float
+        ⟨κ⟩ = ⟨∇²f⟩ = ⟨λ+ + λ−⟩, µK/rad² (negative for maxima).
+    mean_eps : float
+        ⟨ε₁⟩ = ⟨λ+ − λ−⟩ = ⟨|ε|⟩ in the oriented frame, µK/rad².
+    b_nu : float
+        MC2016 b_ν, 1/µK (the coefficient A_f of cov(Z, f(0))).
+    b_kappa : float
+        MC2016 b_κ, rad²/µK (minus the coefficient A_κ of cov(Z, ∇²f(0))).
+    b_eps : float
+        MC2016 b_ε = ⟨ε₁⟩/σε², rad²/µK (half the coefficient of cov(Z, ε₁(0))).
+    sigma_eps : float
+        σε used, µK/rad²: σκ in the flat sky, the spherical σε otherwise.
+    moments : HessianMoments
+        Moments of the constrained field.
+    n_points : float
+        Expected number of such points over the full sky.
+    nu_min, nu_max : float
+        Thresholds on ν (±inf when unbounded).
+    flat : bool
+    """
+
+    kind: str
+    field: str
+    mean_nu: float
+    mean_kappa: float
+    mean_eps: float
+    b_nu: float
+    b_kappa: float
+    b_eps: float
+    sigma_eps: float
+    moments: HessianMoments = dc_field(repr=False)
+    n_points: float = math.nan
+    nu_min: float = -math.inf
+    nu_max: float = math.inf
+    flat: bool = True
+
+    @property
+    def coefficients(self) -> tuple[float, float, float]:
+        """(A_f, A_κ, A_ε): coefficients of cov(Z, f(0)), cov(Z, κ(0)), cov(Z, ε₁(0))."""
+        return self.b_nu, -self.b_kappa, 2.0 * self.b_eps
+
+    @property
+    def paper_prefactor(self) -> float:
+        """A_ε in the paper's units a²/σ = √8/σκ: the corrected 0.513 of its eq. TEBk (1.027
+        for flat-sky saddles without thresholds), dimensionless."""
+        return 2.0 * self.b_eps * self.moments.flat_unit
+
+    def as_dict(self) -> dict[str, Any]:
+        """Every number as a flat dict (moments prefixed ``moments_``)."""
+        out = {"kind": self.kind, "field": self.field, "mean_nu": self.mean_nu,
+               "mean_kappa": self.mean_kappa, "mean_eps": self.mean_eps, "b_nu": self.b_nu,
+               "b_kappa": self.b_kappa, "b_eps": self.b_eps, "sigma_eps": self.sigma_eps,
+               "paper_prefactor": self.paper_prefactor, "n_points": self.n_points,
+               "nu_min": self.nu_min, "nu_max": self.nu_max, "flat": self.flat}
+        out.update({f"moments_{k}": v for k, v in self.moments.as_dict().items()})
+        return out
+
+
+# -- public functions ----------------------------------------------------------
+def profile_biases(spectra: Spectra, *, kind: str = "saddle", fwhm: float = 0.0, field: str = "T",
+                   lmax: int | None = None, nu_min: float | None = None,
+                   nu_max: float | None = None, pixwin_nside: int | None = None,
+                   flat: bool = True) -> ProfileBiases:
+    """Mean ν, κ (µK/rad²), ε₁ (µK/rad²) of the points of one kind and the MC2016 biases.
+
+    Parameters
+    ----------
+    spectra : Spectra
+        C_ℓ in µK².
+    kind : {"saddle", "max", "min"}
+    fwhm : float
+        Gaussian beam FWHM in radians.
+    field : {"T", "E", "B"}
+        Field whose critical points are selected.
+    lmax : int, optional
+        Highest multipole (default: all of ``spectra``).
+    nu_min, nu_max : float, optional
+        Keep points with nu_min < f/σ0 < nu_max.
+    pixwin_nside : int, optional
+        Also apply the HEALPix pixel window of this Nside.
+    flat : bool
+        Flat-sky statistics (σε = σκ) instead of the exact spherical ones.
+
+    Returns
+    -------
+    ProfileBiases
+    """
+    check_choice(kind, KINDS, "kind")
+    stats = point_counts(spectra, fwhm, field=field, lmax=lmax, nu_min=nu_min, nu_max=nu_max,
+                         pixwin_nside=pixwin_nside, flat=bool(flat))
+    mom = stats.moments
+    lam_plus, lam_minus = stats.mean_eigenvalues[kind]
+    if not (math.isfinite(lam_plus) and math.isfinite(lam_minus)):
+        raise InputError(f"no {kind} points of field {field!r} are expected with "
+                         f"nu_min={nu_min!r}, nu_max={nu_max!r}: their mean profile is undefined")
+    mean_kappa = lam_plus + lam_minus
+    mean_eps = lam_plus - lam_minus
+    sk, s0 = mom.sigma_kappa, mom.sigma0
+    sigma_eps = sk if flat else mom.sigma_eps
+    x_bar = mean_kappa / sk
+    lo, hi = stats.nu_min, stats.nu_max
+    if lo == -math.inf and hi == math.inf:
+        # ν | x ~ N(−ρx, 1−ρ²) and the weight ignores ν: ⟨ν⟩ = −ρ⟨x⟩, so b_ν = 0 exactly.
+        mean_nu = -mom.rho * x_bar
+        c_nu, c_kappa = 0.0, -x_bar
+    else:
+        q = 1.0 if flat else (mom.sigma_eps / sk) ** 2
+        num, den = _nu_integrals(q, mom.rho, lo, hi, kind)
+        mean_nu = num / den
+        # Standardised (ν, κ_MC = −κ/σκ) have covariance [[1, ρ], [ρ, 1]]; pinv covers ρ = 1,
+        # where the two constraints coincide and any split gives the same profile.
+        cov = np.array([[1.0, mom.rho], [mom.rho, 1.0]])
+        inverse = np.linalg.pinv(cov, rcond=1e-12, hermitian=True)
+        c_nu, c_kappa = inverse @ np.array([mean_nu, -x_bar])
+    return ProfileBiases(kind=kind, field=field, mean_nu=float(mean_nu),
+                         mean_kappa=float(mean_kappa), mean_eps=float(mean_eps),
+                         b_nu=float(c_nu) / s0, b_kappa=float(c_kappa) / sk,
+                         b_eps=float(mean_eps) / sigma_eps**2, sigma_eps=float(sigma_eps),
+                         moments=mom, n_points=float(getattr(stats, f"n_{kind}")),
+                         nu_min=lo, nu_max=hi, flat=bool(flat))
+
+
+def saddle_profile(spectra: Spectra, r, psi=None, *, fwhm: float = 0.0, kind: str = "saddle",
+                   flat: bool = True, fields=("T", "Q", "U", "Qr", "Ur"), lmax: int | None = None,
+                   nu_min: float | None = None, nu_max: float | None = None,
+                   pixwin_nside: int | None = None, field: str = "T") -> dict:
+    """Mean fields (µK) around oriented critical points (saddles by default) of T or E.
+
+    The patch has the λ+ eigenvector along x (see the module docstring for every convention).
+
+    Parameters
+    ----------
+    spectra : Spectra
+        C_ℓ in µK²; TB, EB (e.g. from :meth:`Spectra.rotated`) are used.
+    r : array_like
+        Angular distance from the point, radians (any shape).
+    psi : array_like, optional
+        Angle from the patch x axis towards y, radians, same shape as ``r``. If None, return
+        the azimuthal modes instead of values.
+    fwhm : float
+        Gaussian beam FWHM in radians (b_T on T, b_P on E, B, Q, U).
+    kind : {"saddle", "max", "min"}
+        Which critical points (extrema oriented along their Hessian as well).
+    flat : bool
+        Flat-sky Hankel transforms (True) or exact spherical kernels (False).
+    fields : sequence of str
+        Among "T", "E", "B", "Q", "U", "Qr", "Ur".
+    lmax : int, optional
+        Highest multipole (default: all of ``spectra``).
+    nu_min, nu_max : float, optional
+        Threshold on ν = f/σ0 of the selected points.
+    pixwin_nside : int, optional
+        Also apply the HEALPix pixel window of this Nside.
+    field : {"T", "E", "B"}
+        Field whose critical points are selected.
+
+    Returns
+    -------
+    dict
+        With ``psi``: field -> array of r's shape (µK). Without: field -> {m: complex array of
+        r's shape}, the modes Z_m (m >= 0) with Z = Z_0 + 2 Re Σ_{m>0} Z_m e^{imψ}: m = 0, 2 for
+        T, E, B, Q_r, U_r and m = 0, 2, 4 for Q, U (each mode that can be non-zero; m = 0 modes
+        are real-valued).
+    """
+    fields = _check_fields(fields)
+    r, psi = _check_angles(r, psi, flat)
+    biases = profile_biases(spectra, kind=kind, fwhm=fwhm, field=field, lmax=lmax, nu_min=nu_min,
+                            nu_max=nu_max, pixwin_nside=pixwin_nside, flat=flat)
+    return _profile(spectra, r, psi, biases, fields, fwhm, pixwin_nside, oriented=True)
+
+
+def extremum_profile(spectra: Spectra, r, psi=None, *, kind: str = "max",
+                     nu_min: float | None = None, nu_max: float | None = None,
+                     fwhm: float = 0.0, flat: bool = True, fields=("T", "Qr", "Ur"),
+                     lmax: int | None = None, pixwin_nside: int | None = None,
+                     field: str = "T") -> dict:
+    """Mean fields (µK) around un-oriented maxima or minima of T or E (hot/cold spots).
+
+    Randomly oriented stacks keep the m = 0 part of :func:`saddle_profile` (the b_ν and b_κ
+    terms, Komatsu et al. 2011, MC2016); with TB = 0, U_r = 0.
+
+    Parameters
+    ----------
+    spectra, fwhm, flat, lmax, pixwin_nside, field
+        As in :func:`saddle_profile`.
+    r : array_like
+        Angular distance, radians.
+    psi : array_like, optional
+        Position angle, radians, same shape as ``r``: needed (only) for Q and U, which are
+        m = 2 patterns Q + iU = (Q_r + iU_r) e^{2iψ}.
+    kind : {"max", "min", "saddle"}
+        Maxima (hot spots), minima (cold spots), or saddles stacked without orientation.
+    nu_min, nu_max : float, optional
+        Threshold on ν = f/σ0 (e.g. ``nu_min=0`` for hot spots above the mean).
+    fields : sequence of str
+        Among "T", "E", "B", "Qr", "Ur" (and "Q", "U" with ``psi``).
+
+    Returns
+    -------
+    dict
+        field -> real array of r's shape (µK): the m = 0 profile, or the 2-D values if
+        ``psi`` is given.
+    """
+    fields = _check_fields(fields)
+    if psi is None and any(f in ("Q", "U") for f in fields):
+        raise InputError("fields Q and U of an un-oriented stack have no m = 0 part: pass psi, "
+                         "or ask for Qr and Ur")
+    r, psi = _check_angles(r, psi, flat)
+    biases = profile_biases(spectra, kind=kind, fwhm=fwhm, field=field, lmax=lmax, nu_min=nu_min,
+                            nu_max=nu_max, pixwin_nside=pixwin_nside, flat=flat)
+    out = _profile(spectra, r, psi, biases, fields, fwhm, pixwin_nside, oriented=False)
+    if psi is None:
+        return {name: modes[0].real.copy() for name, modes in out.items()}
+    return out
+
+
+def model_stack(spectra: Spectra, x, y, *, kind: str = "saddle", oriented: bool | None = None,
+                fields=("T", "Q", "U", "Qr", "Ur"), fwhm: float = 0.0, flat: bool = True,
+                lmax: int | None = None, nu_min: float | None = None, nu_max: float | None = None,
+                pixwin_nside: int | None = None, field: str = "T") -> dict:
+    """Model stack images (µK) on a patch grid, for comparison with data stacks.
+
+    Parameters
+    ----------
+    spectra : Spectra
+        C_ℓ in µK².
+    x, y : array_like, 1-D
+        Pixel-centre coordinates of the stack, radians: x along axis 1 (nx), y along axis 0
+        (ny), azimuthal-equidistant (r = hypot(x, y) is the angular distance).
+    kind : {"saddle", "max", "min"}
+    oriented : bool, optional
+        Oriented stack (λ+ along x) or randomly oriented; default: oriented for saddles,
+        un-oriented for extrema.
+    fields : sequence of str
+        Among "T", "E", "B", "Q", "U", "Qr", "Ur".
+    fwhm, flat, lmax, nu_min, nu_max, pixwin_nside, field
+        As in :func:`saddle_profile`.
+
+    Returns
+    -------
+    dict
+        field -> (ny, nx) array, µK. At r = 0, Q_r = U_r = 0 (their azimuthal average), as in
+        the stacker.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    for name, arr in (("x", x), ("y", y)):
+        if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)):
+            raise InputError(f"{name} must be a non-empty 1-D array of finite angles (radians)")
+    if oriented is None:
+        oriented = kind == "saddle"
+    fields = _check_fields(fields)
+    gx, gy = np.meshgrid(x, y)
+    r, psi = _check_angles(np.hypot(gx, gy), np.arctan2(gy, gx), flat)
+    biases = profile_biases(spectra, kind=kind, fwhm=fwhm, field=field, lmax=lmax, nu_min=nu_min,
+                            nu_max=nu_max, pixwin_nside=pixwin_nside, flat=flat)
+    out = _profile(spectra, r, psi, biases, fields, fwhm, pixwin_nside, oriented=bool(oriented))
+    centre = r < 1e-9
+    if centre.any():
+        for name in ("Qr", "Ur"):
+            if name in out:
+                out[name][centre] = 0.0
+    return out
+
+
+# -- assembly ------------------------------------------------------------------
+def _check_fields(fields) -> tuple:
+    if isinstance(fields, str):
+        fields = (fields,)
+    fields = tuple(fields)
+    if not fields:
+        raise InputError("fields must name at least one of " + ", ".join(PROFILE_FIELDS))
+    for name in fields:
+        check_choice(name, PROFILE_FIELDS, "field in fields")
+    return fields
+
+
+def _check_angles(r, psi, flat: bool):
+    r = np.asarray(r, dtype=np.float64)
+    if r.size == 0 or not np.all(np.isfinite(r)) or np.any(r < 0):
+        raise InputError("r must be a non-empty array of finite, non-negative angles (radians)")
+    if not flat and np.any(r > math.pi):
+        raise InputError("r must be <= pi (radians) on the sphere")
+    if psi is not None:
+        psi = np.asarray(psi, dtype=np.float64)
+        if psi.shape != r.shape:
+            raise InputError(f"psi must have the shape of r {r.shape}, got {psi.shape}")
+        if not np.all(np.isfinite(psi)):
+            raise InputError("psi must hold finite angles (radians)")
+    return r, psi
+
+
+def _profile(spectra, r, psi, biases: ProfileBiases, fields, fwhm, pixwin_nside,
+             oriented: bool) -> dict:
+    """Modes (psi None) or values of each field, from checked inputs; ``biases`` fixes lmax,
+    the constrained field and flat/curved."""
+    flat = biases.flat
+    lmax = biases.moments.lmax
+    f = biases.field
+    a_f, a_k, a_e = biases.coefficients
+    if not oriented:
+        a_e = 0.0
+    radii, inverse = np.unique(r.ravel(), return_inverse=True)
+
+    ell = np.arange(lmax + 1, dtype=np.float64)
+    big_l = ell * (ell + 1)
+    m_eps = big_l if flat else np.sqrt(np.maximum(big_l * (big_l - 2), 0.0))
+    norm = (2 * ell + 1) / (4 * np.pi)
+    beams = beam_window(fwhm, lmax, pixwin_nside=pixwin_nside)
+    b_f = beams[_BEAM[f]]
+    radial = norm * (a_f - a_k * big_l)  # the (f, κ) part, per unit cross-spectrum
+
+    def cross(z):  # beamed cross-spectrum C^{Zf}_ℓ b^Z b^f
+        name = _PAIR[frozenset((z, f))]
+        return getattr(spectra, name)[: lmax + 1] * beams[_BEAM[z]] * b_f
+
+    # Kernel requests: (kernel, weights) -> Σ_ℓ weights_ℓ K_ℓ(r), all done in one pass.
+    requests = {}
+    scalars = [z for z in _SCALARS if z in fields]
+    for z in scalars:
+        c = cross(z)
+        requests[z, 0] = ("s0", radial * c)
+        if a_e:
+            requests[z, 2] = ("s2", 0.5 * a_e * norm * m_eps * c)
+    polar = any(name in fields for name in _POLAR)
+    if polar:
+        c = cross("E") + 1j * cross("B")
+        requests["P", 0] = ("p0", -radial * c)
+        if a_e:
+            w_e = -0.5 * a_e * norm * m_eps * c
+            requests["P", -2] = ("pm", w_e)
+            requests["P", 2] = ("pp", w_e)
+    sums = _Kernels(radii, lmax, flat).apply(requests)
+
+    def mode(key, dtype=float):
+        value = sums.get(key)
+        if value is None:
+            return np.zeros(r.shape, dtype=dtype)
+        return value[inverse].reshape(r.shape)
+
+    scalar_modes = {z: (mode((z, 0)), mode((z, 2))) for z in scalars}
+    # p_{−2}, p_0, p_{+2} of Q_r + iU_r = Σ_n p_n e^{inψ}
+    pol_modes = tuple(mode(("P", n), complex) for n in (-2, 0, 2)) if polar else None
+
+    out = {}
+    for name in fields:
+        if name in _SCALARS:
+            z0, z2 = scalar_modes[name]
+            if psi is None:
+                out[name] = {0: z0.astype(complex), 2: z2.astype(complex)}
+            else:
+                out[name] = z0 + 2.0 * z2 * np.cos(2 * psi)
+            continue
+        pm2, p0, pp2 = pol_modes
+        if psi is None:
+            # Q_r = Re P_r, U_r = Im P_r: Z_m = (p_m ± conj p_{−m})/2 (/i); Q + iU = P_r e^{2iψ}
+            # has modes p_{n−2} at n = 0, 2, 4.
+            if name == "Qr":
+                out[name] = {0: p0.real.astype(complex), 2: 0.5 * (pp2 + np.conj(pm2))}
+            elif name == "Ur":
+                out[name] = {0: p0.imag.astype(complex), 2: (pp2 - np.conj(pm2)) / 2j}
+            elif name == "Q":
+                out[name] = {0: pm2.real.astype(complex), 2: 0.5 * p0, 4: 0.5 * pp2}
+            else:
+                out[name] = {0: pm2.imag.astype(complex), 2: p0 / 2j, 4: pp2 / 2j}
+            continue
+        rot = np.exp(2j * psi)
+        pr = p0 + pm2 * np.conj(rot) + pp2 * rot  # Q_r + iU_r
+        value = {"Qr": pr.real, "Ur": pr.imag, "Q": (pr * rot).real, "U": (pr * rot).imag}[name]
+        out[name] = np.ascontiguousarray(value)
+    return out
+
+
+# -- kernels -------------------------------------------------------------------
+class _Kernels:
+    """Radial kernel matrices (lmax+1, n_radii) for one radius grid, cached by content.
+
+    Kernels: s0 (scalar m = 0: J0 or d00), s2 (scalar ε: J2 or d20), p0 (spin-2 m = 0: J2 or
+    d20), pm (spin-2 e^{−2iψ}: J0 or d22), pp (spin-2 e^{+2iψ}: J4 or d2,−2).
+    """
+
+    _FLAT = {"s0": 0, "s2": 2, "p0": 2, "pm": 0, "pp": 4}
+    _CURVED = {"s0": (0, 0), "s2": (2, 0), "p0": (2, 0), "pm": (2, 2), "pp": (2, -2)}
+
+    def __init__(self, radii: np.ndarray, lmax: int, flat: bool):
+        self.radii, self.lmax, self.flat = radii, lmax, flat
+        self._key = (bool(flat), int(lmax), radii.size,
+                     hashlib.sha1(np.ascontiguousarray(radii).tobytes()).hexdigest())
+
+    def _spec(self, name):
+        return self._FLAT[name] if self.flat else self._CURVED[name]
+
+    def _build(self, specs, radii) -> dict:
+        """spec -> matrix over ``radii`` for every spec asked (flat: all three orders at once)."""
+        if self.flat:
+            k = np.sqrt(np.arange(self.lmax + 1) * np.arange(1.0, self.lmax + 2))
+            return dict(zip((0, 2, 4), _bessel(k, radii)))
+        return {spec: _wigner_d(self.lmax, spec[0], spec[1], radii) for spec in specs}
+
+    def apply(self, requests: dict) -> dict:
+        """key -> Σ_ℓ w_ℓ K_ℓ(r) (n_radii,) for requests key -> (kernel name, weights w)."""
+        specs = sorted({self._spec(name) for name, _ in requests.values()}, key=str)
+        n_build = 3 if self.flat else len(specs)
+        size = (self.lmax + 1) * self.radii.size
+        if n_build * size * 8 <= _CACHE_BYTES:
+            mats = self._cached(specs)
+            return {key: _matvec(w, mats[self._spec(name)]) for key, (name, w) in requests.items()}
+        out = {key: np.empty(self.radii.size, dtype=np.result_type(w, float))
+               for key, (_, w) in requests.items()}
+        step = max(1, _CHUNK_ELEMENTS // (self.lmax + 1))
+        for start in range(0, self.radii.size, step):
+            sl = slice(start, start + step)
+            mats = self._build(specs, self.radii[sl])
+            for key, (name, w) in requests.items():
+                out[key][sl] = _matvec(w, mats[self._spec(name)])
+        return out
+
+    def _cached(self, specs) -> dict:
+        with _cache_lock:
+            mats = {spec: _kernel_cache.get(self._key + (spec,)) for spec in specs}
+            for spec in specs:
+                if mats[spec] is not None:
+                    _kernel_cache.move_to_end(self._key + (spec,))
+        missing = [spec for spec in specs if mats[spec] is None]
+        if missing:
+            built = self._build(missing, self.radii)
+            with _cache_lock:
+                for spec, mat in built.items():
+                    _kernel_cache[self._key + (spec,)] = mat
+                    _kernel_cache.move_to_end(self._key + (spec,))
+                total = sum(m.nbytes for m in _kernel_cache.values())
+                while total > _CACHE_BYTES and len(_kernel_cache) > len(built):
+                    _, old = _kernel_cache.popitem(last=False)
+                    total -= old.nbytes
+            mats.update({spec: built[spec] for spec in missing})
+        return mats
+
+
+def _matvec(weights: np.ndarray, mat: np.ndarray) -> np.ndarray:
+    if np.iscomplexobj(weights):
+        return weights.real @ mat + 1j * (weights.imag @ mat)
+    return weights @ mat
+
+
+def _bessel(k: np.ndarray, radii: np.ndarray):
+    """(J0, J2, J4)(k r), each a (k.size, radii.size) matrix.
+
+    Upward recurrence from j0, j1 where k r >= ``_JV_SWITCH``, scipy's jv below (where the
+    recurrence loses relative accuracy): a few times faster than jv everywhere.
+    """
+    z = np.multiply.outer(k, radii)
+    small = z < _JV_SWITCH
+    j0 = special.j0(z)
+    j1 = special.j1(z)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / z
+        j2 = j1 * inv
+        j2 *= 2.0
+        j2 -= j0
+        j4 = j2 * inv  # J3 = 4 J2/z − J1, J4 = 6 J3/z − J2
+        j4 *= 4.0
+        j4 -= j1
+        j4 *= inv
+        j4 *= 6.0
+        j4 -= j2
+    zs = z[small]
+    j2[small] = special.jv(2, zs)
+    j4[small] = special.jv(4, zs)
+    return j0, j2, j4
+
+
+def _wigner_d(lmax: int, mp: int, m: int, theta: np.ndarray) -> np.ndarray:
+    """Wigner d^ℓ_{m'm}(θ) for ℓ = 0..lmax as a (lmax+1, θ.size) matrix (zero for ℓ < max|m|).
+
+    Standard (Condon–Shortley) phases, d^ℓ_{00} = P_ℓ, d^ℓ_{20} = √((ℓ−2)!/(ℓ+2)!) P_ℓ², by the
+    three-term recursion in ℓ started at ℓ0 = max(|m|, |m'|), stable upwards for all θ.
+    """
+    x = np.cos(theta)
+    out = np.zeros((lmax + 1, theta.size))
+    if (mp, m) == (0, 0):
+        out[0] = 1.0
+        if lmax >= 1:
+            out[1] = x
+        for ell in range(1, lmax):
+            out[ell + 1] = ((2 * ell + 1) * x * out[ell] - ell * out[ell - 1]) / (ell + 1)
+        return out
+    half_c, half_s = np.cos(theta / 2), np.sin(theta / 2)
+    start = {(2, 0): math.sqrt(3.0 / 8.0) * np.sin(theta) ** 2, (2, 2): half_c**4,
+             (2, -2): half_s**4}[(mp, m)]
+    l0 = max(abs(m), abs(mp))
+    if lmax < l0:
+        return out
+    out[l0] = start
+    for ell in range(l0, lmax):
+        a = (2 * ell + 1) / (ell * math.sqrt(((ell + 1) ** 2 - m * m) * ((ell + 1) ** 2 - mp * mp)))
+        b = (ell + 1) * math.sqrt((ell * ell - m * m) * (ell * ell - mp * mp)) / (
+            ell * math.sqrt(((ell + 1) ** 2 - m * m) * ((ell + 1) ** 2 - mp * mp)))
+        out[ell + 1] = a * (ell * (ell + 1) * x - m * mp) * out[ell] - b * out[ell - 1]
+    return out
+
+
+# -- ⟨ν⟩ by quadrature -------------------------------------------------------------
+def _nu_integrals(q: float, rho: float, lo: float, hi: float, kind: str) -> tuple[float, float]:
+    """(E[ν w 1(kind) 1(ν)], E[w 1(kind) 1(ν)]) in units σκ² for w = |det H| (points' weights).
+
+    ``q`` = σε²/σκ², ``rho`` = σ1²/(σ0 σκ), thresholds lo < ν < hi.
+    """
+    s = math.sqrt(max(0.0, 1.0 - rho * rho))
+    if s < _MIN_CONDITIONAL_SD:
+        s = 0.0
+    sqrt2 = math.sqrt(2.0)
+
+    def moments(x):  # (Pr(lo<ν<hi | x), E[ν 1(lo<ν<hi) | x]), ν | x ~ N(−ρx, s²)
+        m = -rho * x
+        if s == 0.0:
+            inside = lo < m < hi
+            return (1.0, m) if inside else (0.0, 0.0)
+        za, zb = (lo - m) / s, (hi - m) / s
+        if za > 0:
+            p = 0.5 * (math.erfc(za / sqrt2) - math.erfc(zb / sqrt2))
+        elif zb < 0:
+            p = 0.5 * (math.erfc(-zb / sqrt2) - math.erfc(-za / sqrt2))
+        else:
+            p = 1.0 - 0.5 * (math.erfc(zb / sqrt2) + math.erfc(-za / sqrt2))
+        pdf_a = _INV_SQRT_2PI * math.exp(-0.5 * za * za) if math.isfinite(za) else 0.0
+        pdf_b = _INV_SQRT_2PI * math.exp(-0.5 * zb * zb) if math.isfinite(zb) else 0.0
+        return p, m * p + s * (pdf_a - pdf_b)
+
+    if q > 0:
+        if kind == "saddle":
+            def weight(x):
+                return 0.25 * q * math.exp(-x * x / q)
+        else:
+            def weight(x):  # 0.25 q h(k²), h = k² − (1 − e^{−k²}) by its series at small k²
+                k2 = x * x / q
+                if k2 < 1e-3:
+                    return 0.25 * q * k2 * k2 * (0.5 - k2 * (1.0 / 6.0 - k2 / 24.0))
+                return 0.25 * q * (k2 + math.expm1(-k2))
+    else:  # a dipole: no saddles
+        def weight(x):
+            return 0.0 if kind == "saddle" else 0.25 * x * x
+
+    points = {0.0}
+    for nu in (lo, hi):
+        if math.isfinite(nu):
+            points.add(-rho * nu)
+            if rho > 0:
+                points.add(-nu / rho)
+    points = sorted(p for p in points if abs(p) < 60.0)
+    if kind == "saddle":
+        edges = [-math.inf] + [p for p in points] + [math.inf]
+    elif kind == "max":
+        edges = [-math.inf] + [p for p in points if p < 0] + [0.0]
+    else:
+        edges = [0.0] + [p for p in points if p > 0] + [math.inf]
+
+    def integral(index):
+        total = 0.0
+        for a, b in zip(edges[:-1], edges[1:]):
+            val, _ = integrate.quad(
+                lambda x: _INV_SQRT_2PI * math.exp(-0.5 * x * x) * weight(x) * moments(x)[index],
+                a, b, epsabs=0.0, epsrel=_EPSREL, limit=200)
+            total += val
+        return total
+
+    den = integral(0)
+    if not den > 0:
+        raise InputError(f"no {kind} points expected with {lo} < nu < {hi}")
+    return integral(1), den
