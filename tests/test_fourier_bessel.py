@@ -479,3 +479,39 @@ def test_bad_input_other_functions(tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(InputError, match="unreadable or corrupt"):
         FBCoefficients.load(tmp_path / "junk.npz")
+
+
+# -- simulated stacks (paper Figure 3) ---------------------------------------------------
+@pytest.fixture(scope="module")
+def simulated_stacks(scalar_spectra):
+    """Oriented and randomly oriented stacks of all grid saddles of a Nside 256, 40′ sky
+    (≈25,000 saddles) on 10° at 40 px. Saddles have b_ν = b_κ = 0, so the randomly
+    oriented stack has no mean signal at all: its Fourier–Bessel power is the noise of a
+    stack of that many points, the yardstick for the modes the oriented stack must lack."""
+    import saddlestack as ss
+
+    sky = ss.simulate_sky(scalar_spectra, 256, fwhm=math.radians(40 / 60), rng=11, lmax=767)
+    pts = ss.find_critical_points(sky).select("saddle")
+    kw = dict(size=math.radians(10), npix=40)
+    return (ss.stack(sky, pts, **kw),
+            ss.stack(sky, pts, oriented=False, orientation="random", rng=5, **kw))
+
+
+@pytest.mark.parametrize("name,present", [("T", {-2, 2}), ("QrUr", {-2, 2}), ("QU", {0, 4})])
+def test_simulated_saddle_stack_mode_content(simulated_stacks, name, present):
+    oriented, randomised = simulated_stacks
+
+    def image(st):
+        return {"T": st["T"], "QrUr": st["Qr"] + 1j * st["Ur"], "QU": st["Q"] + 1j * st["U"]}[name]
+
+    s = math.radians(5)
+    sig = fb_transform(image(oriented), oriented.x, oriented.y, radius=s).power_by_m()
+    noise = fb_transform(image(randomised), randomised.x, randomised.y, radius=s).power_by_m()
+    m = np.arange(-8, 9)
+    absent = np.array([k not in present for k in m])
+    # <|P_nm|^2>_n averages 30 radial orders, so noise power per m scatters by ~1/sqrt(30)
+    # (more where radial orders are correlated); an absent m within 5x the largest noise
+    # level of the un-oriented stack is "within noise" (measured: 1.0-1.3x), while the
+    # present modes stand 100x above it (measured: 500-640x).
+    assert sig[absent].max() < 5 * noise.max()
+    assert sig[~absent].min() > 100 * noise.max()
