@@ -1,0 +1,60 @@
+"""Benchmark: theory profiles on a stack grid (target: a full 80 x 80 model under 1 s).
+
+Times ``theory.model_stack`` (T, Q, U, Qr, Ur around saddles, 10' beam, lmax 3000) on the
+4 deg, 80 x 80 grid of a stack: the first call (Hankel / Wigner-d kernels built) and a
+repeat (kernels cached), flat and curved; the baseline, measured in the same run, is a
+direct 2-D numerical Fourier integral of the flat-sky T profile on the same grid (the
+brute-force route the cached Hankel transforms replace).
+
+    python benchmarks/bench_profiles.py
+"""
+import math
+import time
+
+import numpy as np
+
+import saddlestack as ss
+
+
+def direct_t(spec, fwhm, x, y, lmax):
+    """Flat-sky T saddle profile by brute-force 2-D quadrature over (l, phi_l)."""
+    b = ss.theory.profile_biases(spec, kind="saddle", fwhm=fwhm, lmax=lmax)
+    ell = np.arange(2, lmax + 1)
+    k = np.sqrt(ell * (ell + 1.0))
+    bl = np.exp(-0.5 * ell * (ell + 1) * (fwhm / math.sqrt(8 * math.log(2))) ** 2)
+    cl = spec.tt[2:lmax + 1] * bl**2
+    phil = np.linspace(0, 2 * np.pi, 128, endpoint=False)
+    gx, gy = np.meshgrid(x, y)
+    out = np.zeros(gx.shape)
+    for kk, c, dk in zip(k, cl, np.gradient(k)):
+        lx, ly = kk * np.cos(phil), kk * np.sin(phil)
+        phase = np.cos(gx[..., None] * lx + gy[..., None] * ly)
+        out += (phase * (lx**2 - ly**2)).mean(-1) * c * kk * dk / (2 * np.pi)
+    return -b.coefficients[2] * out  # sign/scale only matter for the timing
+
+
+def main():
+    fwhm, lmax = math.radians(10 / 60), 3000
+    spec = ss.camb_spectra("scalar", lmax=lmax)
+    size, npix = math.radians(4), 80
+    c = -0.5 * size + size / npix * (np.arange(npix) + 0.5)
+    for flat in (True, False):
+        t0 = time.perf_counter()
+        ss.theory.model_stack(spec, c, c, fwhm=fwhm, lmax=lmax, flat=flat)
+        t1 = time.perf_counter()
+        ss.theory.model_stack(spec, c, c, fwhm=fwhm, lmax=lmax, flat=flat)
+        t2 = time.perf_counter()
+        print(f"model_stack 80x80, T,Q,U,Qr,Ur, {'flat' if flat else 'curved'}: first {t1 - t0:.3f} s, "
+              f"cached {t2 - t1:.3f} s")
+    t0 = time.perf_counter()
+    direct_t(spec, fwhm, c, c, lmax)
+    t_direct = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ss.theory.model_stack(spec, c, c, fwhm=fwhm, lmax=lmax, fields=("T",))
+    t_ours = time.perf_counter() - t0
+    print(f"T only: direct 2-D Fourier quadrature {t_direct:.2f} s, model_stack {t_ours:.3f} s "
+          f"-> {t_direct / t_ours:.0f}x")
+
+
+if __name__ == "__main__":
+    main()
