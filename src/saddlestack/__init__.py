@@ -9,10 +9,11 @@ from .errors import InputError
 from .io import read_planck, read_planck_halfdiff, read_sky, write_sky
 from .sims import simulate_sky
 from .sky import POLARIZATION_CONVENTION, Sky
-from . import theory
+from . import fourier_bessel, theory
 from .critical import CriticalPoints, find_critical_points
 from .derivatives import Derivatives, derivatives
 from .spectra import FIDUCIAL_PARAMS, Spectra, camb_spectra
+from .stack import RADIAL_SIGN, Stack, radial_stokes, stack
 
 try:
     __version__ = _metadata.version("saddlestack")
@@ -35,5 +36,10 @@ __all__ = [
     "derivatives",
     "CriticalPoints",
     "find_critical_points",
+    "Stack",
+    "stack",
+    "radial_stokes",
+    "RADIAL_SIGN",
     "theory",
+    "fourier_bessel",
 ]

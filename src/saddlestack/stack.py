@@ -1,0 +1,693 @@
+"""Oriented and unoriented stacks of T, Q, U, Q_r, U_r, E, B (µK) on critical points.
+
+Paper section 3.1 (oriented stacks on saddles) and Appendix A (unoriented stacks on hot
+spots). Conventions, all in radians and µK, HEALPix RING, COSMO polarisation:
+
+Frame
+    At a point p₀ with orientation ``angle`` (the λ₊ eigenvector direction of
+    :class:`~saddlestack.critical.CriticalPoints`, from e_θ towards e_φ) the patch axes are
+    x̂ = cos(angle) e_θ + sin(angle) e_φ and ŷ = −sin(angle) e_θ + cos(angle) e_φ
+    (right-handed about the outward normal; angle 0 gives x = e_θ, y = e_φ).
+Projection
+    Azimuthal equidistant: the patch point (x, y) = ϖ (cos ψ, sin ψ) is the sky direction
+    n = cos ϖ p₀ + sin ϖ (cos ψ x̂ + sin ψ ŷ), with ϖ the geodesic distance from p₀ and ψ the
+    angle from x̂ towards ŷ. Images are indexed ``[iy, ix]``; bins run over
+    −size/2 ≤ x, y < size/2.
+Polarisation
+    (Q + iU)_patch(n) = (Q + iU)(n) e^{−2iβ(n)}, with β(n) the angle, from e_θ(n) towards
+    e_φ(n), of x̂ parallel-transported from p₀ to n along the geodesic. Parallel transport
+    along a great circle keeps the angle with the geodesic's tangent: x̂ makes the angle −ψ
+    with the tangent t₀ at p₀, so β(n) = γ(n) − ψ, where γ(n) is the angle of the tangent t₁
+    at n continuing the geodesic away from p₀ (t₁ ∝ (p₀·n) n − p₀, so
+    γ = atan2(−p₀·e_φ(n), −p₀·e_θ(n))). At n = p₀, β = angle.
+Radial Stokes
+    Q_r + iU_r = (Q + iU)_patch e^{−2iψ} = (Q + iU)(n) e^{−2iγ(n)}, times ``radial_sign``
+    (:data:`RADIAL_SIGN` = +1: Q_r > 0 radial, Q_r < 0 tangential, as in the paper; −1 gives
+    the tangential-positive convention of WMAP 2011 and some Planck figures). See
+    :func:`radial_stokes`, the one place the convention is defined. ψ is undefined at
+    ϖ = 0; a sample closer than 1e-9 rad to the centre contributes Q_r = U_r = 0 (the
+    limit of their azimuthal average), so the central bins are averages of the other
+    samples and never NaN.
+
+Samplers
+    ``"pixel"`` (default, fast): every map pixel whose centre falls in the patch is added to
+    the bin holding its (x, y), its Q, U rotated with β of its own centre. A bin is then
+    the mean of the field over the pixel centres that fell in it (≈ an area average over
+    the bin). ``"exact"``: the band-limited field is evaluated from ``sky.alm`` at the bin
+    centres (or ``oversample``² sub-bin centres) of every patch with
+    ``ducc0.sht.synthesis_general``.
+
+Empty selections return an all-zero :class:`Stack` with ``n_points == 0`` and emit a
+``RuntimeWarning`` (not an error: an empty ν-bin in a sweep is a result, not a bug).
+"""
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ._atomic import atomic_path
+from .critical import CriticalPoints, sky_fingerprint
+from .errors import InputError, check_choice
+from .sims import n_threads
+from .sky import Sky
+
+__all__ = ["Stack", "stack", "radial_stokes", "RADIAL_SIGN", "FIELDS", "ORIENTATIONS", "METHODS"]
+
+log = logging.getLogger(__name__)
+
+#: Sign convention of the radial Stokes parameters: +1 means Q_r > 0 for radial polarisation
+#: (the paper's; Kamionkowski et al. 1997), −1 tangential-positive (WMAP 2011).
+RADIAL_SIGN = +1
+
+#: Fields that can be stacked. E and B are the scalar (spin-0) E/B maps.
+FIELDS = ("T", "Q", "U", "Qr", "Ur", "E", "B")
+POL_FIELDS = ("Q", "U", "Qr", "Ur", "E", "B")
+ORIENTATIONS = ("hessian", "none", "random")
+METHODS = ("auto", "pixel", "exact")
+
+MIN_SIZE = math.radians(0.1)
+MAX_SIZE = math.radians(20.0)
+MIN_NPIX = 8
+MAX_NPIX = 4096
+_CENTRE_EPS = 1e-9       # radians; same as _stack_kernels.CENTRE_EPS
+_EXACT_EPSILON = 1e-10   # ducc0 synthesis_general accuracy of the exact sampler
+_EXACT_CHUNK = 1 << 21   # samples per synthesis_general call
+
+
+def radial_stokes(q, u, psi, sign: int = RADIAL_SIGN):
+    """Radial Stokes parameters (µK) from patch-frame Q, U (µK) at azimuth ψ (radians).
+
+    Q_r + iU_r = sign · (Q + iU) e^{−2iψ}; with ``sign = +1`` (:data:`RADIAL_SIGN`) Q_r > 0
+    is radial and Q_r < 0 tangential polarisation about the patch centre, U_r the same
+    pattern rotated by 45°. ``sign = −1`` is the tangential-positive convention.
+
+    Parameters
+    ----------
+    q, u : array_like
+        Stokes parameters in the patch frame (COSMO), µK.
+    psi : array_like
+        Azimuth from the patch x-axis towards its y-axis, radians.
+    sign : {+1, −1}
+
+    Returns
+    -------
+    qr, ur : ndarray
+    """
+    sign = _check_sign(sign)
+    p = (np.asarray(q) + 1j * np.asarray(u)) * np.exp(-2j * np.asarray(psi))
+    return sign * p.real, sign * p.imag
+
+
+def _check_sign(sign) -> int:
+    if sign not in (1, -1):
+        raise InputError(f"radial_sign must be +1 or -1, got {sign!r}")
+    return int(sign)
+
+
+@dataclass(frozen=True, eq=False)
+class Stack:
+    """Stacked images in µK on a flat (x, y) grid in radians (struct of arrays).
+
+    Attributes
+    ----------
+    images : dict of str -> ndarray (npix, npix)
+        Mean of each field per bin, µK, indexed ``[iy, ix]`` (0 where ``hits == 0``).
+    x, y : ndarray (npix,)
+        Bin centres, radians (x along axis 1, y along axis 0), symmetric about 0.
+    hits : ndarray of int (npix, npix)
+        Map pixels (pixel sampler) or samples (exact sampler) that fell in each bin,
+        summed over the points.
+    n_points : int
+        Number of points stacked.
+    meta : dict
+        kind, oriented, orientation, size (rad), npix, method, fwhm (rad), radial_sign,
+        fields, sky fingerprint and nside, masking settings.
+    """
+
+    images: dict
+    x: np.ndarray
+    y: np.ndarray
+    hits: np.ndarray
+    n_points: int
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        images = {k: np.asarray(v, dtype=np.float64) for k, v in dict(self.images).items()}
+        x = np.asarray(self.x, dtype=np.float64)
+        y = np.asarray(self.y, dtype=np.float64)
+        hits = np.asarray(self.hits, dtype=np.int64)
+        shape = (y.size, x.size)
+        for name, img in images.items():
+            if img.shape != shape:
+                raise InputError(f"Stack image {name!r} has shape {img.shape}, expected {shape}")
+        if hits.shape != shape:
+            raise InputError(f"Stack hits has shape {hits.shape}, expected {shape}")
+        object.__setattr__(self, "images", images)
+        object.__setattr__(self, "x", x)
+        object.__setattr__(self, "y", y)
+        object.__setattr__(self, "hits", hits)
+        object.__setattr__(self, "n_points", int(self.n_points))
+        object.__setattr__(self, "meta", dict(self.meta))
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        try:
+            return self.images[name]
+        except KeyError:
+            raise KeyError(f"no {name!r} image in this stack; it has {', '.join(self.images)}") from None
+
+    def __contains__(self, name) -> bool:
+        return name in self.images
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        return tuple(self.images)
+
+    @property
+    def size(self) -> float:
+        """Full side of the patch, radians."""
+        return float(self.meta.get("size", (self.x[-1] - self.x[0]) * self.x.size / max(self.x.size - 1, 1)))
+
+    def radius(self) -> np.ndarray:
+        """ϖ of each bin centre, radians, shape (npix, npix)."""
+        return np.hypot(self.x[None, :], self.y[:, None])
+
+    def azimuth(self) -> np.ndarray:
+        """ψ of each bin centre (from x towards y), radians, shape (npix, npix)."""
+        return np.arctan2(self.y[:, None], self.x[None, :])
+
+    def __repr__(self) -> str:
+        return (f"Stack({self.n_points} points, {', '.join(self.images)}; "
+                f"{math.degrees(self.size):.3g} deg at {self.x.size}x{self.y.size}, "
+                f"kind={self.meta.get('kind')}, orientation={self.meta.get('orientation')}, "
+                f"method={self.meta.get('method')})")
+
+    # -- persistence ---------------------------------------------------------
+    def save(self, path, *, overwrite: bool = True) -> None:
+        """Write a multi-extension FITS file (atomically): one image HDU per field, HITS.
+
+        Image headers carry a linear (x, y) grid in degrees (CTYPE ``X``/``Y``, CRPIX at
+        the patch centre, CRVAL 0, CDELT the bin width), BUNIT uK, and the primary header
+        NPOINTS, SIZE (deg), NPIX and the full meta as JSON (SS_META).
+        """
+        from pathlib import Path
+
+        from astropy.io import fits
+
+        if not overwrite and Path(path).exists():
+            raise InputError(f"{path} exists and overwrite=False")
+        primary = fits.PrimaryHDU()
+        hdr = primary.header
+        hdr["NPOINTS"] = (self.n_points, "points stacked")
+        hdr["SIZE"] = (math.degrees(self.size), "[deg] full side of the patch")
+        hdr["NPIX"] = (self.x.size, "bins per side")
+        hdr["FIELDS"] = ",".join(self.images)
+        hdr["SS_META"] = json.dumps(_jsonable(self.meta))
+        hdus = [primary]
+        for name, img in list(self.images.items()) + [("HITS", self.hits)]:
+            hdu = fits.ImageHDU(img, name=name.upper())
+            h = hdu.header
+            h["FIELD"] = (name, "stacked field" if name != "HITS" else "samples per bin")
+            h["BUNIT"] = "uK" if name != "HITS" else ""
+            for axis, grid, label in ((1, self.x, "X"), (2, self.y, "Y")):
+                h[f"CTYPE{axis}"] = (label, "azimuthal equidistant patch coordinate")
+                h[f"CUNIT{axis}"] = "deg"
+                h[f"CRPIX{axis}"] = ((grid.size + 1) / 2.0, "patch centre (1-based pixel)")
+                h[f"CRVAL{axis}"] = 0.0
+                h[f"CDELT{axis}"] = math.degrees(grid[1] - grid[0]) if grid.size > 1 else 0.0
+            h["NPOINTS"] = self.n_points
+            hdus.append(hdu)
+        with atomic_path(path, suffix=".fits") as tmp:
+            fits.HDUList(hdus).writeto(tmp)
+
+    @classmethod
+    def load(cls, path) -> "Stack":
+        """Read a stack written by :meth:`save`."""
+        from astropy.io import fits
+
+        try:
+            with fits.open(path, memmap=False) as hdul:
+                hdr = hdul[0].header
+                if "SS_META" not in hdr or "HITS" not in hdul:
+                    raise InputError(f"{path} is not a saddlestack stack (no SS_META/HITS)")
+                meta = json.loads(hdr["SS_META"])
+                names = [n for n in str(hdr.get("FIELDS", "")).split(",") if n]
+                images = {}
+                for hdu in hdul[1:]:
+                    name = hdu.header.get("FIELD", hdu.name)
+                    if name == "HITS":
+                        hits = np.array(hdu.data, dtype=np.int64)
+                    else:
+                        images[name] = np.array(hdu.data, dtype=np.float64)
+                n_points = int(hdr["NPOINTS"])
+                # the exact radians from the JSON meta (SIZE, in degrees, is for readers and
+                # does not survive the deg -> rad round trip bit for bit)
+                size = float(meta["size"]) if "size" in meta else math.radians(float(hdr["SIZE"]))
+                npix = int(hdr["NPIX"])
+        except InputError:
+            raise
+        except (OSError, KeyError, ValueError, TypeError) as exc:
+            raise InputError(f"cannot read a stack from {path}: {exc}") from None
+        images = {n: images[n] for n in names if n in images} | images
+        centres = _bin_centres(size, npix)
+        return cls(images=images, x=centres, y=centres.copy(), hits=hits, n_points=n_points, meta=meta)
+
+
+def _jsonable(meta):
+    return json.loads(json.dumps(meta, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
+
+
+def _bin_centres(size: float, npix: int) -> np.ndarray:
+    dx = size / npix
+    return -0.5 * size + dx * (np.arange(npix) + 0.5)
+
+
+# -- public entry point --------------------------------------------------------------------------
+def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), npix: int = 80,
+          oriented: bool = True, orientation: str | None = None,
+          fields=("T", "Q", "U", "Qr", "Ur"), mask=None, method: str = "auto", oversample: int = 1,
+          rng=None, radial_sign: int = RADIAL_SIGN, min_coverage: float | None = None,
+          progress: bool = False, nthreads: int | None = None) -> Stack:
+    """Stack sky patches (µK) around critical points, oriented or not (paper §3.1, App. A).
+
+    Parameters
+    ----------
+    sky : Sky
+        T, Q, U maps in µK (RING, COSMO).
+    points : CriticalPoints
+        Catalogue found on this sky (``meta["nside"]`` and ``meta["sky"]``, when present,
+        must match it).
+    size : float
+        Full side of the square patch, radians, 0.1°..20° (default 4°).
+    npix : int
+        Bins per side (>= 8).
+    oriented : bool
+        Rotate each patch into the frame of its Hessian (x along λ₊, paper §3.1).
+    orientation : {"hessian", "none", "random"}, optional
+        Patch orientation: the points' ``angle`` (default when ``oriented``), the natural
+        (e_θ, e_φ) frame (default when not), or uniform random angles in [0, 2π) drawn
+        from ``rng`` (App. A).
+    fields : sequence of {"T", "Q", "U", "Qr", "Ur", "E", "B"}
+        Fields to stack; Q, U in the patch frame, Qr, Ur radial Stokes, E, B scalar maps.
+    mask : ndarray of bool (npix_map,), optional
+        True = usable; combined with ``sky.mask``. Masked pixels (samples) are skipped.
+    method : {"auto", "pixel", "exact"}
+        "auto" is "pixel". "exact" needs ``sky.alm``.
+    oversample : int
+        Exact sampler only: evaluate oversample² sub-bin centres per bin.
+    rng : numpy.random.Generator, int or None
+        For ``orientation="random"``.
+    radial_sign : {+1, −1}
+        Sign convention of Qr, Ur (:func:`radial_stokes`).
+    min_coverage : float in [0, 1], optional
+        Drop points whose patch has a smaller usable fraction (of pixels or samples).
+    progress : bool
+        tqdm bar over chunks of points (silently off if tqdm is missing).
+    nthreads : int, optional
+        Threads (numba kernel and ducc0), default all cores or ``$SADDLESTACK_THREADS``.
+
+    Returns
+    -------
+    Stack
+    """
+    if not isinstance(sky, Sky):
+        raise InputError(f"sky must be a saddlestack.Sky, got {type(sky).__name__}")
+    if not isinstance(points, CriticalPoints):
+        raise InputError(f"points must be saddlestack CriticalPoints, got {type(points).__name__}")
+    size, npix = _check_grid(size, npix)
+    fields = _check_fields(fields, sky)
+    method = check_choice(method, METHODS, "method")
+    method = "pixel" if method == "auto" else method
+    if method == "exact" and sky.alm is None:
+        raise InputError("the exact sampler needs alm: this sky has no stored harmonic coefficients "
+                         "(use method='pixel')")
+    if int(oversample) != oversample or oversample < 1 or oversample > 16:
+        raise InputError(f"oversample must be an integer in 1..16, got {oversample!r}")
+    oversample = int(oversample)
+    radial_sign = _check_sign(radial_sign)
+    orientation = _check_orientation(oriented, orientation)
+    if min_coverage is not None:
+        min_coverage = float(min_coverage)
+        if not 0.0 <= min_coverage <= 1.0:
+            raise InputError(f"min_coverage must be in [0, 1], got {min_coverage!r}")
+    fingerprint = sky_fingerprint(sky)
+    _check_catalogue(points, sky, fingerprint)
+    usable = _usable(sky, mask)
+
+    meta = {"kind": points.meta.get("selection"), "catalogue_field": points.meta.get("field"),
+            "oriented": orientation == "hessian", "orientation": orientation, "size": size,
+            "npix": npix, "method": method, "oversample": oversample if method == "exact" else 1,
+            "fwhm": float(sky.fwhm), "radial_sign": radial_sign, "fields": list(fields),
+            "sky": fingerprint, "nside": sky.nside, "masked": usable is not None,
+            "min_coverage": min_coverage, "n_input": len(points),
+            "radial_centre": f"samples within {_CENTRE_EPS:g} rad of the centre add Qr = Ur = 0"}
+    centres = _bin_centres(size, npix)
+    if len(points) == 0:
+        warnings.warn("stack: the point selection is empty; returning an all-zero stack with n_points=0",
+                      RuntimeWarning, stacklevel=2)
+        return _empty(fields, centres, meta)
+
+    angle = _angles(points, orientation, rng)
+    nth = n_threads(nthreads)
+    if method == "pixel":
+        sums, hits, n_used, dropped = _pixel_sums(sky, points, angle, fields, usable, size, npix,
+                                                  radial_sign, min_coverage, progress, nth)
+    else:
+        sums, hits, n_used, dropped = _exact_sums(sky, points, angle, fields, usable, size, npix,
+                                                  oversample, radial_sign, min_coverage, progress, nth)
+    meta["n_dropped"] = dropped
+    if n_used == 0:
+        warnings.warn(f"stack: all {len(points)} points fall below min_coverage={min_coverage}; "
+                      "returning an all-zero stack with n_points=0", RuntimeWarning, stacklevel=2)
+        return _empty(fields, centres, meta)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        images = {f: np.where(hits > 0, sums[k] / np.maximum(hits, 1), 0.0) for k, f in enumerate(fields)}
+    out = Stack(images=images, x=centres, y=centres.copy(), hits=hits, n_points=n_used, meta=meta)
+    log.info("%r", out)
+    return out
+
+
+# -- validation ----------------------------------------------------------------------------------
+def _check_grid(size, npix):
+    try:
+        size = float(size)
+    except (TypeError, ValueError):
+        raise InputError(f"size must be the patch side in radians, got {size!r}") from None
+    if not math.isfinite(size) or size < MIN_SIZE * (1 - 1e-12) or size > MAX_SIZE * (1 + 1e-12):
+        raise InputError(f"size={size!r} rad ({math.degrees(size) if math.isfinite(size) else size:.4g} deg) "
+                         "is outside 0.1..20 deg (radians expected)")
+    try:
+        ok = int(npix) == npix
+    except (TypeError, ValueError):
+        ok = False
+    if not ok or not MIN_NPIX <= npix <= MAX_NPIX:
+        raise InputError(f"npix must be an integer in {MIN_NPIX}..{MAX_NPIX} bins per side, got {npix!r}")
+    return size, int(npix)
+
+
+def _has_pol(sky: Sky) -> bool:
+    if sky.meta.get("has_pol") is False:
+        return False
+    if sky.alm is not None and np.any(sky.alm[1:] != 0):
+        return True
+    return bool(np.any(sky.maps[1:] != 0))
+
+
+def _check_fields(fields, sky: Sky) -> tuple[str, ...]:
+    if isinstance(fields, str):
+        fields = (fields,)
+    fields = tuple(fields)
+    if not fields:
+        raise InputError("fields is empty; choose from " + ", ".join(FIELDS))
+    for f in fields:
+        check_choice(f, FIELDS, "field")
+    if len(set(fields)) != len(fields):
+        raise InputError(f"fields has duplicates: {fields}")
+    pol = [f for f in fields if f in POL_FIELDS]
+    if pol and not _has_pol(sky):
+        raise InputError(f"fields {pol} need polarisation, but this sky is temperature-only (Q = U = 0)")
+    return fields
+
+
+def _check_orientation(oriented, orientation):
+    if orientation is None:
+        return "hessian" if oriented else "none"
+    check_choice(orientation, ORIENTATIONS, "orientation")
+    if oriented and orientation != "hessian":
+        raise InputError(f"orientation={orientation!r} contradicts oriented=True; pass oriented=False")
+    if not oriented and orientation == "hessian":
+        raise InputError("orientation='hessian' contradicts oriented=False")
+    return orientation
+
+
+def _check_catalogue(points: CriticalPoints, sky: Sky, fingerprint: str) -> None:
+    nside = points.meta.get("nside")
+    if nside is not None and int(nside) != sky.nside:
+        raise InputError(f"points were found at nside {nside} but the sky has nside {sky.nside}; "
+                         "find the critical points on this sky")
+    other = points.meta.get("sky")
+    if other is not None and other != fingerprint:
+        raise InputError(f"points come from another sky (fingerprint {other}, this sky {fingerprint}); "
+                         "find the critical points on this sky")
+
+
+def _usable(sky: Sky, mask) -> np.ndarray | None:
+    usable = sky.mask
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != (sky.npix,):
+            raise InputError(f"mask has {mask.size} pixels, the sky {sky.npix} (nside {sky.nside})")
+        mask = mask if mask.dtype == bool else mask > 0.5
+        usable = mask if usable is None else usable & mask
+    if usable is not None and usable.all():
+        usable = None
+    if not np.all(np.isfinite(sky.maps if usable is None else sky.maps[:, usable])):
+        raise InputError("the sky has NaN/inf in usable pixels; pass a mask (True = usable) that excludes them")
+    return usable
+
+
+def _angles(points: CriticalPoints, orientation: str, rng) -> np.ndarray:
+    if orientation == "hessian":
+        return np.asarray(points.angle, np.float64)
+    if orientation == "none":
+        return np.zeros(len(points))
+    return np.random.default_rng(rng).uniform(0.0, 2.0 * math.pi, len(points))
+
+
+def _empty(fields, centres, meta) -> Stack:
+    shape = (centres.size, centres.size)
+    meta["n_dropped"] = meta.get("n_dropped", 0)
+    return Stack(images={f: np.zeros(shape) for f in fields}, x=centres, y=centres.copy(),
+                 hits=np.zeros(shape, np.int64), n_points=0, meta=meta)
+
+
+def _progress(total: int, enabled: bool):
+    if enabled:
+        try:
+            from tqdm.auto import tqdm
+
+            return tqdm(total=total, unit="pt", desc="stack")
+        except ImportError:
+            pass
+    return _NoBar()
+
+
+class _NoBar:
+    def update(self, n=1):
+        pass
+
+    def close(self):
+        pass
+
+
+def _eb_maps(sky: Sky, fields, nthreads: int) -> np.ndarray:
+    """Scalar E, B maps (µK) at the sky's nside: spin-0 synthesis of the E/B coefficients."""
+    if "E" not in fields and "B" not in fields:
+        return np.zeros((0, 0))
+    from .sims import synthesize
+
+    eb_alm = _eb_alm(sky)
+    out = np.zeros((2, sky.npix))
+    for row, name in enumerate("EB"):
+        if name in fields:
+            out[row] = synthesize(eb_alm[row], sky.nside, nthreads=nthreads)
+    return out
+
+
+def _eb_alm(sky: Sky) -> np.ndarray:
+    if sky.alm is not None:
+        return sky.alm[1:3]
+    import healpy as hp
+
+    maps = sky.maps if sky.mask is None else np.where(sky.mask, sky.maps, 0.0)
+    log.info("no alm stored with the sky: analysing Q, U for the E/B maps (lmax %d)", 3 * sky.nside - 1)
+    return np.asarray(hp.map2alm(maps, lmax=3 * sky.nside - 1, pol=True))[1:3]
+
+
+# -- pixel sampler -------------------------------------------------------------------------------
+def _slots(fields) -> np.ndarray:
+    from ._stack_kernels import SLOT_ORDER
+
+    return np.array([fields.index(f) + 1 if f in fields else -1 for f in SLOT_ORDER], np.int64)
+
+
+@functools.lru_cache(maxsize=2)
+def _ring_layout(nside: int):
+    """HEALPix RING layout and the per-ring-length trigonometric tables of the kernel."""
+    import ducc0
+
+    from ._stack_kernels import ring_tables
+
+    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
+    nphi = np.ascontiguousarray(info["nphi"], np.int64)
+    offsets, tc, ts = ring_tables(nphi)
+    return (np.ascontiguousarray(info["theta"], np.float64), np.ascontiguousarray(info["phi0"], np.float64),
+            nphi, np.ascontiguousarray(info["ringstart"], np.int64), offsets, tc, ts)
+
+
+def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_coverage, progress, nth):
+    import numba
+
+    from ._stack_kernels import asin_ratio_coefficients, pixel_stack
+
+    rings = _ring_layout(sky.nside)
+    eb = _eb_maps(sky, fields, nth)
+    mask = np.zeros(0, bool) if usable is None else np.ascontiguousarray(usable)
+    slots = _slots(fields)
+    rcoef = asin_ratio_coefficients(math.sin(math.sqrt(0.5) * size) ** 2)
+    theta0 = np.ascontiguousarray(points.theta, np.float64)
+    phi0 = np.ascontiguousarray(points.phi, np.float64)
+    angle = np.ascontiguousarray(angle, np.float64)
+    npts = theta0.size
+    nbin2 = npix * npix
+    nslot = len(fields) + 1
+    n_in = np.zeros(npts, np.int64)
+    n_use = np.zeros(npts, np.int64)
+    keep = np.ones(npts, bool)
+    batch = max(1024, -(-npts // 50)) if progress else npts
+    # a few chunks per thread balance the load; each holds a private accumulator
+    nchunk = max(1, min(4 * nth, -(-min(batch, npts) // 16), (256 << 20) // (8 * nbin2 * nslot) or 1))
+
+    def run(sl, count_only, acc):
+        cnt_in = np.zeros(sl.stop - sl.start, np.int64)
+        cnt_use = np.zeros_like(cnt_in)
+        pixel_stack(theta0[sl], phi0[sl], angle[sl], keep[sl], *rings, sky.maps, eb, mask, slots,
+                    0.5 * size, npix, float(sign), rcoef, acc.shape[0], count_only, acc, cnt_in, cnt_use)
+        n_in[sl] = cnt_in
+        n_use[sl] = cnt_use
+
+    old_threads = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(nth, numba.config.NUMBA_NUM_THREADS)))
+    try:
+        if min_coverage is not None:
+            dummy = np.zeros((nchunk, 1, 1))
+            for lo in range(0, npts, batch):
+                run(slice(lo, min(lo + batch, npts)), True, dummy)
+            keep = (n_use >= min_coverage * n_in) & (n_in > 0)
+        acc = np.zeros((nchunk, nbin2, nslot))
+        bar = _progress(npts, progress)
+        try:
+            for lo in range(0, npts, batch):
+                sl = slice(lo, min(lo + batch, npts))
+                run(sl, False, acc)
+                bar.update(sl.stop - sl.start)
+        finally:
+            bar.close()
+    finally:
+        numba.set_num_threads(old_threads)
+    total = acc.sum(axis=0)
+    sums = np.ascontiguousarray(total[:, 1:].T).reshape(len(fields), npix, npix)
+    hits = np.rint(total[:, 0]).astype(np.int64).reshape(npix, npix)
+    n_used = int(keep.sum())
+    return sums, hits, n_used, npts - n_used
+
+
+# -- exact sampler -------------------------------------------------------------------------------
+def _sample_offsets(size: float, npix: int, oversample: int):
+    """(x, y) of the sample points and the flat bin index of each, radians."""
+    sub = npix * oversample
+    c = _bin_centres(size, sub)
+    xs, ys = np.meshgrid(c, c)  # [iy, ix]
+    iy, ix = np.meshgrid(np.arange(sub) // oversample, np.arange(sub) // oversample, indexing="ij")
+    return xs.ravel(), ys.ravel(), (iy * npix + ix).ravel()
+
+
+def _sample_geometry(theta0, phi0, angle, xs, ys):
+    """Sky positions of patch samples and their spin-2 rotation factors.
+
+    Returns theta, phi (npts, ns), e^{-2iβ} and e^{-2iγ} (complex, npts × ns) and a
+    flag for samples at the centre.
+    """
+    st0, ct0 = np.sin(theta0)[:, None], np.cos(theta0)[:, None]
+    sp0, cp0 = np.sin(phi0)[:, None], np.cos(phi0)[:, None]
+    ca, sa = np.cos(angle)[:, None], np.sin(angle)[:, None]
+    p0 = np.stack(np.broadcast_arrays(st0 * cp0, st0 * sp0, ct0), -1)
+    et = np.stack(np.broadcast_arrays(ct0 * cp0, ct0 * sp0, -st0), -1)
+    ep = np.stack(np.broadcast_arrays(-sp0, cp0, np.zeros_like(cp0)), -1)
+    xhat = ca[..., None] * et + sa[..., None] * ep
+    yhat = -sa[..., None] * et + ca[..., None] * ep
+    w = np.hypot(xs, ys)
+    sinc = np.where(w > 0, np.sin(w) / np.where(w > 0, w, 1.0), 1.0)
+    n = (np.cos(w)[None, :, None] * p0 + (sinc * xs)[None, :, None] * xhat
+         + (sinc * ys)[None, :, None] * yhat)
+    theta = np.arctan2(np.hypot(n[..., 0], n[..., 1]), n[..., 2])
+    phi = np.mod(np.arctan2(n[..., 1], n[..., 0]), 2 * math.pi)
+    # A sample at the centre is p₀ itself; there Q, U must be synthesised in the frame of
+    # p₀'s own (θ₀, φ₀), the frame in which β = angle. At θ₀ = 0, n = (0, 0, 1) exactly and
+    # atan2 returns φ = 0 whatever φ₀, which would rotate the central Q, U by 2φ₀.
+    at_centre = np.broadcast_to((w < _CENTRE_EPS)[None, :], theta.shape)
+    theta = np.where(at_centre, np.broadcast_to(theta0[:, None], theta.shape), theta)
+    phi = np.where(at_centre, np.broadcast_to(np.mod(phi0, 2 * math.pi)[:, None], phi.shape), phi)
+    st, ct, sp, cp = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
+    # A + iB ∝ direction of the geodesic leaving p₀ at n, in n's (e_θ, e_φ) frame
+    aa = -(p0[..., 0] * ct * cp + p0[..., 1] * ct * sp - p0[..., 2] * st)
+    bb = -(-p0[..., 0] * sp + p0[..., 1] * cp)
+    centre = (w < _CENTRE_EPS)[None, :] | (aa * aa + bb * bb < _CENTRE_EPS**2)
+    ab = np.where(centre, 1.0, aa - 1j * bb)
+    rot_g = ab * ab / np.abs(ab) ** 2                     # e^{-2iγ}
+    e2psi = np.where(w > 0, (xs + 1j * ys) / np.where(w > 0, w, 1.0), 1.0) ** 2  # e^{2iψ}
+    rot_b = rot_g * e2psi[None, :]                         # e^{-2iβ} = e^{-2iγ} e^{2iψ}
+    rot_b = np.where(centre, np.exp(-2j * angle)[:, None], rot_b)
+    rot_g = np.where(centre, 0.0, rot_g)
+    return theta, phi, rot_b, rot_g
+
+
+def _exact_sums(sky, points, angle, fields, usable, size, npix, oversample, sign, min_coverage, progress, nth):
+    import ducc0
+
+    xs, ys, bins = _sample_offsets(size, npix, oversample)
+    ns = xs.size
+    lmax = sky.lmax
+    base = ducc0.healpix.Healpix_Base(sky.nside, "RING") if usable is not None else None
+    need_pol = any(f in fields for f in ("Q", "U", "Qr", "Ur"))
+    scalar_rows = {"T": 0, "E": 1, "B": 2}
+    nbin2 = npix * npix
+    sums = np.zeros((len(fields), nbin2))
+    hits = np.zeros(nbin2, np.int64)
+    npts = len(points)
+    per_call = max(1, _EXACT_CHUNK // ns)
+    n_used = 0
+    bar = _progress(npts, progress)
+    try:
+        for lo in range(0, npts, per_call):
+            sl = slice(lo, min(lo + per_call, npts))
+            theta, phi, rot_b, rot_g = _sample_geometry(points.theta[sl], points.phi[sl], angle[sl], xs, ys)
+            m = theta.shape[0]
+            loc = np.stack([theta.ravel(), phi.ravel()], -1)
+            if base is not None:
+                good = usable[base.ang2pix(loc)].reshape(m, ns)
+            else:
+                good = np.ones((m, ns), bool)
+            keep = np.ones(m, bool)
+            if min_coverage is not None:
+                keep = good.mean(axis=1) >= min_coverage
+            good &= keep[:, None]
+            n_used += int(keep.sum())
+            values = {}
+            for f in fields:
+                if f in scalar_rows:
+                    alm = np.ascontiguousarray(sky.alm[scalar_rows[f]][None])
+                    values[f] = ducc0.sht.synthesis_general(alm=alm, spin=0, lmax=lmax, loc=loc,
+                                                            epsilon=_EXACT_EPSILON, nthreads=nth)[0]
+            if need_pol:
+                qu = ducc0.sht.synthesis_general(alm=np.ascontiguousarray(sky.alm[1:3]), spin=2, lmax=lmax,
+                                                 loc=loc, epsilon=_EXACT_EPSILON, nthreads=nth)
+                p = (qu[0] + 1j * qu[1]).reshape(m, ns)
+                patch = p * rot_b
+                radial = sign * p * rot_g
+                values.update(Q=patch.real, U=patch.imag, Qr=radial.real, Ur=radial.imag)
+            gflat = good.ravel()
+            bidx = np.broadcast_to(bins, (m, ns)).ravel()[gflat]
+            hits += np.bincount(bidx, minlength=nbin2)
+            for k, f in enumerate(fields):
+                sums[k] += np.bincount(bidx, weights=np.asarray(values[f]).ravel()[gflat], minlength=nbin2)
+            bar.update(m)
+    finally:
+        bar.close()
+    return sums.reshape(len(fields), npix, npix), hits.reshape(npix, npix), n_used, npts - n_used
