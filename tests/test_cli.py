@@ -32,12 +32,57 @@ def test_simulate_and_info(tmp_path, capsys):
 
 def test_run_writes_outputs(tmp_path, capsys):
     out = tmp_path / "job"
-    assert main(["-q", "run", "--nside", "32", "--lmax", "64", "--out", str(out)]) == 0
+    assert main(["-q", "run", "--nside", "64", "--lmax", "128", "--fwhm-arcmin", "90", "--size-deg", "16",
+                 "--npix", "16", "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["sky"]["nside"] == 32
-    assert (out / "sky.fits").exists()
-    assert "saddlestack run" in capsys.readouterr().out
+    assert summary["sky"]["nside"] == 64
+    for name in ("sky.fits", "points.fits", "points-neighbour.fits", "stack-saddle.fits", "stack-max.fits",
+                 "stack-min.fits", "stack-saddle.png", "stack-saddle-model.png", "profile-saddle-Q-m0.png",
+                 "fb-power-saddle.png"):
+        assert (out / name).exists(), name
+    text = capsys.readouterr().out
+    assert "saddlestack run" in text and "stack on saddle" in text
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary files left
+    # what was written is what was summarised: the catalogue and the stacks
+    points = ss.CriticalPoints.load(out / "points.fits")
+    assert summary["points"]["saddle"] == points.counts()["saddle"]
+    saddle = ss.Stack.load(out / "stack-saddle.fits")
+    assert saddle.n_points == summary["stacks"]["saddle"]["n_points"] == points.counts()["saddle"]
+    assert set(summary["theory"]["saddle"]) >= {"T", "Qr", "Ur", "covariance"}
+    assert np.isfinite(summary["theory"]["saddle"]["T"]["amplitude"])
+
+
+def test_stack_command(tmp_path, capsys):
+    sky_path, pts, out = tmp_path / "sky.fits", tmp_path / "points.fits", tmp_path / "stack.fits"
+    assert main(["-q", "simulate", "--nside", "64", "--fwhm-arcmin", "90", "--seed", "3", "--lmax", "128",
+                 "--out", str(sky_path)]) == 0
+    assert main(["-q", "points", str(sky_path), "--out", str(pts)]) == 0
+    capsys.readouterr()
+    assert main(["-q", "stack", str(sky_path), str(pts), "--kind", "saddle", "--size-deg", "12", "--npix", "12",
+                 "--fields", "T,Qr", "--out", str(out), "--png", str(tmp_path / "s.png")]) == 0
+    assert (tmp_path / "s.png").exists()
+    got = ss.Stack.load(out)
+    # the same stack through the API
+    sky, points = ss.read_sky(sky_path), ss.CriticalPoints.load(pts).select("saddle")
+    ref = ss.stack(sky, points, size=np.radians(12), npix=12, fields=("T", "Qr"))
+    assert got.n_points == ref.n_points == points.counts()["saddle"]
+    np.testing.assert_array_equal(got["T"], ref["T"])
+    np.testing.assert_array_equal(got.hits, ref.hits)
+    # the tangential-positive convention flips Qr and nothing else
+    flip = tmp_path / "flip.fits"
+    assert main(["-q", "stack", str(sky_path), str(pts), "--size-deg", "12", "--npix", "12", "--fields", "T,Qr",
+                 "--tangential-positive", "--out", str(flip)]) == 0
+    flipped = ss.Stack.load(flip)
+    np.testing.assert_array_equal(flipped["Qr"], -got["Qr"])
+    np.testing.assert_array_equal(flipped["T"], got["T"])
+    # a catalogue from another sky is refused with a named error, and nothing is written
+    other = tmp_path / "other.fits"
+    assert main(["-q", "simulate", "--nside", "64", "--fwhm-arcmin", "90", "--seed", "4", "--lmax", "128",
+                 "--out", str(other)]) == 0
+    capsys.readouterr()
+    assert main(["-q", "stack", str(other), str(pts), "--out", str(tmp_path / "bad.fits")]) == 2
+    assert "another sky" in capsys.readouterr().err
+    assert not (tmp_path / "bad.fits").exists()
 
 
 def test_bad_input_exit_code(tmp_path, capsys):

@@ -46,6 +46,24 @@ def _parser() -> argparse.ArgumentParser:
     pts.add_argument("--nu-max", type=float, default=None)
     pts.add_argument("--out", required=True, help="output catalogue (FITS table)")
 
+    stk = sub.add_parser("stack", help="stack a sky around the points of a catalogue")
+    stk.add_argument("sky", help="sky FITS file")
+    stk.add_argument("points", help="catalogue written by 'saddlestack points' on this sky")
+    stk.add_argument("--kind", default="saddle", choices=["saddle", "max", "min", "extrema", "all"],
+                     help="which points of the catalogue to stack")
+    stk.add_argument("--size-deg", type=float, default=4.0, help="patch side [deg], 0.1..20")
+    stk.add_argument("--npix", type=int, default=80, help="bins per side")
+    stk.add_argument("--unoriented", action="store_true", help="random orientations instead of the Hessian frame")
+    stk.add_argument("--fields", default="T,Q,U,Qr,Ur", help="comma-separated, from T,Q,U,Qr,Ur,E,B")
+    stk.add_argument("--method", default="auto", choices=["auto", "pixel", "exact"])
+    stk.add_argument("--mask", default=None, help="HEALPix mask FITS (1 = usable)")
+    stk.add_argument("--min-coverage", type=float, default=None, help="drop points whose patch is less usable")
+    stk.add_argument("--tangential-positive", action="store_true",
+                     help="Qr > 0 for tangential polarisation (WMAP 2011) instead of radial (the paper)")
+    stk.add_argument("--seed", type=int, default=0, help="random orientations (with --unoriented)")
+    stk.add_argument("--out", required=True, help="output stack (multi-extension FITS)")
+    stk.add_argument("--png", default=None, help="also draw the stack into this PNG")
+
     info = sub.add_parser("info", help="describe a sky FITS file")
     info.add_argument("path")
 
@@ -59,6 +77,10 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--pol-noise", type=float, default=0.0)
     run.add_argument("--lmax", type=int, default=None)
     run.add_argument("--sky", default=None, help="use this sky FITS instead of simulating")
+    run.add_argument("--field", default="T", choices=["T", "E"], help="stack on critical points of this field")
+    run.add_argument("--refine", action="store_true", help="Newton-refine the saddle catalogue")
+    run.add_argument("--size-deg", type=float, default=None, help="patch side [deg] (default 4; 20 for tensors)")
+    run.add_argument("--npix", type=int, default=80, help="stack bins per side")
     return p
 
 
@@ -111,6 +133,30 @@ def _points(args) -> int:
     return 0
 
 
+def _stack(args) -> int:
+    from .critical import CriticalPoints
+    from .io import read_mask, read_sky
+    from .stack import stack
+
+    sky = read_sky(args.sky)
+    points = CriticalPoints.load(args.points)
+    if args.kind != "all":
+        points = points.select(args.kind)
+    mask = read_mask(args.mask, sky.nside) if args.mask else None
+    fields = tuple(f.strip() for f in args.fields.split(",") if f.strip())
+    result = stack(sky, points, size=math.radians(args.size_deg), npix=args.npix, oriented=not args.unoriented,
+                   orientation="random" if args.unoriented else None, rng=args.seed, fields=fields,
+                   method=args.method, mask=mask, min_coverage=args.min_coverage,
+                   radial_sign=-1 if args.tangential_positive else 1, progress=not args.quiet)
+    result.save(args.out)
+    print(f"wrote {args.out}: {result!r}")
+    if args.png:
+        from .plots import plot_stack
+
+        print(f"wrote {plot_stack(result, args.png)}")
+    return 0
+
+
 def _info(args) -> int:
     from .io import read_sky
     from .pipeline import sky_summary
@@ -131,12 +177,19 @@ def _run(args) -> int:
 
     config = RunConfig(out=args.out, mode=args.mode, nside=args.nside, fwhm_arcmin=args.fwhm_arcmin,
                        seed=args.seed, alpha_deg=args.alpha_deg, pol_noise=args.pol_noise, lmax=args.lmax,
-                       sky=args.sky)
+                       sky=args.sky, field=args.field, refine=args.refine, size_deg=args.size_deg,
+                       npix=args.npix, progress=not args.quiet)
     summary = run_pipeline(config)
-    sky = summary["sky"]
+    sky, pts = summary["sky"], summary["points"]
     print(f"saddlestack run -> {config.out}/")
     print(f"  sky: nside {sky['nside']}, fwhm {sky['fwhm_arcmin']:.1f} arcmin, lmax {sky['lmax']}, "
           f"rms T {sky['rms_uK']['T']:.1f} µK, Q {sky['rms_uK']['Q']:.2f} µK, U {sky['rms_uK']['U']:.2f} µK")
+    print(f"  {config.field} critical points ({pts['method']}): {pts['saddle']} saddles, {pts['max']} maxima, "
+          f"{pts['min']} minima (Euler {pts['euler']}); neighbour method: {pts['neighbour']['max']} hot, "
+          f"{pts['neighbour']['min']} cold spots")
+    for kind, st in summary["stacks"].items():
+        peaks = ", ".join(f"{f} {v:.2f}" for f, v in st["peak_abs_uK"].items())
+        print(f"  stack on {kind}: {st['n_points']} points; peak |value| [µK]: {peaks}")
     print("  timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in summary["timings_s"].items()))
     print("  outputs: " + ", ".join(summary["outputs"]))
     return 0
@@ -147,7 +200,8 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
-    handlers = {"simulate": _simulate, "info": _info, "run": _run, "points": _points}
+    handlers = {"simulate": _simulate, "info": _info, "run": _run, "points": _points,
+                "stack": _stack}
     try:
         return handlers[args.command](args)
     except InputError as exc:
