@@ -328,7 +328,7 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
         raise InputError(f"refine must be False, True or 'exhaustive', got {refine!r}")
     if refine and method != "gradient":
         raise InputError("refine=True needs method='gradient' (it refines zeros of the gradient)")
-    usable = _usable(sky, mask)
+    usable = sky.usable(mask)
     if nu_min is not None and nu_max is not None and not nu_min < nu_max:
         raise InputError(f"nu_min={nu_min} must be below nu_max={nu_max}")
     if (min_coverage is None) != (coverage_radius is None):
@@ -400,21 +400,3 @@ def _clear_of_mask(usable: np.ndarray, pix: np.ndarray, nside: int) -> np.ndarra
 
     nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(pix)
     return usable[pix] & np.all(np.where(nb >= 0, usable[np.maximum(nb, 0)], True), axis=1)
-
-
-def _usable(sky: Sky, mask) -> np.ndarray | None:
-    usable = sky.mask
-    if mask is not None:
-        mask = np.asarray(mask)
-        if mask.shape != (sky.npix,):
-            import healpy as hp
-
-            other = f" (nside {hp.npix2nside(mask.size)})" if hp.isnpixok(mask.size) else ""
-            raise InputError(f"mask has {mask.size} pixels{other}, the sky {sky.npix} (nside {sky.nside})")
-        mask = mask.astype(bool) if mask.dtype == bool else mask > 0.5
-        usable = mask if usable is None else usable & mask
-    if usable is None:
-        from .errors import check_finite_maps
-
-        check_finite_maps(sky.maps, None, "sky")
-    return usable

@@ -101,6 +101,26 @@ class Sky:
         """A copy of this sky with ``mask`` (True = usable) attached."""
         return replace(self, mask=mask)
 
+    def usable(self, mask=None) -> np.ndarray | None:
+        """Usable pixels: the sky's mask AND ``mask`` (bool, or weights > 0.5), None if all.
+
+        Raises InputError for a mask of another size, or UNSEEN/NaN in a usable pixel.
+        """
+        from .errors import check_finite_maps
+
+        usable = self.mask
+        if mask is not None:
+            mask = np.asarray(mask)
+            if mask.shape != (self.npix,):
+                other = f" (nside {hp.npix2nside(mask.size)})" if hp.isnpixok(mask.size) else ""
+                raise InputError(f"mask has {mask.size} pixels{other}, the sky {self.npix} (nside {self.nside})")
+            mask = mask if mask.dtype == bool else mask > 0.5
+            usable = mask if usable is None else usable & mask
+        if usable is not None and usable.all():
+            usable = None
+        check_finite_maps(self.maps, usable, "sky")
+        return usable
+
     def write(self, path, *, overwrite: bool = True) -> None:
         """Write the sky to a HEALPix FITS file (readable by ``healpy.read_map``), atomically."""
         from .io import write_sky

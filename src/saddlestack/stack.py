@@ -338,7 +338,7 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
             raise InputError(f"min_coverage must be in [0, 1], got {min_coverage!r}")
     fingerprint = sky_fingerprint(sky)
     _check_catalogue(points, sky, fingerprint)
-    usable = _usable(sky, mask)
+    usable = sky.usable(mask)
 
     meta = {"kind": points.meta.get("selection"), "catalogue_field": points.meta.get("field"),
             "oriented": orientation == "hessian", "orientation": orientation, "size": size,
@@ -435,21 +435,6 @@ def _check_catalogue(points: CriticalPoints, sky: Sky, fingerprint: str) -> None
     if other is not None and other != fingerprint:
         raise InputError(f"points come from another sky (fingerprint {other}, this sky {fingerprint}); "
                          "find the critical points on this sky")
-
-
-def _usable(sky: Sky, mask) -> np.ndarray | None:
-    usable = sky.mask
-    if mask is not None:
-        mask = np.asarray(mask)
-        if mask.shape != (sky.npix,):
-            raise InputError(f"mask has {mask.size} pixels, the sky {sky.npix} (nside {sky.nside})")
-        mask = mask if mask.dtype == bool else mask > 0.5
-        usable = mask if usable is None else usable & mask
-    if usable is not None and usable.all():
-        usable = None
-    if not np.all(np.isfinite(sky.maps if usable is None else sky.maps[:, usable])):
-        raise InputError("the sky has NaN/inf in usable pixels; pass a mask (True = usable) that excludes them")
-    return usable
 
 
 def _angles(points: CriticalPoints, orientation: str, rng) -> np.ndarray:
