@@ -425,3 +425,23 @@ def test_chunked_kernels_match_cached(scalar_spectra, monkeypatch, flat):
         # Identical sums, possibly in another BLAS order: rounding only.
         assert np.allclose(chunked[name], cached[name], rtol=0,
                            atol=1e-12 * np.abs(cached[name]).max()), name
+
+
+def test_model_bin_average(scalar_spectra):
+    """bin_average=b is the mean over b×b sub-bin centres (checked against explicit sub-grids,
+    one per sub-bin offset, so a reshape/ordering slip shows), and 1 is the bin-centre model."""
+    x = (np.arange(12) - 5.5) * 0.25 * DEG
+    y = x[:10] + 0.1 * DEG
+    b = 3
+    avg = model_stack(scalar_spectra, x, y, fwhm=30 * ARCMIN, bin_average=b)
+    offsets = ((np.arange(b) + 0.5) / b - 0.5) * 0.25 * DEG
+    manual = sum(model_stack(scalar_spectra, x + ox, y + oy, fwhm=30 * ARCMIN)["T"]
+                 for ox in offsets for oy in offsets) / b**2
+    # the same numbers summed in another order: rounding only
+    np.testing.assert_allclose(avg["T"], manual, rtol=1e-12, atol=1e-12 * np.abs(manual).max())
+    centre = model_stack(scalar_spectra, x, y, fwhm=30 * ARCMIN, bin_average=1)
+    np.testing.assert_array_equal(centre["T"], model_stack(scalar_spectra, x, y, fwhm=30 * ARCMIN)["T"])
+    with pytest.raises(InputError, match="bin_average"):
+        model_stack(scalar_spectra, x, y, bin_average=0)
+    with pytest.raises(InputError, match="uniform"):
+        model_stack(scalar_spectra, np.r_[x, 10 * DEG], y, bin_average=2)

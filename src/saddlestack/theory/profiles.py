@@ -380,8 +380,15 @@ def extremum_profile(spectra: Spectra, r, psi=None, *, kind: str = "max",
 def model_stack(spectra: Spectra, x, y, *, kind: str = "saddle", oriented: bool | None = None,
                 fields=("T", "Q", "U", "Qr", "Ur"), fwhm: float = 0.0, flat: bool = True,
                 lmax: int | None = None, nu_min: float | None = None, nu_max: float | None = None,
-                pixwin_nside: int | None = None, field: str = "T") -> dict:
+                pixwin_nside: int | None = None, field: str = "T", bin_average: int = 1) -> dict:
     """Model stack images (µK) on a patch grid, for comparison with data stacks.
+
+    The pixel sampler of :func:`saddlestack.stack` averages each field over the map pixels
+    in a bin, so its stacks are bin averages: compare them with ``bin_average`` > 1 (the
+    model averaged over bin_average² sub-bin centres). Bin-centre values are low by
+    0.5–1.3% at Nside 1024 in 3′ bins and 2.6–5% at Nside 256 in 15′ bins (T, Q_r);
+    5 sub-bins per side leave < 0.05% at 3′, 11 leave < 0.03% at 15′ (measured,
+    benchmarks/check_normalisation.py).
 
     Parameters
     ----------
@@ -398,6 +405,8 @@ def model_stack(spectra: Spectra, x, y, *, kind: str = "saddle", oriented: bool 
         Among "T", "E", "B", "Q", "U", "Qr", "Ur".
     fwhm, flat, lmax, nu_min, nu_max, pixwin_nside, field
         As in :func:`saddle_profile`.
+    bin_average : int
+        Average over bin_average² sub-bin centres of each bin (uniform x, y needed).
 
     Returns
     -------
@@ -410,6 +419,21 @@ def model_stack(spectra: Spectra, x, y, *, kind: str = "saddle", oriented: bool 
     for name, arr in (("x", x), ("y", y)):
         if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)):
             raise InputError(f"{name} must be a non-empty 1-D array of finite angles (radians)")
+    if isinstance(bin_average, bool) or int(bin_average) != bin_average or bin_average < 1:
+        raise InputError(f"bin_average must be a positive integer, got {bin_average!r}")
+    if bin_average > 1:
+        fine = []
+        for name, arr in (("x", x), ("y", y)):
+            step = np.diff(arr)
+            if arr.size < 2 or not np.allclose(step, step[0], rtol=1e-9, atol=0):
+                raise InputError(f"bin_average needs uniform bin centres; {name} is not uniform")
+            sub = ((np.arange(bin_average) + 0.5) / bin_average - 0.5) * step[0]
+            fine.append((arr[:, None] + sub[None, :]).ravel())
+        out = model_stack(spectra, fine[0], fine[1], kind=kind, oriented=oriented, fields=fields, fwhm=fwhm,
+                          flat=flat, lmax=lmax, nu_min=nu_min, nu_max=nu_max, pixwin_nside=pixwin_nside,
+                          field=field)
+        b = int(bin_average)
+        return {f: v.reshape(y.size, b, x.size, b).mean(axis=(1, 3)) for f, v in out.items()}
     if oriented is None:
         oriented = kind == "saddle"
     fields = _check_fields(fields)
