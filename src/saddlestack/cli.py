@@ -78,7 +78,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--lmax", type=int, default=None)
     run.add_argument("--sky", default=None, help="use this sky FITS instead of simulating")
     run.add_argument("--field", default="T", choices=["T", "E"], help="stack on critical points of this field")
-    run.add_argument("--refine", action="store_true", help="Newton-refine the saddle catalogue")
+    run.add_argument("--grid", action="store_true",
+                     help="stack on the paper's grid catalogue (minima of |grad T|^2) instead of the "
+                          "Newton-refined critical points; its saddle stack sits ~9%% below theory")
     run.add_argument("--size-deg", type=float, default=None, help="patch side [deg] (default 4; 20 for tensors)")
     run.add_argument("--npix", type=int, default=80, help="stack bins per side")
     return p
@@ -177,7 +179,7 @@ def _run(args) -> int:
 
     config = RunConfig(out=args.out, mode=args.mode, nside=args.nside, fwhm_arcmin=args.fwhm_arcmin,
                        seed=args.seed, alpha_deg=args.alpha_deg, pol_noise=args.pol_noise, lmax=args.lmax,
-                       sky=args.sky, field=args.field, refine=args.refine, size_deg=args.size_deg,
+                       sky=args.sky, field=args.field, refine=not args.grid, size_deg=args.size_deg,
                        npix=args.npix, progress=not args.quiet)
     summary = run_pipeline(config)
     sky, pts = summary["sky"], summary["points"]

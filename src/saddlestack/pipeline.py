@@ -42,7 +42,10 @@ class RunConfig:
     lmax: int | None = None
     sky: str | None = None  # path of an existing sky FITS instead of a simulation
     field: str = "T"  # the field whose critical points are stacked on
-    refine: bool = False
+    # True critical points (Newton-refined): the theory describes them. The paper's grid
+    # catalogue (refine=False) keeps ~37% minima of |grad T|^2 that are not zeros and misses
+    # close pairs, which leaves its saddle stack ~9% below theory at Nside 1024, 10'.
+    refine: bool = True
     size_deg: float | None = None  # patch side; default 4 deg (20 deg for tensor skies)
     npix: int = 80
     progress: bool = False
@@ -132,8 +135,10 @@ def _theory(config: RunConfig, sky: Sky, spec, stacks: dict, out: Path) -> tuple
         if st.n_points == 0:
             continue
         nu = {"max": dict(nu_min=0.0), "min": dict(nu_max=0.0)}.get(kind, {})
+        # the pixel sampler measures bin averages: so must the model (5x5 sub-bins: < 0.05%)
         model = model_stack(spec, st.x, st.y, kind=kind, oriented=bool(st.meta.get("oriented")),
-                            fields=st.fields, fwhm=sky.fwhm, flat=flat, lmax=lmax, field=config.field, **nu)
+                            fields=st.fields, fwhm=sky.fwhm, flat=flat, lmax=lmax, field=config.field,
+                            bin_average=5, **nu)
         sigma = {f: rms["T"] if f == "T" else math.hypot(rms["Q"], rms["U"]) / math.sqrt(2) for f in st.fields}
         comp = compare(st, model, noise_rms=sigma, fields=[f for f in st.fields if f in sigma and f in model])
         results[kind] = {"model": "flat" if flat else "curved", **comp.as_dict()}
