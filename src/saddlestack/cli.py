@@ -192,6 +192,11 @@ def _run(args) -> int:
     for kind, st in summary["stacks"].items():
         peaks = ", ".join(f"{f} {v:.2f}" for f, v in st["peak_abs_uK"].items())
         print(f"  stack on {kind}: {st['n_points']} points; peak |value| [µK]: {peaks}")
+    for kind, res in summary["theory"].items():
+        fits = ", ".join(f"{f} {r['amplitude']:.3f}±{r['amplitude_error']:.3f} (χ²/dof {r['chi2_per_dof']:.2f})"
+                         for f, r in res.items() if isinstance(r, dict) and math.isfinite(r.get("amplitude", math.nan)))
+        print(f"  stack/theory on {kind} ({res['model']} sky): {fits}")
+    print("  (amplitude of stack = A x model; errors and χ² from the diagonal rms/hits covariance: indicative)")
     print("  timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in summary["timings_s"].items()))
     print("  outputs: " + ", ".join(summary["outputs"]))
     return 0

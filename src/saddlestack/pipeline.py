@@ -12,7 +12,7 @@ import logging
 import math
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +26,10 @@ __all__ = ["RunConfig", "run_pipeline", "sky_summary"]
 log = logging.getLogger(__name__)
 
 STACK_FIELDS = ("T", "Q", "U", "Qr", "Ur")
+# T of hot/cold-spot stacks is compared within a quarter of the patch side (1 deg of the
+# default 4 deg), relative to its mean over the ring from 3/8 to 1/2 of the side (1.5-2 deg)
+EXTREMUM_T_RADIUS = 0.25
+EXTREMUM_T_RING = (0.375, 0.5)
 
 
 @dataclass(frozen=True)
@@ -140,8 +144,25 @@ def _theory(config: RunConfig, sky: Sky, spec, stacks: dict, out: Path) -> tuple
                             fields=st.fields, fwhm=sky.fwhm, flat=flat, lmax=lmax, field=config.field,
                             bin_average=5, **nu)
         sigma = {f: rms["T"] if f == "T" else math.hypot(rms["Q"], rms["U"]) / math.sqrt(2) for f in st.fields}
-        comp = compare(st, model, noise_rms=sigma, fields=[f for f in st.fields if f in sigma and f in model])
-        results[kind] = {"model": "flat" if flat else "curved", **comp.as_dict()}
+        fields = [f for f in st.fields if f in sigma and f in model]
+        comp = compare(st, model, noise_rms=sigma, fields=fields).as_dict()
+        if kind != "saddle" and "T" in fields:
+            # T around nu > 0 hot spots sits on a plateau set by the sky's own large-scale power
+            # (13.5 uK against the model's 10.1 on the default sky; ~8% scatter between skies,
+            # which this diagonal covariance ignores): compare T within 1 deg, each image taken
+            # relative to its mean over the outer ring 1.5-2 deg (for the default 4 deg patch),
+            # so that the profile is tested
+            r_max, ring_lo, ring_hi = (f * st.size for f in (EXTREMUM_T_RADIUS, *EXTREMUM_T_RING))
+            ring = (st.radius() > ring_lo) & (st.radius() < ring_hi)
+            if ring.any():
+                rel = replace(st, images={"T": st["T"] - st["T"][ring].mean()})
+                rel_model = {"T": model["T"] - model["T"][ring].mean()}
+                comp["T"] = compare(rel, rel_model, noise_rms=sigma, r_max=r_max).as_dict()["T"]
+                comp["T"].update(r_max_deg=math.degrees(r_max),
+                                 relative_to_ring_deg=[math.degrees(ring_lo), math.degrees(ring_hi)],
+                                 plateau_uK={"stack": float(st["T"][ring].mean()),
+                                             "model": float(model["T"][ring].mean())})
+        results[kind] = {"model": "flat" if flat else "curved", **comp}
         figures.append(plot_stack_comparison(st, model, out / f"stack-{kind}-model.png",
                                              fields=[f for f in ("T", "Qr", "Ur") if f in st.fields]).name)
         if kind != "saddle":
