@@ -45,12 +45,7 @@ FIELDS = ("T", "Qr", "Ur")
 
 def binned_model(spectra, x, oversample, **kw):
     """model_stack averaged over each bin of the grid with centres x (square patch)."""
-    d = x[1] - x[0]
-    sub = (np.arange(oversample) + 0.5) / oversample * d - 0.5 * d
-    xs = (x[:, None] + sub[None, :]).ravel()
-    fine = model_stack(spectra, xs, xs, fields=FIELDS, **kw)
-    n = x.size
-    return {f: fine[f].reshape(n, oversample, n, oversample).mean(axis=(1, 3)) for f in FIELDS}
+    return model_stack(spectra, x, x, fields=FIELDS, bin_average=oversample, **kw)
 
 
 def amplitude(data, model, where=None):
