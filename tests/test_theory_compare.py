@@ -103,8 +103,10 @@ def test_simulation_covariance_diagonal_and_full():
     assert c_full.covariance.startswith("simulations (full")
     assert c_full.dof["T"] == int((data.radius() <= r_max).sum()) == 32
     c_ref = compare(data, model, noise_rms=sigma, fields=["T"], r_max=r_max)
-    # Hartlap-corrected inverse of a 32x32 covariance from 300 sims: ~10% scatter on chi2
-    assert abs(c_full.chi2["T"] - c_ref.chi2["T"]) < 0.4 * c_ref.chi2["T"] + 6
+    # Hartlap-corrected inverse of a 32x32 covariance from 300 sims against the true one:
+    # the chi2 ratio scatters by 9% rms (measured over 100 independent trials, mean -0.9%,
+    # worst 24%), so 0.4 is a 4.5-sigma bound
+    assert abs(c_full.chi2["T"] - c_ref.chi2["T"]) < 0.4 * c_ref.chi2["T"]
 
 
 def test_bad_input():
