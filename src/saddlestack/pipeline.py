@@ -120,7 +120,7 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer):
     return sky, (spec.rotated(alpha) if alpha else spec)
 
 
-def _theory(config: RunConfig, sky: Sky, spec, stacks: dict, out: Path) -> tuple[dict, list]:
+def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, out: Path) -> tuple[dict, list]:
     """Model stacks, residual χ², the Q m = 0 profile and the Fourier–Bessel spectra.
 
     The χ² uses the paper's diagonal covariance with σ_pix the rms of the stacked field's map
@@ -131,7 +131,6 @@ def _theory(config: RunConfig, sky: Sky, spec, stacks: dict, out: Path) -> tuple
     from .plots import plot_fb_power, plot_profiles, plot_stack_comparison
     from .theory import compare, model_stack
 
-    rms = sky_summary(sky)["rms_uK"]
     lmax = min(sky.lmax or spec.lmax, spec.lmax)
     flat = config.patch_size <= math.radians(5.0)  # 20 deg tensor stacks need the curved-sky kernels
     results, figures = {}, []
@@ -238,12 +237,13 @@ def run_pipeline(config: RunConfig) -> dict:
                                       title=f"{config.field} {label}: {st.n_points} points").name)
 
     with timer("theory"):
-        theory, theory_figures = _theory(config, sky, spec, stacks, out)
+        summary_sky = sky_summary(sky)
+        theory, theory_figures = _theory(config, sky, summary_sky["rms_uK"], spec, stacks, out)
     figures += theory_figures
 
     summary = {
         "config": asdict(config),
-        "sky": sky_summary(sky),
+        "sky": summary_sky,
         "points": {"method": "gradient" + (" (refined)" if config.refine else ""), **points.counts(),
                    "euler": points.euler, "neighbour": hot_cold.counts()},
         "stacks": {kind: {"n_points": st.n_points,
