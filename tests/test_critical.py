@@ -117,8 +117,17 @@ def test_default_refinement(sky, derivs, exact):
     def unit(p):
         return hp.ang2vec(p.theta, p.phi)
 
-    dist, _ = cKDTree(unit(exact)).query(unit(fast))
+    dist, j = cKDTree(unit(exact)).query(unit(fast))
     assert np.all(dist < 1e-6)
+    # The default's last iteration reuses the previous Hessian: the points converging there
+    # report H from < 0.05 pixel before the root. Against the exhaustive run (H evaluated at
+    # the root): the kind never changes; the error, measured 1.2e-3 of max |λ| at worst and
+    # 4e-5 at the 99th percentile here, stays below 5e-3 and 2e-4 (O(lag |∇H|) bounds).
+    lag = fast.meta["newton"]["hessian_lag_max"]
+    assert 0 < lag < 0.05 * hp.nside2resol(NSIDE)
+    assert np.array_equal(fast.kind, exact.kind[j])
+    err = np.abs(fast.hessian - exact.hessian[j]).max(1) / np.abs(fast.eigenvalues).max(1)
+    assert err.max() < 5e-3 and np.percentile(err, 99) < 2e-4
     # On this hard (1.5 pixels per beam) sky it finds > 90% of all points, the grid
     # method's own classification is wrong for the rest; the grid over-counts zeros.
     assert len(fast) > 0.9 * len(exact)

@@ -26,7 +26,7 @@ from .errors import InputError, check_choice, check_nside, nside_from_npix
 from .sims import _lmax_of, alm_ell, n_threads
 from .sky import Sky
 
-__all__ = ["Derivatives", "derivatives", "field_alm", "evaluate", "FIELDS"]
+__all__ = ["Derivatives", "derivatives", "field_alm", "evaluate", "PointEvaluator", "FIELDS"]
 
 log = logging.getLogger(__name__)
 
@@ -200,6 +200,59 @@ def derivatives(sky_or_alm, nside: int | None = None, *, field: str = "T", lmax:
     return Derivatives(value=value[0], grad=grad, hessian=hess, field=name, lmax=lmax)
 
 
+class PointEvaluator:
+    """Exact value, gradient and Hessian of one band-limited field at arbitrary points.
+
+    The derivative coefficients (−ℓ(ℓ+1) a_ℓm, √(ℓ(ℓ+1)) a_ℓm, −√((ℓ−1)ℓ(ℓ+1)(ℓ+2)) a_ℓm) are
+    built once, so that an iterative caller (Newton refinement) pays only for the
+    ``ducc0.sht.synthesis_general`` transforms: ~0.7 s for the value or the Laplacian
+    (spin 0) and ~1.6 s each for the gradient (spin 1) and the traceless Hessian (spin 2)
+    at lmax 3000 on 2 cores, nearly independent of the number of points.
+
+    Parameters
+    ----------
+    alm : ndarray
+        Coefficients of the field (healpy ordering, µK).
+    epsilon : float
+        Accuracy of the non-uniform transforms.
+    nthreads : int, optional
+        ducc0 threads (default: all cores).
+    """
+
+    def __init__(self, alm: np.ndarray, *, epsilon: float = 1e-10, nthreads: int | None = None):
+        self.alm = np.ascontiguousarray(alm, dtype=np.complex128)
+        self.lmax, self._lap, self._grad, self._spin2 = _derivative_alms(self.alm)
+        self.epsilon = float(epsilon)
+        self.nthreads = n_threads(nthreads)
+
+    def _synth(self, alm, spin, theta, phi):
+        import ducc0
+
+        loc = np.ascontiguousarray(np.stack([np.asarray(theta, float).ravel(), np.asarray(phi, float).ravel()], -1))
+        extra = {} if spin == 0 else {"mode": "GRAD_ONLY"}
+        return ducc0.sht.synthesis_general(alm=alm[None], spin=spin, lmax=self.lmax, loc=loc, epsilon=self.epsilon,
+                                           nthreads=self.nthreads, **extra)
+
+    def value(self, theta, phi) -> np.ndarray:
+        """f (µK), shape (N,)."""
+        return self._synth(self.alm, 0, theta, phi)[0]
+
+    def gradient(self, theta, phi) -> np.ndarray:
+        """(∂_θ f, ∂_φ f / sin θ) in µK/rad, shape (2, N)."""
+        return self._synth(self._grad, 1, theta, phi)
+
+    def hessian(self, theta, phi) -> np.ndarray:
+        """(H_θθ, H_φφ, H_θφ) in µK/rad², shape (3, N)."""
+        lap = self._synth(self._lap, 0, theta, phi)[0]
+        tl = self._synth(self._spin2, 2, theta, phi)
+        return np.array([0.5 * (lap + tl[0]), 0.5 * (lap - tl[0]), 0.5 * tl[1]])
+
+    def __call__(self, theta, phi, *, value: bool = True):
+        """``(value or None, gradient, hessian)`` at the points."""
+        val = self.value(theta, phi) if value else None
+        return val, self.gradient(theta, phi), self.hessian(theta, phi)
+
+
 def evaluate(alm: np.ndarray, theta, phi, *, epsilon: float = 1e-10, nthreads: int | None = None,
              value: bool = True):
     """Value, gradient and Hessian of a band-limited field at arbitrary points.
@@ -207,17 +260,6 @@ def evaluate(alm: np.ndarray, theta, phi, *, epsilon: float = 1e-10, nthreads: i
     Uses ``ducc0.sht.synthesis_general`` (non-uniform transform to accuracy ``epsilon``).
     Returns ``(value (N,), grad (2, N), hessian (3, N))`` in µK, µK/rad, µK/rad², in the
     (e_θ, e_φ) frame at each point; ``value`` is None when ``value=False`` (saves a transform).
+    For repeated evaluations of one field, use :class:`PointEvaluator`.
     """
-    import ducc0
-
-    alm = np.ascontiguousarray(alm, dtype=np.complex128)
-    lmax, lap_alm, grad_alm, spin2_alm = _derivative_alms(alm)
-    loc = np.ascontiguousarray(np.stack([np.asarray(theta, float).ravel(), np.asarray(phi, float).ravel()], -1))
-    nth = n_threads(nthreads)
-    common = dict(lmax=lmax, loc=loc, epsilon=epsilon, nthreads=nth)
-    val = ducc0.sht.synthesis_general(alm=alm[None], spin=0, **common)[0] if value else None
-    lap = ducc0.sht.synthesis_general(alm=lap_alm[None], spin=0, **common)[0]
-    grad = ducc0.sht.synthesis_general(alm=grad_alm[None], spin=1, mode="GRAD_ONLY", **common)
-    tl = ducc0.sht.synthesis_general(alm=spin2_alm[None], spin=2, mode="GRAD_ONLY", **common)
-    hess = np.array([0.5 * (lap + tl[0]), 0.5 * (lap - tl[0]), 0.5 * tl[1]])
-    return val, grad, hess
+    return PointEvaluator(alm, epsilon=epsilon, nthreads=nthreads)(theta, phi, value=value)

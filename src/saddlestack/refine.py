@@ -12,7 +12,7 @@ single minimum of |∇f|²). Refinement therefore does not start from those mini
    floor (the stiff-direction Newton step), ±0.4 pixel along the soft direction.
 3. Seeds are de-duplicated on a fine sub-pixel grid, then Newton-iterated on the sphere,
    with δ evaluated exactly from the a_ℓm at arbitrary points
-   (:func:`saddlestack.derivatives.evaluate`, ``ducc0.sht.synthesis_general``). Points that
+   (:class:`saddlestack.derivatives.PointEvaluator`, ``ducc0.sht.synthesis_general``). Points that
    do not converge within ``max_travel`` pixels of their seed are dropped, and roots reached
    from several seeds are merged.
 
@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from .derivatives import Derivatives, evaluate
+from .derivatives import Derivatives, PointEvaluator
 
 __all__ = ["refine_points", "newton", "move"]
 
@@ -78,8 +78,8 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
 
     Parameters
     ----------
-    alm : ndarray
-        Coefficients of the field (healpy ordering).
+    alm : ndarray or PointEvaluator
+        Coefficients of the field (healpy ordering), or an evaluator built from them.
     theta, phi : ndarray
         Starting points, radians.
     max_step : float
@@ -94,19 +94,27 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
     full_iters : int, optional
         Evaluate the Hessian only in the first ``full_iters`` iterations; later iterations
         reuse each point's last Hessian (a chord step) and evaluate only the gradient, which
-        costs about a third. Near a root H changes by O(step), so convergence stays fast.
+        costs about 40% of a full evaluation. Near a root H changes by O(step), so the chord
+        step still converges fast once the steps are small.
 
     Returns
     -------
     theta, phi : ndarray
         Final positions of converged points.
     grad, hessian : ndarray (2, N), (3, N)
-        Exact derivatives at the last evaluation (a step shorter than ``tol`` before the root).
+        Exact derivatives at the last evaluation (a step shorter than ``tol`` before the root;
+        with ``full_iters`` < ``max_iter`` the Hessian may be a few steps older: ``stats``
+        gives how many points and the longest distance, in radians, between where their
+        Hessian was evaluated and the root).
     stats : dict
-        ``iterations``, ``seeds``, ``lost`` (abandoned), ``unconverged``.
+        ``iterations``, ``seeds``, ``lost`` (abandoned), ``unconverged``, ``converged_per_iteration``,
+        ``hessian_lag_max``, ``n_hessian_lagged``.
     """
     import healpy as hp
 
+    from ._refine_kernels import ACTIVE, CONVERGED, LOST, newton_update
+
+    ev = alm if isinstance(alm, PointEvaluator) else PointEvaluator(alm, nthreads=nthreads)
     theta = np.array(theta, dtype=np.float64)
     phi = np.array(phi, dtype=np.float64)
     start = _unit(theta, phi)
@@ -116,30 +124,27 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
     lost = np.zeros(n, bool)
     grad = np.zeros((2, n))
     hess = np.zeros((3, n))
+    hess_at = start.copy()  # where each point's Hessian was last evaluated
+    per_iter = []
     iterations = 0
     for iterations in range(1, max_iter + 1):
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
+        g = ev.gradient(theta[idx], phi[idx])
         if full_iters is None or iterations <= full_iters:
-            _, g, h = evaluate(alm, theta[idx], phi[idx], nthreads=nthreads, value=False)
+            h = ev.hessian(theta[idx], phi[idx])
             hess[:, idx] = h
+            hess_at[idx] = _unit(theta[idx], phi[idx])
         else:
-            g = evaluate_gradient(alm, theta[idx], phi[idx], nthreads=nthreads)
-            h = hess[:, idx]
+            h = np.ascontiguousarray(hess[:, idx])
         grad[:, idx] = g
-        d_t, d_p, singular = _newton_step(g, h)
-        step = np.hypot(d_t, d_p)
-        done = (step < tol) & ~singular
-        clip = np.minimum(1.0, max_step / np.where(step > 0, step, 1.0))
-        move_idx = idx[~done]
-        theta[move_idx], phi[move_idx] = move(theta[move_idx], phi[move_idx], (d_t * clip)[~done],
-                                              (d_p * clip)[~done])
-        travel = np.linalg.norm(_unit(theta[idx], phi[idx]) - start[idx], axis=1)
-        gone = singular | (travel > max_travel)
-        converged[idx[done & ~gone]] = True
-        lost[idx[gone & ~done]] = True
-        active[idx[done | gone]] = False
+        status = np.empty(idx.size, np.int8)
+        newton_update(theta, phi, idx, g, h, start, tol, max_step, max_travel, status)
+        converged[idx[status == CONVERGED]] = True
+        lost[idx[status == LOST]] = True
+        active[idx[status != ACTIVE]] = False
+        per_iter.append(int(np.count_nonzero(status == CONVERGED)))
         if dedupe_nside is not None:
             still = np.flatnonzero(active)
             fine = hp.ang2pix(dedupe_nside, theta[still], phi[still])
@@ -147,8 +152,11 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
             dup = np.ones(still.size, bool)
             dup[first] = False
             active[still[dup]] = False
+    lag = np.linalg.norm(_unit(theta[converged], phi[converged]) - hess_at[converged], axis=1)
     stats = {"iterations": iterations, "seeds": n, "lost": int(lost.sum()),
-             "unconverged": int((~converged & ~lost).sum())}
+             "unconverged": int((~converged & ~lost).sum()), "converged_per_iteration": per_iter,
+             "hessian_lag_max": float(lag.max()) if lag.size else 0.0,
+             "n_hessian_lagged": int(np.count_nonzero(lag > 0))}
     return theta[converged], phi[converged], grad[:, converged], hess[:, converged], stats
 
 
@@ -189,46 +197,33 @@ def _seeds(derivs: Derivatives, *, claim: float, soft_ratio: float, soft_reach: 
     """Taylor and pair seeds (θ, φ) from the grid derivatives, processed in chunks."""
     import healpy as hp
 
+    from ._refine_kernels import classify_seeds, move_points
+
     nside = derivs.nside
     pixsize = math.sqrt(4 * math.pi / (12 * nside * nside))
     out_t, out_p = [], []
     npix = 12 * nside * nside
+    kind = np.empty(min(chunk, npix), np.int8)
+    a, b, c, d = (np.empty(min(chunk, npix)) for _ in range(4))
     for lo in range(0, npix, chunk):
-        sl = slice(lo, min(lo + chunk, npix))
-        g = derivs.grad[:, sl]
-        h = derivs.hessian[:, sl]
-        d_t, d_p, singular = _newton_step(g, h)
-        taylor = (np.hypot(d_t, d_p) < claim * pixsize) & ~singular
-        pix = np.flatnonzero(taylor)
+        n = min(chunk, npix - lo)
+        classify_seeds(derivs.grad[:, lo:lo + n], derivs.hessian[:, lo:lo + n], claim * pixsize, soft_ratio,
+                       soft_reach * pixsize, kind[:n], a[:n], b[:n], c[:n], d[:n])
+        # Taylor seeds: one Newton step from the pixel centre.
+        pix = np.flatnonzero(kind[:n] == 1)
         theta, phi = hp.pix2ang(nside, pix + lo)
-        t, p = move(theta, phi, d_t[pix], d_p[pix])
-        out_t.append(t)
-        out_p.append(p)
-        # Eigen-directions: angle of λ₊ from e_θ; the soft one has the smaller |λ|.
-        half_tr, half_df = 0.5 * (h[0] + h[1]), 0.5 * (h[0] - h[1])
-        radius = np.hypot(half_df, h[2])
-        lam_p, lam_m = half_tr + radius, half_tr - radius
-        angle = 0.5 * np.arctan2(h[2], half_df)
-        soft_is_m = np.abs(lam_m) < np.abs(lam_p)
-        lam_soft = np.where(soft_is_m, lam_m, lam_p)
-        lam_stiff = np.where(soft_is_m, lam_p, lam_m)
-        a_soft = np.where(soft_is_m, angle + 0.5 * np.pi, angle)
-        us = np.array([np.cos(a_soft), np.sin(a_soft)])
-        ust = np.array([-us[1], us[0]])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            stiff_step = -(g * ust).sum(0) / lam_stiff
-            soft_step = -(g * us).sum(0) / lam_soft
-            ratio = np.abs(lam_soft) / np.abs(lam_stiff)
-        pair = (~taylor & (np.abs(stiff_step) < claim * pixsize) & (ratio < soft_ratio)
-                & (np.abs(soft_step) < soft_reach * pixsize))
-        pix = np.flatnonzero(pair)
-        theta, phi = hp.pix2ang(nside, pix + lo)
+        move_points(theta, phi, a[pix], b[pix], theta, phi)
+        out_t.append(theta)
+        out_p.append(phi)
+        # Pair seeds: to the valley floor, then ±0.4 pixel along the soft direction.
+        pix = np.flatnonzero(kind[:n] == 2)
+        theta0, phi0 = hp.pix2ang(nside, pix + lo)
         for sign in (1.0, -1.0):
             off = sign * 0.4 * pixsize
-            t, p = move(theta, phi, stiff_step[pix] * ust[0, pix] + off * us[0, pix],
-                        stiff_step[pix] * ust[1, pix] + off * us[1, pix])
-            out_t.append(t)
-            out_p.append(p)
+            theta, phi = np.empty_like(theta0), np.empty_like(phi0)
+            move_points(theta0, phi0, a[pix] + off * c[pix], b[pix] + off * d[pix], theta, phi)
+            out_t.append(theta)
+            out_p.append(phi)
     theta, phi = np.concatenate(out_t), np.concatenate(out_p)
     # Seeds in the same 1/8-pixel cell head for the same root: keep one.
     _, first = np.unique(hp.ang2pix(8 * nside, theta, phi), return_index=True)
@@ -245,6 +240,14 @@ def refine_points(alm, derivs: Derivatives, grid_pix, *, sigma, usable, meta, nt
     every critical point (N_max + N_min − N_saddle = 2 exactly). The default seeding costs
     a fraction of that and misses a small fraction of points; ``meta`` reports the counts.
 
+    The default's last iteration only confirms convergence and reuses the previous Hessian
+    (saving a spin-0 and a spin-2 transform, ~2.3 s at lmax 3000): the ~8% of points that
+    converge in it report the Hessian from one step (<~0.01 pixel) before the root. Measured
+    at Nside 1024 (10′, lmax 3000): relative error <= 8e-5 of max |λ| for 99% of all points,
+    3e-3 at worst, orientation 0.33° at worst (a near-degenerate Hessian); the kind never
+    changes. ``meta["newton"]`` reports ``n_hessian_lagged`` and ``hessian_lag_max``
+    (radians). Positions, values and gradients are exact.
+
     ``grid_pix`` (the grid method's candidates) is only used to report how many of them are
     not zeros of ∇f (no exact root within one pixel).
     """
@@ -255,18 +258,21 @@ def refine_points(alm, derivs: Derivatives, grid_pix, *, sigma, usable, meta, nt
     nside = derivs.nside
     pixsize = math.sqrt(4 * math.pi / (12 * nside * nside))
     fine = min(1 << 20, nside << 10)
+    ev = PointEvaluator(alm, nthreads=nthreads)
     if exhaustive:
         seed_t, seed_p = _all_pixel_seeds(nside)
-        theta, phi, g, h, stats = newton(alm, seed_t, seed_p, max_step=0.3 * pixsize, max_travel=3 * pixsize,
-                                         tol=tol, max_iter=30, dedupe_nside=fine, nthreads=nthreads)
+        theta, phi, g, h, stats = newton(ev, seed_t, seed_p, max_step=0.3 * pixsize, max_travel=3 * pixsize,
+                                         tol=tol, max_iter=30, dedupe_nside=fine)
     else:
         seed_t, seed_p = _seeds(derivs, claim=claim, soft_ratio=soft_ratio, soft_reach=soft_reach)
-        theta, phi, g, h, stats = newton(alm, seed_t, seed_p, max_step=0.5 * pixsize,
+        # The last iteration only confirms convergence (the steps left are ~1e-5 pixel or
+        # less): it reuses the previous Hessian and evaluates only the gradient.
+        theta, phi, g, h, stats = newton(ev, seed_t, seed_p, max_step=0.5 * pixsize,
                                          max_travel=1.5 * pixsize, tol=tol, max_iter=max_iter,
-                                         dedupe_nside=fine, nthreads=nthreads)
+                                         dedupe_nside=fine, full_iters=max_iter - 1)
     keep = _merge(theta, phi, 1e-3 * pixsize)
     theta, phi, g, h = theta[keep], phi[keep], g[:, keep], h[:, keep]
-    value = evaluate_value(alm, theta, phi, nthreads=nthreads)
+    value = ev.value(theta, phi)
     rpix = hp.ang2pix(nside, theta, phi)
     n_all = theta.size
     # Grid candidates with no exact root within one pixel were minima of |∇f|², not zeros.
@@ -292,32 +298,3 @@ def refine_points(alm, derivs: Derivatives, grid_pix, *, sigma, usable, meta, nt
                           nu=value[sel] / sigma, grad2=(g[:, sel] ** 2).sum(0), hessian=hess, eigenvalues=eig,
                           angle=angle, laplacian=hess[:, 0] + hess[:, 1], converged=np.ones(sel.size, bool),
                           meta=meta)
-
-
-def evaluate_gradient(alm, theta, phi, *, nthreads=None):
-    """(∂_θ f, ∂_φ f / sin θ) in µK/rad at arbitrary points (spin-1 ``synthesis_general``)."""
-    import ducc0
-
-    from .sims import alm_ell, n_threads
-
-    ell = alm_ell(_lmax(alm)).astype(np.float64)
-    loc = np.ascontiguousarray(np.stack([theta, phi], -1))
-    return ducc0.sht.synthesis_general(alm=(alm * np.sqrt(ell * (ell + 1)))[None], spin=1, lmax=_lmax(alm),
-                                       loc=loc, epsilon=1e-10, mode="GRAD_ONLY", nthreads=n_threads(nthreads))
-
-
-def evaluate_value(alm, theta, phi, *, nthreads=None):
-    """f (µK) at arbitrary points (spin-0 ``synthesis_general``)."""
-    import ducc0
-
-    from .sims import n_threads
-
-    loc = np.ascontiguousarray(np.stack([theta, phi], -1))
-    return ducc0.sht.synthesis_general(alm=np.ascontiguousarray(alm)[None], spin=0, lmax=_lmax(alm), loc=loc,
-                                       epsilon=1e-10, nthreads=n_threads(nthreads))[0]
-
-
-def _lmax(alm):
-    from .sims import _lmax_of
-
-    return _lmax_of(alm.size)

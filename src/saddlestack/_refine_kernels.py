@@ -1,0 +1,134 @@
+"""Numba kernels of the Newton refinement (:mod:`saddlestack.refine`); see only clean arrays.
+
+Each replaces a chain of whole-array numpy expressions over ~10⁶ points (seeds) or ~10⁷
+pixels (seed classification) by one pass without temporaries; the arithmetic is the same
+as the numpy reference :func:`saddlestack.refine.move` / ``_newton_step`` (tested against them).
+"""
+from __future__ import annotations
+
+import math
+
+from numba import njit, prange
+
+#: ``newton_update`` status codes.
+ACTIVE, CONVERGED, LOST, DROPPED = 0, 1, 2, 3
+
+
+@njit(cache=True, inline="always")
+def _step(g0, g1, h0, h1, h2):
+    """Newton step δ = −H⁻¹g in the (e_θ, e_φ) frame; singular when det H ≈ 0 or not finite."""
+    det = h0 * h1 - h2 * h2
+    scale = abs(h0) + abs(h1) + abs(h2)
+    singular = not (abs(det) > 1e-14 * scale * scale)
+    if singular:
+        det = 1.0
+    d_t = -(h1 * g0 - h2 * g1) / det
+    d_p = -(-h2 * g0 + h0 * g1) / det
+    if not (math.isfinite(d_t) and math.isfinite(d_p)):
+        singular = True
+    return d_t, d_p, singular
+
+
+@njit(cache=True, inline="always")
+def _move(theta, phi, d_t, d_p):
+    """Follow the great circle from (θ, φ) along d_θ e_θ + d_φ e_φ (radians of arc)."""
+    s = math.hypot(d_t, d_p)
+    if s == 0.0:
+        return theta, phi
+    st, ct = math.sin(theta), math.cos(theta)
+    sp, cp = math.sin(phi), math.cos(phi)
+    ut, up = d_t / s, d_p / s
+    cs, ss = math.cos(s), math.sin(s)
+    qx = cs * st * cp + ss * (ut * ct * cp - up * sp)
+    qy = cs * st * sp + ss * (ut * ct * sp + up * cp)
+    qz = cs * ct - ss * ut * st
+    th = math.atan2(math.hypot(qx, qy), qz)
+    ph = math.atan2(qy, qx)
+    if ph < 0.0:
+        ph += 2.0 * math.pi
+    if ph >= 2.0 * math.pi:
+        ph = 0.0
+    return th, ph
+
+
+@njit(cache=True, parallel=True)
+def move_points(theta, phi, d_t, d_p, out_theta, out_phi):
+    """Vectorised :func:`_move` (outputs may alias the inputs)."""
+    for i in prange(theta.size):
+        out_theta[i], out_phi[i] = _move(theta[i], phi[i], d_t[i], d_p[i])
+
+
+@njit(cache=True, parallel=True)
+def newton_update(theta, phi, idx, g, h, start, tol, max_step, max_travel, status):
+    """One Newton iteration of the points ``idx`` (g, h: their exact derivatives, (2, n), (3, n)).
+
+    Moves θ[idx], φ[idx] in place by the step clipped to ``max_step`` and writes ``status``
+    (n,): CONVERGED when the step was already below ``tol``, LOST when H is singular or the
+    point has strayed more than ``max_travel`` (chord) from ``start`` (N, 3), DROPPED when it
+    converged out there, else ACTIVE.
+    """
+    for k in prange(idx.size):
+        i = idx[k]
+        d_t, d_p, singular = _step(g[0, k], g[1, k], h[0, k], h[1, k], h[2, k])
+        step = math.hypot(d_t, d_p)
+        done = step < tol and not singular
+        th, ph = theta[i], phi[i]
+        if not done and not singular:
+            clip = min(1.0, max_step / step)
+            th, ph = _move(th, ph, d_t * clip, d_p * clip)
+            theta[i], phi[i] = th, ph
+        st = math.sin(th)
+        dx = st * math.cos(ph) - start[i, 0]
+        dy = st * math.sin(ph) - start[i, 1]
+        dz = math.cos(th) - start[i, 2]
+        gone = singular or math.sqrt(dx * dx + dy * dy + dz * dz) > max_travel
+        if done:
+            status[k] = DROPPED if gone else CONVERGED
+        else:
+            status[k] = LOST if gone else ACTIVE
+
+
+@njit(cache=True, parallel=True)
+def classify_seeds(g, h, claim, soft_ratio, soft_reach, kind, a, b, c, d):
+    """Seed kind of every pixel, from its exact gradient g (2, n) and Hessian h (3, n).
+
+    kind 1 (Taylor): the Newton step (a, b) lands within ``claim`` (radians) of the pixel.
+    kind 2 (pair): otherwise, when the Hessian is nearly degenerate (|λ_soft| < ``soft_ratio``
+    |λ_stiff|), the stiff-direction step (a, b) is within ``claim`` and the soft-direction
+    step within ``soft_reach``; (c, d) is the soft unit eigenvector (its sign is arbitrary:
+    pair seeds go both ways along it). kind 0: neither.
+    """
+    for i in prange(kind.size):
+        g0, g1 = g[0, i], g[1, i]
+        h0, h1, h2 = h[0, i], h[1, i], h[2, i]
+        d_t, d_p, singular = _step(g0, g1, h0, h1, h2)
+        kind[i] = 0
+        if math.hypot(d_t, d_p) < claim and not singular:
+            kind[i] = 1
+            a[i], b[i] = d_t, d_p
+            continue
+        half_tr, half_df = 0.5 * (h0 + h1), 0.5 * (h0 - h1)
+        radius = math.hypot(half_df, h2)
+        lam_p, lam_m = half_tr + radius, half_tr - radius
+        if abs(lam_m) < abs(lam_p):
+            lam_soft, lam_stiff = lam_m, lam_p
+        else:
+            lam_soft, lam_stiff = lam_p, lam_m
+        if not (abs(lam_soft) < soft_ratio * abs(lam_stiff)) or lam_soft == 0.0:
+            continue
+        # soft eigenvector of [[h0, h2], [h2, h1]]: (h2, λ − h0) or (λ − h1, h2), the longer one
+        v0, v1 = h2, lam_soft - h0
+        w0, w1 = lam_soft - h1, h2
+        if w0 * w0 + w1 * w1 > v0 * v0 + v1 * v1:
+            v0, v1 = w0, w1
+        norm = math.hypot(v0, v1)
+        if norm == 0.0:
+            continue
+        us0, us1 = v0 / norm, v1 / norm
+        ust0, ust1 = -us1, us0
+        stiff_step = -(g0 * ust0 + g1 * ust1) / lam_stiff
+        soft_step = -(g0 * us0 + g1 * us1) / lam_soft
+        if abs(stiff_step) < claim and abs(soft_step) < soft_reach:
+            kind[i] = 2
+            a[i], b[i] = stiff_step * ust0, stiff_step * ust1
+            c[i], d[i] = us0, us1
