@@ -910,3 +910,39 @@ def test_e_without_alm_uses_map_analysis(sky, saddles):
     without = stack(dataclasses.replace(sky, alm=None), pts, **kw)
     assert np.abs(without["E"] - with_alm["E"]).max() < 5e-2 * field_rms(sky)["E"]
     assert np.abs(with_alm["E"]).max() > 0.2 * field_rms(sky)["E"]
+
+
+@pytest.mark.parametrize("size_deg", [1.0, 4.0, 20.0])
+def test_ring_trimming_changes_nothing(sky, size_deg):
+    # The kernel cuts each ring's run down to the slabs |n.x|, |n.y| <= half before projecting
+    # it; the per-pixel test is unchanged, so with and without the cut the same pixels reach
+    # the accumulators in the same order: the sums must be bitwise identical. Points include
+    # both poles, the phi = 0 seam and all orientations.
+    import importlib
+
+    stack_mod = importlib.import_module("saddlestack.stack")
+    from saddlestack._stack_kernels import asin_ratio_coefficients, pixel_stack
+
+    rng = np.random.default_rng(11)
+    n = 300
+    theta = np.arccos(rng.uniform(-1, 1, n))
+    theta[:6] = [0.0, 1e-3, 0.02, np.pi, np.pi - 2e-3, np.pi - 0.05]
+    phi = rng.uniform(0, 2 * np.pi, n)
+    phi[6:12] = [0.0, 1e-9, 2 * np.pi - 1e-9, 0.5 * np.pi, np.pi, 1.5 * np.pi]
+    angle = rng.uniform(-np.pi, np.pi, n)
+    angle[12:16] = [0.0, 0.25 * np.pi, 0.5 * np.pi, -0.25 * np.pi]
+    size, npix = np.radians(size_deg), 40
+    rings = stack_mod._ring_layout(sky.nside)
+    fields = ["T", "Q", "U", "Qr", "Ur"]
+    slots = stack_mod._slots(fields)
+    rcoef = asin_ratio_coefficients(math.sin(math.sqrt(0.5) * size) ** 2)
+    out = []
+    for trim in (False, True):
+        acc = np.zeros((1, npix * npix, len(fields) + 1))
+        n_in, n_use = np.zeros(n, np.int64), np.zeros(n, np.int64)
+        pixel_stack(theta, phi, angle, np.ones(n, bool), *rings, sky.maps, np.zeros((0, 0)), np.zeros(0, bool), slots,
+                    0.5 * size, npix, 1.0, rcoef, 1, False, acc, n_in, n_use, trim)
+        out.append((acc, n_in))
+    assert out[0][1].min() > 0
+    assert np.array_equal(out[0][1], out[1][1])
+    assert np.array_equal(out[0][0], out[1][0])

@@ -2,28 +2,33 @@
 
 For every point the kernel walks the HEALPix RING rings that meet the patch's bounding disc
 (radius = half diagonal of the square patch) and, on each ring, the contiguous run of pixels
-whose centres can lie in the disc (computed analytically from the ring's θ, φ₀ and nphi).
-Each ring run is processed in passes: a branch-free, SIMD-vectorisable pass that maps every
-pixel centre n to the point's azimuthal-equidistant frame and its bin,
+whose centres can lie in the patch: the disc's run (from the ring's θ, φ₀ and nphi), cut down
+to the slabs |n·x̂|, |n·ŷ| <= half that hold the square (:func:`_slab_hull`, ~64% of the disc's
+run). Each run gets one branch-free, SIMD-vectorisable pass that maps every pixel centre n to
+the point's azimuthal-equidistant frame and its bin,
 
     X = n·x̂,  Y = n·ŷ,  Z = n·p₀,  ϖ = atan2(√(X²+Y²), Z),  (x, y) = ϖ (X, Y) / sin ϖ,
 
-and computes the spin-2 phases that rotate its Stokes parameters into the patch frame with the
+and (polarised stacks) rotates its Stokes parameters into the patch frame with the
 parallel-transport angle β (see :func:`saddlestack.stack.stack`),
 
     (Q + iU)_patch = (Q + iU) e^{−2iβ},  e^{−2iβ} = [(A − iB)(X + iY)]² / ((A² + B²)(X² + Y²)),
     Q_r + iU_r     = sign (Q + iU) (A − iB)² / (A² + B²),
 
 with A + iB the direction (from e_θ(n) towards e_φ(n)) of the geodesic leaving p₀ through n:
-A = −p₀·e_θ(n), B = −p₀·e_φ(n), and A² + B² = X² + Y² = sin²ϖ — computed (second SIMD pass)
-only over the interval of the run that the square patch cuts out of the disc (~64% of it);
-then a scalar pass adds the pixels that fell in the patch to the accumulators. No trigonometric call is made
-per pixel: ϖ/sin ϖ = asin(s)/s is a Taylor polynomial in s² = X² + Y² (ϖ <= 14.2° for the
-largest, 20° patch, where 14 terms reach 1e-17).
+A = −p₀·e_θ(n), B = −p₀·e_φ(n), and A² + B² = X² + Y² = sin²ϖ. A scalar pass then adds the
+pixels that fell in the patch to the accumulators (without per-field branches for the default
+fields T, Q, U, Qr, Ur). No trigonometric call is made per pixel: ϖ/sin ϖ = asin(s)/s is a
+Taylor polynomial in s² = X² + Y² (ϖ <= 14.2° for the largest, 20° patch, where 14 terms
+reach 1e-17).
 
 cos and sin of Δφ = φ_j − φ_point come from a table of cos, sin(2πj/nphi) per distinct ring
 length (:func:`ring_tables`, 2·Nside² entries) rotated by the ring's phase: exact to rounding,
 and without the loop-carried dependency of a rotation recurrence.
+
+Measured at Nside 1024, 4° at 80 × 80, one thread: ~14 µs per point of per-ring set-up
+(~100 rings), ~3 ns per pixel for the projection and rotation pass, ~5 ns per pixel for the
+accumulation (~4,900 pixels per patch).
 """
 from __future__ import annotations
 
@@ -128,36 +133,79 @@ def _project(tc, ts, t0, k0, n, cph, sph, a1, a2, st, ca, sa, half, inv_dx, nbin
 
 
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
-def _phases(tc, ts, t0, k0, n, cph, sph, a1, a2, st, st0, ca, sa, w0, w1, w2, w3):
-    """Spin-2 phases of ``n`` pixels of one ring (table rows t0.., outputs k0..):
-    w0 + i w1 = e^{−2iγ}, w2 + i w3 = e^{−2iβ} (not finite at the centre, where they are not
-    used). Four 1-D outputs (not one 2-D array) let LLVM vectorise the loop."""
+def _project_stokes(tc, ts, t0, k0, n, cph, sph, a1, a2, st, st0, ca, sa, half, inv_dx, nbin, eps2, rcoef, bidx,
+                    qrow, urow, p0, sign, w0, w1, w2, w3):
+    """:func:`_project` and :func:`_stokes` in one pass (the polarised stacks): bins, and the
+    rotated Stokes parameters of ``n`` contiguous pixels (map pixels p0..)."""
     for k in range(n):
         cj = tc[t0 + k]
         sj = ts[t0 + k]
         cd = cj * cph - sj * sph
         sd = sj * cph + cj * sph
+        bidx[k0 + k] = _bin(cd, sd, a1, a2, st, ca, sa, half, inv_dx, nbin, eps2, rcoef)
         ne_t = a1 * cd - a2
         ne_p = st * sd
         xx = ca * ne_t + sa * ne_p
         yy = ca * ne_p - sa * ne_t
-        aa = a1 - a2 * cd        # A = −p₀·e_θ(n)
-        bb = st0 * sd            # B = −p₀·e_φ(n)
-        # A² + B² = X² + Y² = sin²ϖ: one reciprocal serves both phases
+        aa = a1 - a2 * cd
+        bb = st0 * sd
         inv = 1.0 / (xx * xx + yy * yy)
-        w_r = (aa * aa - bb * bb) * inv   # e^{-2iγ} = (A - iB)² / sin²ϖ
+        w_r = (aa * aa - bb * bb) * inv
         w_i = -2.0 * aa * bb * inv
-        p_r = (xx * xx - yy * yy) * inv   # e^{2iψ} = (X + iY)² / sin²ϖ
+        p_r = (xx * xx - yy * yy) * inv
         p_i = 2.0 * xx * yy * inv
-        w0[k0 + k] = w_r
-        w1[k0 + k] = w_i
-        w2[k0 + k] = w_r * p_r - w_i * p_i   # e^{-2iβ} = e^{-2iγ} e^{2iψ}
-        w3[k0 + k] = w_r * p_i + w_i * p_r
+        er = w_r * p_r - w_i * p_i
+        ei = w_r * p_i + w_i * p_r
+        q = qrow[p0 + k]
+        u = urow[p0 + k]
+        w0[k0 + k] = q * er - u * ei
+        w1[k0 + k] = q * ei + u * er
+        w2[k0 + k] = sign * (q * w_r - u * w_i)
+        w3[k0 + k] = sign * (q * w_i + u * w_r)
+
+
+@njit(cache=True, inline="always")
+def _slab_hull(pc, qc, rc, h, delta):
+    """Hull [u0, u1] of the Δφ in [−δ, δ] where |P cos Δφ + Q sin Δφ + R| <= h (empty: u0 > u1).
+
+    The slab |n·x̂| <= h contains the patch's |x| <= h (|n·x̂| = |x| sin ϖ / ϖ), so the hull
+    is a superset of the ring pixels the patch can hold. A conservative 1e-12 widening
+    keeps rounding on the safe side.
+    """
+    m = math.hypot(pc, qc)
+    if m < 1e-300:
+        return (-delta, delta) if abs(rc) <= h else (1.0, -1.0)
+    lo = (-h - rc) / m - 1e-12
+    hi = (h - rc) / m + 1e-12
+    if lo > 1.0 or hi < -1.0:
+        return 1.0, -1.0
+    if lo <= -1.0 and hi >= 1.0:
+        return -delta, delta
+    alpha = math.atan2(qc, pc)
+    c_near = math.acos(min(hi, 1.0))   # |Δφ − α| >= c_near ...
+    c_far = math.acos(max(lo, -1.0))   # ... and <= c_far
+    u0 = 1e300
+    u1 = -1e300
+    twopi = 2.0 * math.pi
+    # the two arcs ±[c_near, c_far] about α, each tried at the three 2π shifts that can meet [−δ, δ]
+    for arc in range(2):
+        if arc == 0:
+            s0, s1 = alpha + c_near, alpha + c_far
+        else:
+            s0, s1 = alpha - c_far, alpha - c_near
+        for sh in range(-1, 2):
+            a0 = max(s0 + sh * twopi, -delta)
+            a1 = min(s1 + sh * twopi, delta)
+            if a0 <= a1:
+                u0 = min(u0, a0)
+                u1 = max(u1, a1)
+    return u0, u1
 
 
 @njit(parallel=True, cache=True, fastmath=_FASTMATH, error_model="numpy")
 def pixel_stack(theta0, phi0, angle, keep, ring_theta, ring_phi0, ring_nphi, ring_start, ring_trig, tc, ts,
-                maps, eb, usable, slots, half, nbin, sign, rcoef, nchunk, count_only, acc, n_in, n_use):
+                maps, eb, usable, slots, half, nbin, sign, rcoef, nchunk, count_only, acc, n_in, n_use,
+                trim=True):
     """Accumulate field sums and pixel counts of every point into per-chunk accumulators.
 
     Parameters
@@ -196,6 +244,10 @@ def pixel_stack(theta0, phi0, angle, keep, ring_theta, ring_phi0, ring_nphi, rin
         Accumulators, added to: [..., 0] pixel counts, [..., slot] field sums.
     n_in, n_use : int64 (npts,)
         Pixels inside each patch, and usable ones among them (overwritten).
+    trim : bool
+        Cut each ring's run of the bounding disc down to the slabs |n·x̂|, |n·ŷ| <= half,
+        which hold the square patch (~40% fewer pixels to project at the same result;
+        False is kept for the test that checks the results are identical).
     """
     npts = theta0.size
     nring = ring_theta.size
@@ -205,10 +257,13 @@ def pixel_stack(theta0, phi0, angle, keep, ring_theta, ring_phi0, ring_nphi, rin
     has_mask = usable.size > 0
     s_t, s_q, s_u, s_qr, s_ur, s_e, s_b = slots[0], slots[1], slots[2], slots[3], slots[4], slots[5], slots[6]
     need_pol = (s_q >= 0 or s_u >= 0 or s_qr >= 0 or s_ur >= 0) and not count_only
+    dense = s_t == 1 and s_q == 2 and s_u == 3 and s_qr == 4 and s_ur == 5 and s_e < 0 and s_b < 0 and need_pol
     eps2 = CENTRE_EPS * CENTRE_EPS
     twopi = 2.0 * math.pi
     c_hi = nbin // 2
     c_lo = c_hi - 1 if nbin % 2 == 0 else c_hi
+    qrow = maps[1]
+    urow = maps[2]
     maxn = 0
     for r in range(nring):
         maxn = max(maxn, ring_nphi[r])
@@ -252,13 +307,28 @@ def pixel_stack(theta0, phi0, angle, keep, ring_theta, ring_phi0, ring_nphi, rin
                         full = True
                     elif cmin < 1.0:
                         delta = math.acos(cmin)
+                # n·e_θ(p₀) = a1 cos Δφ − a2, A = −p₀·e_θ(n) = a1 − a2 cos Δφ,
+                # n·e_φ(p₀) = st sin Δφ, B = −p₀·e_φ(n) = st0 sin Δφ
+                a1 = st * ct0
+                a2 = ct * st0
+                u_lo = -math.pi if full else -delta
+                u_hi = -u_lo
+                if trim:
+                    # X = n·x̂ = ca a1 cos Δφ + sa st sin Δφ − ca a2; Y = n·ŷ likewise
+                    x0, x1 = _slab_hull(ca * a1, sa * st, -ca * a2, half, u_hi)
+                    y0, y1 = _slab_hull(-sa * a1, ca * st, sa * a2, half, u_hi)
+                    u_lo = max(x0, y0)
+                    u_hi = min(x1, y1)
+                    if u_lo > u_hi:
+                        continue
+                    full = full and u_lo <= -math.pi and u_hi >= math.pi
                 if full:
                     j_lo = 0
                     count = nphi
                 else:
-                    delta += dphi  # one pixel of margin against rounding; the exact test is per pixel
-                    j_lo = int(math.floor((phi0[i] - delta - ring_phi0[r]) / dphi))
-                    j_hi = int(math.ceil((phi0[i] + delta - ring_phi0[r]) / dphi))
+                    # one pixel of margin against rounding; the exact test is per pixel
+                    j_lo = int(math.floor((phi0[i] + u_lo - dphi - ring_phi0[r]) / dphi))
+                    j_hi = int(math.ceil((phi0[i] + u_hi + dphi - ring_phi0[r]) / dphi))
                     count = j_hi - j_lo + 1
                     if count >= nphi:
                         j_lo = 0
@@ -268,18 +338,21 @@ def pixel_stack(theta0, phi0, angle, keep, ring_theta, ring_phi0, ring_nphi, rin
                 phase = ring_phi0[r] - phi0[i]
                 cph = math.cos(phase)
                 sph = math.sin(phase)
-                # n·e_θ(p₀) = a1 cos Δφ − a2, A = −p₀·e_θ(n) = a1 − a2 cos Δφ,
-                # n·e_φ(p₀) = st sin Δφ, B = −p₀·e_φ(n) = st0 sin Δφ
-                a1 = st * ct0
-                a2 = ct * st0
                 tab = ring_trig[r]
                 first = min(count, nphi - jj0)
+                start = ring_start[r]
                 for seg in range(2):  # the run may wrap past the ring's last pixel
-                    t_seg = tab + jj0 if seg == 0 else tab
+                    j_seg = jj0 if seg == 0 else 0
                     k_seg = 0 if seg == 0 else first
                     n_seg = first if seg == 0 else count - first
-                    if n_seg > 0:
-                        _project(tc, ts, t_seg, k_seg, n_seg, cph, sph, a1, a2, st, ca, sa, half, inv_dx, nbin,
+                    if n_seg <= 0:
+                        continue
+                    if need_pol:
+                        _project_stokes(tc, ts, tab + j_seg, k_seg, n_seg, cph, sph, a1, a2, st, st0, ca, sa, half,
+                                        inv_dx, nbin, eps2, rcoef, bidx, qrow, urow, start + j_seg, sign,
+                                        w0, w1, w2, w3)
+                    else:
+                        _project(tc, ts, tab + j_seg, k_seg, n_seg, cph, sph, a1, a2, st, ca, sa, half, inv_dx, nbin,
                                  eps2, rcoef, bidx)
                 # the square cuts the ring's run in one interval: find it, then work only there
                 k_lo = 0
@@ -290,18 +363,6 @@ def pixel_stack(theta0, phi0, angle, keep, ring_theta, ring_phi0, ring_nphi, rin
                     k_hi -= 1
                 if k_lo > k_hi:
                     continue
-                if need_pol:
-                    for seg in range(2):
-                        if seg == 0:
-                            k_a, k_b = k_lo, min(k_hi + 1, first)
-                            t_seg = tab + jj0 + k_a
-                        else:
-                            k_a, k_b = max(k_lo, first), k_hi + 1
-                            t_seg = tab + (jj0 + k_a - nphi)
-                        if k_b > k_a:
-                            _phases(tc, ts, t_seg, k_a, k_b - k_a, cph, sph, a1, a2, st, st0, ca, sa,
-                                    w0, w1, w2, w3)
-                start = ring_start[r]
                 for k in range(k_lo, k_hi + 1):
                     b = bidx[k]
                     if b == -1:
@@ -316,6 +377,16 @@ def pixel_stack(theta0, phi0, angle, keep, ring_theta, ring_phi0, ring_nphi, rin
                     cnt_use += 1
                     if not accumulate:
                         continue
+                    if dense and b >= 0:
+                        # the default fields T, Q, U, Qr, Ur in slots 1..5: no per-field branches
+                        row = acc[c, b]
+                        row[0] += 1.0
+                        row[1] += maps[0, pix]
+                        row[2] += w0[k]
+                        row[3] += w1[k]
+                        row[4] += w2[k]
+                        row[5] += w3[k]
+                        continue
                     vt = maps[0, pix] if s_t >= 0 else 0.0
                     ve = eb[0, pix] if s_e >= 0 else 0.0
                     vb = eb[1, pix] if s_b >= 0 else 0.0
@@ -324,18 +395,14 @@ def pixel_stack(theta0, phi0, angle, keep, ring_theta, ring_phi0, ring_nphi, rin
                     vqr = 0.0
                     vur = 0.0
                     if need_pol:
-                        q = maps[1, pix]
-                        u = maps[2, pix]
                         if b >= 0:
-                            wr = w0[k]
-                            wi = w1[k]
-                            er = w2[k]
-                            ei = w3[k]
-                            vqr = sign * (q * wr - u * wi)
-                            vur = sign * (q * wi + u * wr)
-                            vq = q * er - u * ei
-                            vu = q * ei + u * er
+                            vq = w0[k]
+                            vu = w1[k]
+                            vqr = w2[k]
+                            vur = w3[k]
                         else:
+                            q = qrow[pix]
+                            u = urow[pix]
                             vq = q * c2a + u * s2a
                             vu = u * c2a - q * s2a
                     if b >= 0:

@@ -526,9 +526,14 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_covera
     mask = np.zeros(0, bool) if usable is None else np.ascontiguousarray(usable)
     slots = _slots(fields)
     rcoef = asin_ratio_coefficients(math.sin(math.sqrt(0.5) * size) ** 2)
-    theta0 = np.ascontiguousarray(points.theta, np.float64)
-    phi0 = np.ascontiguousarray(points.phi, np.float64)
-    angle = np.ascontiguousarray(angle, np.float64)
+    # Points in NESTED (z-order) sequence: consecutive patches overlap, so the map pixels a
+    # thread reads stay in its cache (~10% faster than the catalogue's ring order at Nside 1024).
+    import healpy as hp
+
+    order = np.argsort(hp.ang2pix(sky.nside, points.theta, points.phi, nest=True), kind="stable")
+    theta0 = np.ascontiguousarray(points.theta[order], np.float64)
+    phi0 = np.ascontiguousarray(points.phi[order], np.float64)
+    angle = np.ascontiguousarray(np.asarray(angle)[order], np.float64)
     npts = theta0.size
     nbin2 = npix * npix
     nslot = len(fields) + 1
@@ -543,7 +548,7 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_covera
         cnt_in = np.zeros(sl.stop - sl.start, np.int64)
         cnt_use = np.zeros_like(cnt_in)
         pixel_stack(theta0[sl], phi0[sl], angle[sl], keep[sl], *rings, sky.maps, eb, mask, slots,
-                    0.5 * size, npix, float(sign), rcoef, acc.shape[0], count_only, acc, cnt_in, cnt_use)
+                    0.5 * size, npix, float(sign), rcoef, acc.shape[0], count_only, acc, cnt_in, cnt_use, True)
         n_in[sl] = cnt_in
         n_use[sl] = cnt_use
 
