@@ -135,8 +135,13 @@ def _project(tc, ts, t0, k0, n, cph, sph, a1, a2, st, ca, sa, half, inv_dx, nbin
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
 def _project_stokes(tc, ts, t0, k0, n, cph, sph, a1, a2, st, st0, ca, sa, half, inv_dx, nbin, eps2, rcoef, bidx,
                     qrow, urow, p0, sign, w0, w1, w2, w3):
-    """:func:`_project` and :func:`_stokes` in one pass (the polarised stacks): bins, and the
-    rotated Stokes parameters of ``n`` contiguous pixels (map pixels p0..)."""
+    """:func:`_project` plus the rotated Stokes parameters, in one pass (polarised stacks).
+
+    For ``n`` contiguous pixels of one ring (table rows t0.., map pixels p0.., outputs k0..):
+    bins, and w0, w1 = (Q, U) in the patch frame, w2, w3 = sign·(Q_r, U_r), from
+    (Q + iU) e^{−2iβ} and sign (Q + iU) e^{−2iγ} with e^{−2iγ} = (A − iB)² / sin²ϖ and
+    e^{−2iβ} = e^{−2iγ} e^{2iψ}. Not finite at the patch centre (bin −2), where the caller
+    uses its own limit. Four 1-D outputs (not one 2-D array) let LLVM vectorise the loop."""
     for k in range(n):
         cj = tc[t0 + k]
         sj = ts[t0 + k]
