@@ -5,6 +5,17 @@ from saddlestack import refine
 from saddlestack._refine_kernels import ACTIVE, CONVERGED, LOST, classify_seeds, move_points, newton_update
 
 
+def _newton_step(g, h):
+    """The numpy Newton step the kernels replaced: δ = −H⁻¹g for g (2, N), h (3, N); singular flags."""
+    det = h[0] * h[1] - h[2] ** 2
+    scale = np.abs(h[0]) + np.abs(h[1]) + np.abs(h[2])
+    singular = ~(np.abs(det) > 1e-14 * scale**2)
+    det = np.where(singular, 1.0, det)
+    d_t = -(h[1] * g[0] - h[2] * g[1]) / det
+    d_p = -(-h[2] * g[0] + h[0] * g[1]) / det
+    return d_t, d_p, singular
+
+
 def _random_points(rng, n):
     theta = np.arccos(rng.uniform(-1, 1, n))
     theta[:4] = [1e-7, 2e-4, np.pi - 1e-7, np.pi - 3e-4]  # at the poles
@@ -32,6 +43,8 @@ def test_move_matches_numpy_reference():
     # Moving is along the arc: the chord of a step s is 2 sin(s/2).
     s = np.hypot(d_t, d_p)
     chord = np.linalg.norm(_unit(out_t, out_p) - _unit(theta, phi), axis=1)
+    # rtol 1e-7: the chord of a ~1e-3 rad step, from unit vectors good to ~1e-16, carries
+    # a relative rounding error ~1e-13; atol covers the zero step.
     assert np.allclose(chord, 2 * np.sin(s / 2), rtol=1e-7, atol=1e-12)
 
 
@@ -47,7 +60,7 @@ def test_newton_update_matches_numpy_reference():
     start = _unit(theta, phi)
     start[200:300] = _unit(theta[200:300] + 0.2, phi[200:300])  # far from their start: lost
     tol, max_step, max_travel = 1e-9, 5e-4, 0.05
-    d_t, d_p, singular = refine._newton_step(g, h)
+    d_t, d_p, singular = _newton_step(g, h)
     step = np.hypot(d_t, d_p)
     clip = np.minimum(1.0, max_step / np.where(step > 0, step, 1.0))
     done = (step < tol) & ~singular
@@ -66,7 +79,7 @@ def test_newton_update_matches_numpy_reference():
 
 def _classify_reference(g, h, claim, soft_ratio, soft_reach):
     """The numpy seed classification the kernel replaced (eigen-angle route)."""
-    d_t, d_p, singular = refine._newton_step(g, h)
+    d_t, d_p, singular = _newton_step(g, h)
     taylor = (np.hypot(d_t, d_p) < claim) & ~singular
     half_tr, half_df = 0.5 * (h[0] + h[1]), 0.5 * (h[0] - h[1])
     radius = np.hypot(half_df, h[2])
@@ -99,6 +112,7 @@ def test_classify_seeds_matches_numpy_reference():
     classify_seeds(g, h, claim, soft_ratio, soft_reach, kind, a, b, c, d)
     assert taylor.sum() > 1000 and pair.sum() > 1000
     assert np.array_equal(kind == 1, taylor) and np.array_equal(kind == 2, pair)
+    # Taylor steps: the same expression as the reference, up to fused multiply-adds (1e-12).
     assert np.allclose(a[taylor], d_t[taylor], rtol=1e-12) and np.allclose(b[taylor], d_p[taylor], rtol=1e-12)
     # The stiff step is sign-free; the soft eigenvector is defined up to sign (seeds go both ways).
     # Tolerance 1e-9: eigenvector by algebra vs by the eigen-angle, ill-conditioned near λ+ = λ-.

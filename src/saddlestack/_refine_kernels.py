@@ -2,7 +2,8 @@
 
 Each replaces a chain of whole-array numpy expressions over ~10⁶ points (seeds) or ~10⁷
 pixels (seed classification) by one pass without temporaries; the arithmetic is the same
-as the numpy reference :func:`saddlestack.refine.move` / ``_newton_step`` (tested against them).
+as the numpy reference :func:`saddlestack.refine.move` and the whole-array Newton step and seed
+classification they replaced (kept in ``tests/test_refine_kernels.py``, tested against them).
 """
 from __future__ import annotations
 

@@ -61,17 +61,6 @@ def move(theta, phi, d_theta, d_phi):
     return np.arccos(np.clip(q[:, 2], -1, 1)), np.mod(np.arctan2(q[:, 1], q[:, 0]), 2 * np.pi)
 
 
-def _newton_step(g, h):
-    """δ = −H⁻¹ g for stacked 2-vectors g (2, N) and Hessians h (3, N); singular flags."""
-    det = h[0] * h[1] - h[2] ** 2
-    scale = np.abs(h[0]) + np.abs(h[1]) + np.abs(h[2])
-    singular = ~(np.abs(det) > 1e-14 * scale**2)
-    det = np.where(singular, 1.0, det)
-    d_t = -(h[1] * g[0] - h[2] * g[1]) / det
-    d_p = -(-h[2] * g[0] + h[0] * g[1]) / det
-    return d_t, d_p, singular
-
-
 def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 1e-9, max_iter: int = 6,
            dedupe_nside: int | None = None, full_iters: int | None = None, nthreads=None):
     """Newton-iterate points to zeros of ∇f on the sphere.
