@@ -25,15 +25,16 @@ import pytest
 from scipy import special
 
 import saddlestack as ss
-from saddlestack.critical import CriticalPoints, sky_fingerprint
+from saddlestack.critical import CriticalPoints
+from saddlestack.sky import sky_fingerprint
 from saddlestack.errors import InputError
 from saddlestack.sims import synthesize
-from saddlestack.stack import RADIAL_SIGN, Stack, radial_stokes, stack
+from saddlestack.conventions import CENTRE_EPS, RADIAL_SIGN, radial_stokes
+from saddlestack.stack import Stack, stack
 
 FIELDS = ("T", "Q", "U", "Qr", "Ur")
 DEG = math.pi / 180
 ARCMIN = DEG / 60
-CENTRE_EPS = 1e-9  # the stacker's documented centre radius (Qr = Ur = 0 there)
 
 
 # -- helpers: catalogues, vectors --------------------------------------------------------------

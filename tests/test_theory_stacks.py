@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 import saddlestack as ss
-from saddlestack.critical import sky_fingerprint
+from saddlestack.sky import sky_fingerprint
 from saddlestack.stack import stack
 from saddlestack.theory.profiles import model_stack
 

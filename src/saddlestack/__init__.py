@@ -8,12 +8,13 @@ from importlib import metadata as _metadata
 from .errors import InputError
 from .io import read_planck, read_planck_halfdiff, read_sky, write_sky
 from .sims import simulate_sky
-from .sky import POLARIZATION_CONVENTION, Sky
+from .conventions import POLARIZATION_CONVENTION, RADIAL_SIGN, radial_stokes
+from .sky import Sky
 from . import fourier_bessel, theory
 from .critical import CriticalPoints, find_critical_points
 from .derivatives import Derivatives, derivatives
 from .spectra import FIDUCIAL_PARAMS, Spectra, camb_spectra
-from .stack import RADIAL_SIGN, Stack, radial_stokes, stack
+from .stack import Stack, stack
 
 try:
     __version__ = _metadata.version("saddlestack")

@@ -37,12 +37,13 @@ import math
 import numpy as np
 from numba import njit, prange
 
+# Below CENTRE_EPS (radians) a pixel counts as the patch centre: ψ is undefined there, β = angle,
+# and Q_r = U_r = 0 (the limit of their azimuthal average).
+from .conventions import CENTRE_EPS
+
 #: Fields of the ``slots`` argument, in order: accumulator index of each (>= 1) or −1.
 SLOT_ORDER = ("T", "Q", "U", "Qr", "Ur", "E", "B")
 
-#: Below this ϖ (radians) a pixel counts as the patch centre: ψ is undefined there, β = angle,
-#: and Q_r = U_r = 0 (the limit of their azimuthal average).
-CENTRE_EPS = 1e-9
 
 
 #: Floating-point flags: IEEE semantics (no reassociation, NaN/inf honoured), but fused

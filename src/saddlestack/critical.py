@@ -12,7 +12,6 @@ off the grid (:mod:`saddlestack.refine`), so the catalogue holds genuine critica
 """
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 from dataclasses import dataclass, field, replace
@@ -23,9 +22,9 @@ import numpy as np
 from ._atomic import atomic_path
 from .derivatives import Derivatives, derivatives
 from .errors import InputError, check_choice
-from .sky import Sky
+from .sky import Sky, sky_fingerprint
 
-__all__ = ["CriticalPoints", "find_critical_points", "KINDS", "hessian_frame", "sky_fingerprint"]
+__all__ = ["CriticalPoints", "find_critical_points", "KINDS", "hessian_frame"]
 
 log = logging.getLogger(__name__)
 
@@ -227,14 +226,6 @@ class CriticalPoints:
         kw["hessian"] = kw["hessian"].reshape(n, 3)
         kw["eigenvalues"] = kw["eigenvalues"].reshape(n, 2)
         return cls(**kw, meta=meta)
-
-
-def sky_fingerprint(sky: Sky) -> str:
-    """A short hash identifying a sky's maps (used to match catalogues and stacks to skies)."""
-    step = max(sky.npix // 4096, 1)
-    h = hashlib.sha1(np.ascontiguousarray(sky.maps[:, ::step]).tobytes())
-    h.update(str(sky.nside).encode())
-    return h.hexdigest()[:16]
 
 
 # -- detection on the grid ----------------------------------------------------------------------

@@ -20,11 +20,12 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
+import healpy as hp
 import numpy as np
 
-from .errors import InputError, check_choice, check_nside, nside_from_npix
-from .sims import _lmax_of, alm_ell, n_threads
+from .errors import InputError, check_choice, check_nside, lmax_of_alm, nside_from_npix
 from .sky import Sky
+from .threads import n_threads
 
 __all__ = ["Derivatives", "derivatives", "field_alm", "evaluate", "PointEvaluator", "FIELDS"]
 
@@ -87,7 +88,7 @@ def field_alm(sky_or_alm, *, field: str = "T", lmax: int | None = None) -> np.nd
     check_choice(field, FIELDS, "field")
     if isinstance(sky_or_alm, Sky):
         sky = sky_or_alm
-        if field != "T" and not _has_pol(sky):
+        if field != "T" and not sky.has_polarization:
             raise InputError(f"field={field!r} needs polarisation, but this sky is temperature-only (Q = U = 0)")
         row = FIELDS.index(field)
         if sky.alm is not None:
@@ -98,20 +99,12 @@ def field_alm(sky_or_alm, *, field: str = "T", lmax: int | None = None) -> np.nd
         alm = np.asarray(sky_or_alm)
         if alm.ndim != 1 or not np.iscomplexobj(alm):
             raise InputError("sky_or_alm must be a Sky or a 1-d complex alm array (healpy ordering)")
-    have = _lmax_of(alm.shape[-1])
+    have = lmax_of_alm(alm.shape[-1])
     if lmax is None:
         return np.ascontiguousarray(alm, dtype=np.complex128)
     if int(lmax) != lmax or not 0 <= lmax <= have:
         raise InputError(f"lmax={lmax!r} outside 0..{have}, the band limit of the coefficients")
     return _truncate(np.asarray(alm, np.complex128), have, int(lmax))
-
-
-def _has_pol(sky: Sky) -> bool:
-    if sky.meta.get("has_pol") is False:
-        return False
-    if sky.alm is not None:
-        return bool(np.any(sky.alm[1:] != 0))
-    return bool(np.any(sky.maps[1:] != 0))
 
 
 def _analyse(sky: Sky, field: str, lmax: int | None) -> np.ndarray:
@@ -143,8 +136,8 @@ def _truncate(alm: np.ndarray, have: int, lmax: int) -> np.ndarray:
 
 def _derivative_alms(alm: np.ndarray):
     """Coefficients whose spin-0/1/2 syntheses give ∇²f, ∇f and ð²f."""
-    lmax = _lmax_of(alm.size)
-    ell = alm_ell(lmax).astype(np.float64)
+    lmax = lmax_of_alm(alm.size)
+    ell = hp.Alm.getlm(lmax)[0].astype(np.float64)
     l1 = ell * (ell + 1)
     lap = alm * -l1
     grad = alm * np.sqrt(l1)

@@ -31,12 +31,24 @@ def check_nside(nside, name: str = "nside") -> int:
 
 def nside_from_npix(npix: int, what: str = "map") -> int:
     """Nside of a HEALPix map with ``npix`` pixels; raise if ``npix`` is not 12 nside^2."""
-    nside = int(round(math.sqrt(npix / 12.0)))
-    if 12 * nside * nside != npix or nside < 1 or nside & (nside - 1):
+    import healpy as hp
+
+    nside = int(hp.npix2nside(int(npix))) if hp.isnpixok(int(npix)) else 0
+    if nside < 1 or nside & (nside - 1):
         raise InputError(
             f"{what} has {npix} pixels, which is not 12*nside^2 for a power-of-two nside"
         )
     return nside
+
+
+def lmax_of_alm(nalm: int, what: str = "alm") -> int:
+    """Band limit of a healpy alm array of length ``nalm`` (mmax = lmax); raise if it is not one."""
+    import healpy as hp
+
+    lmax = int(hp.Alm.getlmax(int(nalm)))
+    if lmax < 0:
+        raise InputError(f"{what} length {nalm} is not (lmax+1)(lmax+2)/2")
+    return lmax
 
 
 def check_fwhm(fwhm, name: str = "fwhm", *, allow_zero: bool = True) -> float:

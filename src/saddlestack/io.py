@@ -39,7 +39,8 @@ from astropy.io import fits
 
 from ._atomic import atomic_path
 from .errors import InputError, check_finite_maps, check_fwhm, check_nside, nside_from_npix
-from .sky import POLARIZATION_CONVENTION, Sky
+from .conventions import POLARIZATION_CONVENTION
+from .sky import Sky
 
 __all__ = ["write_sky", "read_sky", "read_planck", "read_planck_halfdiff", "read_mask", "PLANCK_NATIVE_FWHM"]
 

@@ -12,33 +12,18 @@ import math
 import os
 from importlib import metadata
 
+import healpy as hp
 import numpy as np
 
-from .errors import InputError, check_fwhm, check_nonnegative, check_nside
+from .errors import InputError, check_fwhm, check_nonnegative, check_nside, lmax_of_alm
 from .sky import Sky
 from .spectra import Spectra, beam_window
+from .threads import n_threads
 
-__all__ = ["simulate_sky", "synthesize", "alm_ell", "rotate_eb", "n_threads"]
+__all__ = ["simulate_sky", "synthesize", "rotate_eb"]
 
 log = logging.getLogger(__name__)
 ARCMIN = math.pi / (180 * 60)
-
-
-def n_threads(nthreads: int | None = None) -> int:
-    """Threads for ducc0: ``nthreads`` if given, else ``$SADDLESTACK_THREADS``, else all cores."""
-    if nthreads is not None:
-        return max(int(nthreads), 1)
-    env = os.environ.get("SADDLESTACK_THREADS")
-    return max(int(env), 1) if env else (os.cpu_count() or 1)
-
-
-def alm_ell(lmax: int) -> np.ndarray:
-    """ℓ of every coefficient in healpy's m-major alm ordering (mmax = lmax)."""
-    m = np.arange(lmax + 1)
-    counts = lmax + 1 - m
-    starts = np.repeat(np.cumsum(counts) - counts, counts)
-    ell = np.arange(counts.sum()) - starts + np.repeat(m, counts)
-    return ell
 
 
 def _gaussian_alm(rng: np.random.Generator, lmax: int) -> np.ndarray:
@@ -99,7 +84,7 @@ def synthesize(alm: np.ndarray, nside: int, *, nthreads: int | None = None) -> n
     alm = np.asarray(alm, dtype=np.complex128)
     single = alm.ndim == 1
     alm = np.atleast_2d(alm)
-    lmax = _lmax_of(alm.shape[-1])
+    lmax = lmax_of_alm(alm.shape[-1])
     info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
     nth = n_threads(nthreads)
     maps = np.empty((alm.shape[0], 12 * nside * nside))
@@ -109,13 +94,6 @@ def synthesize(alm: np.ndarray, nside: int, *, nthreads: int | None = None) -> n
     elif alm.shape[0] != 1:
         raise InputError(f"alm must have 1 (T) or 3 (T, E, B) rows, got {alm.shape[0]}")
     return maps[0] if single else maps
-
-
-def _lmax_of(nalm: int) -> int:
-    lmax = int((math.sqrt(8 * nalm + 1) - 3) / 2 + 0.5)
-    if (lmax + 1) * (lmax + 2) // 2 != nalm:
-        raise InputError(f"alm length {nalm} is not (lmax+1)(lmax+2)/2")
-    return lmax
 
 
 def simulate_sky(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: int | None = None,
@@ -171,7 +149,7 @@ def simulate_sky(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: i
     rng = np.random.default_rng(rng)
 
     chol = _cholesky3(spectra, lmax)
-    ell = alm_ell(lmax)
+    ell = hp.Alm.getlm(lmax)[0]
     alm = np.empty((3, ell.size), dtype=np.complex128)
     z = [_gaussian_alm(rng, lmax) for _ in range(3)]
     alm[0] = chol[0][ell] * z[0]

@@ -7,13 +7,10 @@ from typing import Any
 import healpy as hp
 import numpy as np
 
+from .conventions import POLARIZATION_CONVENTION
 from .errors import InputError, nside_from_npix
 
-__all__ = ["Sky", "POLARIZATION_CONVENTION"]
-
-#: Polarisation convention of every Sky: HEALPix/COSMO (the Planck and healpy default).
-#: IAU differs by the sign of U.
-POLARIZATION_CONVENTION = "COSMO"
+__all__ = ["Sky", "POLARIZATION_CONVENTION", "sky_fingerprint"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -86,6 +83,18 @@ class Sky:
         return None if self.alm is None else hp.Alm.getlmax(self.alm.shape[1])
 
     @property
+    def has_polarization(self) -> bool:
+        """True when the sky carries polarisation: non-zero E/B a_lm or Q/U maps.
+
+        ``meta["has_pol"] = False`` (a temperature-only file) overrides both.
+        """
+        if self.meta.get("has_pol") is False:
+            return False
+        if self.alm is not None and np.any(self.alm[1:] != 0):
+            return True
+        return bool(np.any(self.maps[1:] != 0))
+
+    @property
     def T(self) -> np.ndarray:
         return self.maps[0]
 
@@ -133,3 +142,13 @@ class Sky:
             f"Sky(nside={self.nside}, fwhm={np.degrees(self.fwhm) * 60:.2f} arcmin, "
             f"lmax={self.lmax}, mask={masked}, meta={self.meta!r})"
         )
+
+
+def sky_fingerprint(sky: Sky) -> str:
+    """A short hash identifying a sky's maps (used to match catalogues and stacks to skies)."""
+    import hashlib
+
+    step = max(sky.npix // 4096, 1)
+    h = hashlib.sha1(np.ascontiguousarray(sky.maps[:, ::step]).tobytes())
+    h.update(str(sky.nside).encode())
+    return h.hexdigest()[:16]

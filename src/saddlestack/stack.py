@@ -53,18 +53,16 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_path
-from .critical import CriticalPoints, sky_fingerprint
+from .conventions import CENTRE_EPS, RADIAL_SIGN, check_radial_sign, radial_stokes
+from .critical import CriticalPoints
 from .errors import InputError, check_choice
-from .sims import n_threads
-from .sky import Sky
+from .sky import Sky, sky_fingerprint
+from .threads import n_threads
 
 __all__ = ["Stack", "stack", "radial_stokes", "RADIAL_SIGN", "FIELDS", "ORIENTATIONS", "METHODS"]
 
 log = logging.getLogger(__name__)
 
-#: Sign convention of the radial Stokes parameters: +1 means Q_r > 0 for radial polarisation
-#: (the paper's; Kamionkowski et al. 1997), −1 tangential-positive (WMAP 2011).
-RADIAL_SIGN = +1
 
 #: Fields that can be stacked. E and B are the scalar (spin-0) E/B maps.
 FIELDS = ("T", "Q", "U", "Qr", "Ur", "E", "B")
@@ -76,39 +74,8 @@ MIN_SIZE = math.radians(0.1)
 MAX_SIZE = math.radians(20.0)
 MIN_NPIX = 8
 MAX_NPIX = 4096
-_CENTRE_EPS = 1e-9       # radians; same as _stack_kernels.CENTRE_EPS
 _EXACT_EPSILON = 1e-10   # ducc0 synthesis_general accuracy of the exact sampler
 _EXACT_CHUNK = 1 << 21   # samples per synthesis_general call
-
-
-def radial_stokes(q, u, psi, sign: int = RADIAL_SIGN):
-    """Radial Stokes parameters (µK) from patch-frame Q, U (µK) at azimuth ψ (radians).
-
-    Q_r + iU_r = sign · (Q + iU) e^{−2iψ}; with ``sign = +1`` (:data:`RADIAL_SIGN`) Q_r > 0
-    is radial and Q_r < 0 tangential polarisation about the patch centre, U_r the same
-    pattern rotated by 45°. ``sign = −1`` is the tangential-positive convention.
-
-    Parameters
-    ----------
-    q, u : array_like
-        Stokes parameters in the patch frame (COSMO), µK.
-    psi : array_like
-        Azimuth from the patch x-axis towards its y-axis, radians.
-    sign : {+1, −1}
-
-    Returns
-    -------
-    qr, ur : ndarray
-    """
-    sign = _check_sign(sign)
-    p = (np.asarray(q) + 1j * np.asarray(u)) * np.exp(-2j * np.asarray(psi))
-    return sign * p.real, sign * p.imag
-
-
-def _check_sign(sign) -> int:
-    if sign not in (1, -1):
-        raise InputError(f"radial_sign must be +1 or -1, got {sign!r}")
-    return int(sign)
 
 
 @dataclass(frozen=True, eq=False)
@@ -330,7 +297,7 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
     if int(oversample) != oversample or oversample < 1 or oversample > 16:
         raise InputError(f"oversample must be an integer in 1..16, got {oversample!r}")
     oversample = int(oversample)
-    radial_sign = _check_sign(radial_sign)
+    radial_sign = check_radial_sign(radial_sign)
     orientation = _check_orientation(oriented, orientation)
     if min_coverage is not None:
         min_coverage = float(min_coverage)
@@ -346,7 +313,7 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
             "fwhm": float(sky.fwhm), "radial_sign": radial_sign, "fields": list(fields),
             "sky": fingerprint, "nside": sky.nside, "masked": usable is not None,
             "min_coverage": min_coverage, "n_input": len(points),
-            "radial_centre": f"samples within {_CENTRE_EPS:g} rad of the centre add Qr = Ur = 0"}
+            "radial_centre": f"samples within {CENTRE_EPS:g} rad of the centre add Qr = Ur = 0"}
     centres = _bin_centres(size, npix)
     if len(points) == 0:
         warnings.warn("stack: the point selection is empty; returning an all-zero stack with n_points=0",
@@ -391,14 +358,6 @@ def _check_grid(size, npix):
     return size, int(npix)
 
 
-def _has_pol(sky: Sky) -> bool:
-    if sky.meta.get("has_pol") is False:
-        return False
-    if sky.alm is not None and np.any(sky.alm[1:] != 0):
-        return True
-    return bool(np.any(sky.maps[1:] != 0))
-
-
 def _check_fields(fields, sky: Sky) -> tuple[str, ...]:
     if isinstance(fields, str):
         fields = (fields,)
@@ -410,7 +369,7 @@ def _check_fields(fields, sky: Sky) -> tuple[str, ...]:
     if len(set(fields)) != len(fields):
         raise InputError(f"fields has duplicates: {fields}")
     pol = [f for f in fields if f in POL_FIELDS]
-    if pol and not _has_pol(sky):
+    if pol and not sky.has_polarization:
         raise InputError(f"fields {pol} need polarisation, but this sky is temperature-only (Q = U = 0)")
     return fields
 
@@ -611,14 +570,14 @@ def _sample_geometry(theta0, phi0, angle, xs, ys):
     # A sample at the centre is p₀ itself; there Q, U must be synthesised in the frame of
     # p₀'s own (θ₀, φ₀), the frame in which β = angle. At θ₀ = 0, n = (0, 0, 1) exactly and
     # atan2 returns φ = 0 whatever φ₀, which would rotate the central Q, U by 2φ₀.
-    at_centre = np.broadcast_to((w < _CENTRE_EPS)[None, :], theta.shape)
+    at_centre = np.broadcast_to((w < CENTRE_EPS)[None, :], theta.shape)
     theta = np.where(at_centre, np.broadcast_to(theta0[:, None], theta.shape), theta)
     phi = np.where(at_centre, np.broadcast_to(np.mod(phi0, 2 * math.pi)[:, None], phi.shape), phi)
     st, ct, sp, cp = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
     # A + iB ∝ direction of the geodesic leaving p₀ at n, in n's (e_θ, e_φ) frame
     aa = -(p0[..., 0] * ct * cp + p0[..., 1] * ct * sp - p0[..., 2] * st)
     bb = -(-p0[..., 0] * sp + p0[..., 1] * cp)
-    centre = (w < _CENTRE_EPS)[None, :] | (aa * aa + bb * bb < _CENTRE_EPS**2)
+    centre = (w < CENTRE_EPS)[None, :] | (aa * aa + bb * bb < CENTRE_EPS**2)
     ab = np.where(centre, 1.0, aa - 1j * bb)
     rot_g = ab * ab / np.abs(ab) ** 2                     # e^{-2iγ}
     e2psi = np.where(w > 0, (xs + 1j * ys) / np.where(w > 0, w, 1.0), 1.0) ** 2  # e^{2iψ}

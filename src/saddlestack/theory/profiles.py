@@ -116,6 +116,7 @@ from typing import Any
 import numpy as np
 from scipy import integrate, special
 
+from ..conventions import CENTRE_EPS
 from ..errors import InputError, check_choice
 from ..spectra import Spectra, beam_window
 from .points import KINDS, HessianMoments, point_counts
@@ -442,7 +443,7 @@ def model_stack(spectra: Spectra, x, y, *, kind: str = "saddle", oriented: bool 
     biases = profile_biases(spectra, kind=kind, fwhm=fwhm, field=field, lmax=lmax, nu_min=nu_min,
                             nu_max=nu_max, pixwin_nside=pixwin_nside, flat=flat)
     out = _profile(spectra, r, psi, biases, fields, fwhm, pixwin_nside, oriented=bool(oriented))
-    centre = r < 1e-9
+    centre = r < CENTRE_EPS
     if centre.any():
         for name in ("Qr", "Ur"):
             if name in out:
