@@ -1,12 +1,14 @@
-"""The ``saddlestack`` command line: ``simulate``, ``info``, ``points`` and ``run``.
+"""The ``saddlestack`` command line: ``simulate``, ``info``, ``points``, ``stack`` and ``run``.
 
-Angles are given in arcmin or degrees here and converted to radians for the library.
+Angles are given in arcmin or degrees here. Every command checks all of its arguments before
+any expensive step, in the units typed, and only then converts them to radians for the library.
 """
 from __future__ import annotations
 
 import argparse
 import logging
 import math
+import signal
 import sys
 
 import numpy as np
@@ -15,19 +17,56 @@ from .errors import InputError
 
 log = logging.getLogger("saddlestack")
 
+EXIT_CODES = """exit status:
+  0  success
+  1  failure during the run (the output folder keeps its completed files and a FAILED marker)
+  2  bad input: an argument, a file or a setting was refused before any work was done"""
+
+ARCMIN = 180 * 60 / math.pi
+DEG = 180 / math.pi
+#: How each validated setting is spelled and scaled on the command line (for error messages).
+OPTIONS = {"fwhm": ("--fwhm-arcmin", ARCMIN, "arcmin"), "alpha": ("--alpha-deg", DEG, "deg"),
+           "size": ("--size-deg", DEG, "deg"), "pol_noise": ("--pol-noise", 1.0, "µK·arcmin"),
+           "nside": ("--nside", 1.0, ""), "lmax": ("--lmax", 1.0, ""), "npix": ("--npix", 1.0, ""),
+           "seed": ("--seed", 1.0, ""), "sky": ("--sky", 1.0, ""), "out": ("--out", 1.0, "")}
+#: Options of ``run`` that describe a simulation (refused together with --sky).
+SIMULATION_OPTIONS = {"mode": "--mode", "nside": "--nside", "fwhm_arcmin": "--fwhm-arcmin", "seed": "--seed",
+                      "alpha_deg": "--alpha-deg", "pol_noise": "--pol-noise", "lmax": "--lmax"}
+
+
+class Terminated(BaseException):
+    """Raised in the main thread when the process receives SIGTERM.
+
+    A BaseException, like KeyboardInterrupt, so that no ``except Exception`` on the way
+    (numba's cache loader has one) can swallow it.
+    """
+
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="saddlestack", description=(
+    from . import __version__
+
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                        help="only print errors and the final summary (no progress bars, no log)")
+    common.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                        help="debug logging")
+    p = argparse.ArgumentParser(prog="saddlestack", parents=[common], epilog=EXIT_CODES,
+                                formatter_class=argparse.RawDescriptionHelpFormatter, description=(
         "Saddle points, extrema and oriented stacks of CMB maps (Jow et al., 'Taller in the saddle')."))
-    p.add_argument("-q", "--quiet", action="store_true", help="only print errors and the final summary")
+    p.add_argument("--version", action="version", version=f"saddlestack {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
-    sim = sub.add_parser("simulate", help="simulate a Gaussian T, Q, U sky from CAMB spectra")
+    def command(name, **kw):
+        return sub.add_parser(name, parents=[common], epilog=EXIT_CODES,
+                              formatter_class=argparse.RawDescriptionHelpFormatter, **kw)
+
+    sim = command("simulate", help="simulate a Gaussian T, Q, U sky from CAMB spectra")
     sim.add_argument("--mode", default="scalar", choices=["scalar", "vector", "tensor"])
     sim.add_argument("--nside", type=int, default=1024)
     sim.add_argument("--fwhm-arcmin", type=float, default=10.0, help="Gaussian beam FWHM [arcmin]")
     sim.add_argument("--seed", type=int, default=None)
-    sim.add_argument("--lmax", type=int, default=None, help="band limit (default min(3 nside - 1, 3000))")
+    sim.add_argument("--lmax", type=int, default=None,
+                     help="band limit (default: first ℓ where the beam's b_ℓ² < 1e-6, at most 3 nside - 1)")
     sim.add_argument("--alpha-deg", type=float, default=0.0, help="birefringence angle [deg]")
     sim.add_argument("--pol-noise", type=float, default=0.0, help="white Q/U noise [µK arcmin]")
     sim.add_argument("--r", type=float, default=0.1, help="tensor-to-scalar ratio (tensor mode)")
@@ -35,7 +74,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--pixwin", action="store_true", help="apply the HEALPix pixel window")
     sim.add_argument("--out", required=True, help="output FITS file")
 
-    pts = sub.add_parser("points", help="find saddles, maxima and minima of a sky")
+    pts = command("points", help="find saddles, maxima and minima of a sky")
     pts.add_argument("sky", help="sky FITS file (saddlestack or healpy layout)")
     pts.add_argument("--field", default="T", choices=["T", "E", "B"])
     pts.add_argument("--method", default="gradient", choices=["gradient", "neighbour"])
@@ -46,7 +85,7 @@ def _parser() -> argparse.ArgumentParser:
     pts.add_argument("--nu-max", type=float, default=None)
     pts.add_argument("--out", required=True, help="output catalogue (FITS table)")
 
-    stk = sub.add_parser("stack", help="stack a sky around the points of a catalogue")
+    stk = command("stack", help="stack a sky around the points of a catalogue")
     stk.add_argument("sky", help="sky FITS file")
     stk.add_argument("points", help="catalogue written by 'saddlestack points' on this sky")
     stk.add_argument("--kind", default="saddle", choices=["saddle", "max", "min", "extrema", "all"],
@@ -57,25 +96,27 @@ def _parser() -> argparse.ArgumentParser:
     stk.add_argument("--fields", default="T,Q,U,Qr,Ur", help="comma-separated, from T,Q,U,Qr,Ur,E,B")
     stk.add_argument("--method", default="auto", choices=["auto", "pixel", "exact"])
     stk.add_argument("--mask", default=None, help="HEALPix mask FITS (1 = usable)")
-    stk.add_argument("--min-coverage", type=float, default=None, help="drop points whose patch is less usable")
+    stk.add_argument("--min-patch-usable", type=float, default=None,
+                     help="drop points whose patch has a smaller usable pixel fraction (0..1)")
     stk.add_argument("--tangential-positive", action="store_true",
                      help="Qr > 0 for tangential polarisation (WMAP 2011) instead of radial (the paper)")
     stk.add_argument("--seed", type=int, default=0, help="random orientations (with --unoriented)")
     stk.add_argument("--out", required=True, help="output stack (multi-extension FITS)")
     stk.add_argument("--png", default=None, help="also draw the stack into this PNG")
 
-    info = sub.add_parser("info", help="describe a sky FITS file")
+    info = command("info", help="describe a sky FITS file")
     info.add_argument("path")
 
-    run = sub.add_parser("run", help="run the main job (default: the paper's simulated scalar sky)")
-    run.add_argument("--out", default="saddlestack-out", help="output directory")
-    run.add_argument("--mode", default="scalar", choices=["scalar", "vector", "tensor"])
-    run.add_argument("--nside", type=int, default=1024)
-    run.add_argument("--fwhm-arcmin", type=float, default=10.0)
-    run.add_argument("--seed", type=int, default=42)
-    run.add_argument("--alpha-deg", type=float, default=0.0)
-    run.add_argument("--pol-noise", type=float, default=0.0)
-    run.add_argument("--lmax", type=int, default=None)
+    run = command("run", help="run the main job (default: the paper's simulated scalar sky)")
+    run.add_argument("--out", default="saddlestack-out", help="output directory (made once the arguments are checked)")
+    run.add_argument("--mode", default=None, choices=["scalar", "vector", "tensor"], help="default scalar")
+    run.add_argument("--nside", type=int, default=None, help="default 1024")
+    run.add_argument("--fwhm-arcmin", type=float, default=None, help="Gaussian beam FWHM [arcmin], default 10")
+    run.add_argument("--seed", type=int, default=None, help="default 42")
+    run.add_argument("--alpha-deg", type=float, default=None, help="birefringence angle [deg], default 0")
+    run.add_argument("--pol-noise", type=float, default=None, help="white Q/U noise [µK arcmin], default 0")
+    run.add_argument("--lmax", type=int, default=None,
+                     help="band limit (default: first ℓ where the beam's b_ℓ² < 1e-6, at most 3 nside - 1)")
     run.add_argument("--sky", default=None, help="use this sky FITS instead of simulating")
     run.add_argument("--field", default="T", choices=["T", "E"], help="stack on critical points of this field")
     run.add_argument("--grid", action="store_true",
@@ -86,14 +127,29 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _simulate(args) -> int:
-    from .sims import simulate_sky
-    from .spectra import camb_spectra
+def _checked(fn, **kw):
+    """Call a validator of :mod:`saddlestack.pipeline`; say a refusal in the CLI's units."""
+    from .pipeline import ConfigError
 
-    lmax = args.lmax if args.lmax is not None else min(3 * args.nside - 1, 3000)
+    try:
+        return fn(**kw)
+    except ConfigError as exc:
+        option, scale, unit = OPTIONS.get(exc.param, (exc.param, 1.0, ""))
+        raise InputError(exc.render(option, scale, unit)) from None
+
+
+def _simulate(args) -> int:
+    from .pipeline import check_simulation
+    from .sims import simulate_sky
+    from .spectra import camb_spectra, default_lmax
+
+    fwhm = args.fwhm_arcmin / ARCMIN
+    _checked(check_simulation, nside=args.nside, fwhm=fwhm, alpha=args.alpha_deg / DEG, pol_noise=args.pol_noise,
+             seed=args.seed, lmax=args.lmax)
+    lmax = args.lmax if args.lmax is not None else default_lmax(fwhm, args.nside)[0]
     spec = camb_spectra(args.mode, lmax=max(lmax, 2), lensed=not args.unlensed, r=args.r)
-    sky = simulate_sky(spec, args.nside, fwhm=math.radians(args.fwhm_arcmin / 60), rng=args.seed, lmax=lmax,
-                       alpha=math.radians(args.alpha_deg), pol_noise=args.pol_noise, pixwin=args.pixwin)
+    sky = simulate_sky(spec, args.nside, fwhm=fwhm, rng=args.seed, lmax=lmax,
+                       alpha=args.alpha_deg / DEG, pol_noise=args.pol_noise, pixwin=args.pixwin)
     sky.write(args.out)
     print(f"wrote {args.out}: {sky!r}")
     return 0
@@ -105,11 +161,18 @@ def _points(args) -> int:
     from .io import read_mask, read_sky
     from .spectra import camb_spectra
 
+    from .io import inspect_sky_file
+
+    if args.exhaustive and not args.refine:
+        raise InputError("--exhaustive only applies with --refine")
+    if args.nu_min is not None and args.nu_max is not None and args.nu_min > args.nu_max:
+        raise InputError(f"--nu-min {args.nu_min} is above --nu-max {args.nu_max}: no point can pass")
+    info = inspect_sky_file(args.sky)
+    if args.field != "T" and not info.has_pol:
+        raise InputError(f"--field {args.field}: {args.sky} is temperature-only")
     sky = read_sky(args.sky)
     mask = read_mask(args.mask, sky.nside) if args.mask else None
     refine = ("exhaustive" if args.exhaustive else True) if args.refine else False
-    if args.exhaustive and not args.refine:
-        raise InputError("--exhaustive only applies with --refine")
     points = find_critical_points(sky, field=args.field, method=args.method, refine=refine, mask=mask,
                                   nu_min=args.nu_min, nu_max=args.nu_max)
     points.save(args.out)
@@ -137,19 +200,24 @@ def _points(args) -> int:
 
 def _stack(args) -> int:
     from .critical import CriticalPoints
-    from .io import read_mask, read_sky
+    from .io import inspect_sky_file, read_mask, read_sky
+    from .pipeline import check_patch
     from .stack import stack
 
+    info = inspect_sky_file(args.sky)
+    _checked(check_patch, size=args.size_deg / DEG, npix=args.npix, nside=info.nside)
+    if args.min_patch_usable is not None and not 0 <= args.min_patch_usable <= 1:
+        raise InputError(f"--min-patch-usable {args.min_patch_usable}: a usable fraction must be in 0..1")
     sky = read_sky(args.sky)
     points = CriticalPoints.load(args.points)
     if args.kind != "all":
         points = points.select(args.kind)
     mask = read_mask(args.mask, sky.nside) if args.mask else None
     fields = tuple(f.strip() for f in args.fields.split(",") if f.strip())
-    result = stack(sky, points, size=math.radians(args.size_deg), npix=args.npix, oriented=not args.unoriented,
+    result = stack(sky, points, size=args.size_deg / DEG, npix=args.npix, oriented=not args.unoriented,
                    orientation="random" if args.unoriented else None, rng=args.seed, fields=fields,
-                   method=args.method, mask=mask, min_coverage=args.min_coverage,
-                   radial_sign=-1 if args.tangential_positive else 1, progress=not args.quiet)
+                   method=args.method, mask=mask, min_coverage=args.min_patch_usable,
+                   radial_sign=-1 if args.tangential_positive else 1, progress=_progress(args))
     result.save(args.out)
     print(f"wrote {args.out}: {result!r}")
     if args.png:
@@ -174,18 +242,36 @@ def _info(args) -> int:
     return 0
 
 
+def _progress(args) -> bool:
+    """Progress bars only on a terminal, and never with --quiet (a log file gets no \\r updates)."""
+    return not args.quiet and sys.stderr.isatty()
+
+
 def _run(args) -> int:
     from .pipeline import RunConfig, run_pipeline
 
-    config = RunConfig(out=args.out, mode=args.mode, nside=args.nside, fwhm_arcmin=args.fwhm_arcmin,
-                       seed=args.seed, alpha_deg=args.alpha_deg, pol_noise=args.pol_noise, lmax=args.lmax,
-                       sky=args.sky, field=args.field, refine=not args.grid, size_deg=args.size_deg,
-                       npix=args.npix, progress=not args.quiet)
+    typed = {name: getattr(args, name) for name in SIMULATION_OPTIONS if getattr(args, name) is not None}
+    if args.sky is not None and typed:
+        names = ", ".join(SIMULATION_OPTIONS[n] for n in typed)
+        raise InputError(f"--sky {args.sky}: {names} {'describes' if len(typed) == 1 else 'describe'} a "
+                         "simulation and cannot be used with a sky file")
+
+    def given(name, default, scale=1.0):  # ``default`` in the option's own unit
+        value = getattr(args, name)
+        value = default if value is None else value
+        return value if value is None or scale == 1.0 else value / scale
+
+    config = _checked(RunConfig, out=args.out, mode=given("mode", "scalar"), nside=given("nside", 1024),
+                      fwhm=given("fwhm_arcmin", 10.0, ARCMIN), seed=given("seed", 42),
+                      alpha=given("alpha_deg", 0.0, DEG), pol_noise=given("pol_noise", 0.0), lmax=args.lmax,
+                      sky=args.sky, field=args.field, refine=not args.grid, size=given("size_deg", None, DEG),
+                      npix=args.npix, progress=_progress(args))
     summary = run_pipeline(config)
-    sky, pts = summary["sky"], summary["points"]
+    sky, pts, band = summary["sky"], summary["points"], summary["band_limit"]
     print(f"saddlestack run -> {config.out}/")
-    print(f"  sky: nside {sky['nside']}, fwhm {sky['fwhm_arcmin']:.1f} arcmin, lmax {sky['lmax']}, "
+    print(f"  sky: nside {sky['nside']}, fwhm {sky['fwhm_arcmin']:.1f} arcmin, "
           f"rms T {sky['rms_uK']['T']:.1f} µK, Q {sky['rms_uK']['Q']:.2f} µK, U {sky['rms_uK']['U']:.2f} µK")
+    print(f"  lmax {band['lmax']}: {band['why']}")
     print(f"  {config.field} critical points ({pts['method']}): {pts['saddle']} saddles, {pts['max']} maxima, "
           f"{pts['min']} minima (Euler {pts['euler']}); neighbour method: {pts['neighbour']['max']} hot, "
           f"{pts['neighbour']['min']} cold spots")
@@ -193,27 +279,61 @@ def _run(args) -> int:
         peaks = ", ".join(f"{f} {v:.2f}" for f, v in st["peak_abs_uK"].items())
         print(f"  stack on {kind}: {st['n_points']} points; peak |value| [µK]: {peaks}")
     for kind, res in summary["theory"].items():
-        fits = ", ".join(f"{f} {r['amplitude']:.3f}±{r['amplitude_error']:.3f} (χ²/dof {r['chi2_per_dof']:.2f})"
-                         for f, r in res.items() if isinstance(r, dict) and math.isfinite(r.get("amplitude", math.nan)))
-        print(f"  stack/theory on {kind} ({res['model']} sky): {fits}")
+        fits = []
+        for f, r in res.items():
+            if not isinstance(r, dict) or "amplitude" not in r:
+                continue
+            if r["amplitude"] is None:
+                fits.append(f"{f} not fitted: {r['not_fitted']}")
+            else:
+                fits.append(f"{f} {r['amplitude']:.3f}±{r['amplitude_error']:.3f} (χ²/dof {r['chi2_per_dof']:.2f})")
+        print(f"  stack/theory on {kind} ({res['model']} sky): {', '.join(fits)}")
     print("  (amplitude of stack = A x model; errors and χ² from the diagonal rms/hits covariance: indicative)")
     print("  timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in summary["timings_s"].items()))
     print("  outputs: " + ", ".join(summary["outputs"]))
     return 0
 
 
+def _terminate(signum, frame):
+    raise Terminated(f"terminated by {signal.Signals(signum).name}")
+
+
 def main(argv=None) -> int:
-    """Entry point; returns the exit status (2 for bad input, with the reason on stderr)."""
-    args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
-                        format="%(levelname)s %(name)s: %(message)s")
+    """Entry point; returns the exit status: 0 ok, 2 bad input, 1 failure during the run.
+
+    Errors are one line on stderr (the traceback only with ``-v``).
+    """
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exc:  # --help, --version (0) or an argparse usage error (2)
+        return int(exc.code or 0)
+    args.quiet = getattr(args, "quiet", False)
+    args.verbose = getattr(args, "verbose", False)
+    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", force=True)
     handlers = {"simulate": _simulate, "info": _info, "run": _run, "points": _points,
                 "stack": _stack}
+    previous = signal.signal(signal.SIGTERM, _terminate) if _main_thread() else None
     try:
         return handlers[args.command](args)
     except InputError as exc:
         print(f"saddlestack {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except (Exception, KeyboardInterrupt, Terminated) as exc:
+        step = getattr(exc, "step", None)
+        where = f" during step '{step}'" if step else ""
+        log.debug("traceback", exc_info=True)
+        print(f"saddlestack {args.command}: failed{where}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
 
 
 if __name__ == "__main__":  # pragma: no cover

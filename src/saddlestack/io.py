@@ -127,6 +127,43 @@ def read_sky(path) -> Sky:
     return Sky(maps=maps, fwhm=fwhm, mask=mask, alm=alm, meta=meta)
 
 
+@dataclass(frozen=True)
+class SkyFileInfo:
+    """What the header of a sky file says, read without touching its data."""
+
+    path: str
+    nside: int
+    nested: bool
+    has_pol: bool
+    has_alm: bool
+    lmax: int | None
+
+
+def inspect_sky_file(path) -> SkyFileInfo:
+    """Check that ``path`` is a sky :func:`read_sky` can read, from its headers only.
+
+    Raises InputError naming the problem (missing file, not FITS, no T/Q/U column, a table
+    whose size is not 12·nside², an unknown ORDERING) before any map is loaded.
+    """
+    path = Path(path)
+    with _open_fits(path, "sky file") as hdul:
+        hdr, cols = _table(hdul, 1, path)
+        nside = _nside(hdr, cols, path)
+        nest = _ordering(hdr, None, path, hint="read it with read_planck(path, nest=...)")
+        for key in _COLUMNS:
+            _find_column(cols, key, path)
+        has_alm = "ALM_TEB" in hdul
+        lmax = int(hdul["ALM_TEB"].header["LMAX"]) if has_alm and "LMAX" in hdul["ALM_TEB"].header else None
+        meta = {}
+        if "SS_META" in hdr:
+            try:
+                meta = json.loads(hdr["SS_META"])
+            except ValueError:
+                meta = {}
+    return SkyFileInfo(path=str(path), nside=nside, nested=nest, has_pol=meta.get("has_pol") is not False,
+                       has_alm=has_alm, lmax=lmax)
+
+
 def read_planck(path, *, fwhm: float | None = None, field_mask: bool = True, nest: bool | None = None,
                 mask=None, lmax: int | None = None, native_fwhm: float = PLANCK_NATIVE_FWHM,
                 unit: str | None = None) -> Sky:

@@ -212,6 +212,34 @@ def beam_window(fwhm: float, lmax: int, *, pixwin_nside: int | None = None):
     return bt, bp
 
 
+#: Default band limit of a sky: the first ℓ where the beam keeps less than this fraction of its
+#: power (b_ℓ² < 1e-6). The Hessian weights C_ℓ by ℓ⁴, so the floor sits well below where the
+#: derivatives stop feeling the beam cut; for a 10′ beam it gives ℓ = 3009 (the paper's 3000).
+BEAM_POWER_FLOOR = 1e-6
+
+
+def default_lmax(fwhm: float, nside: int, *, floor: float = BEAM_POWER_FLOOR) -> tuple[int, str]:
+    """Band limit for a sky with Gaussian beam ``fwhm`` (radians) on an ``nside`` grid.
+
+    The smallest ℓ at which b_ℓ² (``healpy.gauss_beam``) falls below ``floor``, bounded by
+    the pixel: 3·nside − 1. Returns ``(lmax, reason)``, the reason in words for summaries.
+    """
+    import healpy as hp
+
+    fwhm = check_fwhm(fwhm)
+    cap = 3 * int(nside) - 1
+    if not 0 < floor < 1:
+        raise InputError(f"floor must be in (0, 1), got {floor!r}")
+    b2 = hp.gauss_beam(fwhm, lmax=cap) ** 2 if fwhm > 0 else np.ones(cap + 1)
+    below = np.flatnonzero(b2 < floor)
+    arcmin = math.degrees(fwhm) * 60
+    if below.size == 0:
+        return cap, (f"3·nside − 1 = {cap} (the pixel): the {arcmin:.3g}′ beam keeps "
+                     f"b_ℓ² = {b2[cap]:.2g} ≥ {floor:g} there")
+    lmax = int(below[0])
+    return lmax, f"first ℓ where the {arcmin:.3g}′ beam's b_ℓ² < {floor:g} (3·nside − 1 = {cap})"
+
+
 def pixel_window(nside: int, lmax: int):
     """HEALPix pixel window (temperature, polarisation) of ``nside`` up to ``lmax``.
 
