@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 from astropy.io import fits
 
+import saddlestack as ss
 from saddlestack.errors import InputError
-from saddlestack.io import PLANCK_NATIVE_FWHM, read_planck, read_planck_halfdiff, read_sky, write_sky
+from saddlestack.io import (PIXEL_WEIGHTS_ENV, PLANCK_NATIVE_FWHM, read_planck, read_planck_halfdiff, read_points,
+                            read_sky, read_stack, write_points, write_sky, write_stack)
 from saddlestack.sky import Sky
 
 NSIDE = 64
@@ -45,8 +47,11 @@ def beamed(alm, fwhm, lmax=LMAX):
 
 
 def write_pr3(path, maps_k_nest, tmask, pmask, *, unit="K_CMB", ordering="NESTED", nside=NSIDE,
-              drop=(), extra=()):
-    """Write maps (K_CMB, NESTED, float32) in the Planck PR3 COM_CMB_IQU layout."""
+              drop=(), extra=(), polcconv="COSMO"):
+    """Write maps (K_CMB, NESTED, float32) in the Planck PR3 COM_CMB_IQU layout.
+
+    ``polcconv`` is only the header card (None leaves it out): the caller negates U for IAU.
+    """
     cols = [fits.Column(name=n, format="E", unit=unit, array=m) for n, m in
             zip(("I_STOKES", "Q_STOKES", "U_STOKES"), maps_k_nest)]
     cols += [fits.Column(name="TMASK", format="E", array=tmask.astype(np.float32)),
@@ -60,6 +65,10 @@ def write_pr3(path, maps_k_nest, tmask, pmask, *, unit="K_CMB", ordering="NESTED
                        ("BAD_DATA", hp.UNSEEN), *extra])
     if ordering is None:
         del hdr["ORDERING"]
+    if polcconv is None:
+        del hdr["POLCCONV"]
+    else:
+        hdr["POLCCONV"] = polcconv
     fits.HDUList([fits.PrimaryHDU(), fits.BinTableHDU.from_columns(cols, header=hdr)]).writeto(path)
     return path
 
@@ -139,7 +148,8 @@ def test_read_sky_plain_healpy_file(tmp_path):
     back = read_sky(path)
     np.testing.assert_array_equal(back.maps, sky.maps)
     assert back.fwhm == 0 and back.alm is None and back.mask is None
-    assert back.meta == {"source": str(path)}
+    # healpy writes no POLCCONV: COSMO is assumed, and meta says so
+    assert back.meta == {"source": str(path), "polcconv_in": "COSMO (assumed)", "polcconv": "COSMO"}
 
 
 def test_write_overwrite_false_refuses(tmp_path):
@@ -174,6 +184,204 @@ def test_unserialisable_meta_raises_before_writing(tmp_path):
     assert os.listdir(tmp_path) == []
 
 
+# -- polarisation convention of input files ---------------------------------------------
+def iau_copy(src, dst, *, polcconv="IAU", negate_u=True):
+    """A copy of the FITS file ``src`` with U negated in HDU1 and POLCCONV set (None: removed)."""
+    with fits.open(src) as hdul:
+        hdu = hdul[1]
+        name = next(n for n in hdu.columns.names if n.upper() in ("U_STOKES", "U_POLARISATION"))
+        if negate_u:
+            u = hdu.data[name]
+            hdu.data[name] = np.where(u == hp.UNSEEN, u, -u)  # a bad pixel stays UNSEEN
+        if polcconv is None:
+            del hdu.header["POLCCONV"]
+        else:
+            hdu.header["POLCCONV"] = polcconv
+        hdul.writeto(dst)
+    return dst
+
+
+def test_iau_sky_file_reads_as_the_cosmo_one(tmp_path):
+    rng = np.random.default_rng(11)
+    nside, lmax = 32, 40  # lmax < 2 nside: healpy's map2alm (iter=3) recovers the alm to ~1e-7
+    alm = beamed(gauss_alm(rng, lmax), np.radians(2.0), lmax)
+    maps = hp.alm2map(alm, nside, lmax=lmax, pol=True)
+    maps[:, 7] = hp.UNSEEN  # a masked bad pixel must stay bad through the conversion
+    mask = np.ones(maps.shape[1], bool)
+    mask[7] = False
+    sky = Sky(maps=maps, fwhm=np.radians(2.0), mask=mask, alm=alm, meta={"seed": 11})
+    cosmo = tmp_path / "cosmo.fits"
+    write_sky(sky, cosmo)
+    iau = iau_copy(cosmo, tmp_path / "iau.fits")
+    np.testing.assert_array_equal(hp.read_map(iau, field=2)[8:], -maps[2, 8:])  # U really is flipped
+    a, b = read_sky(cosmo), read_sky(iau)
+    np.testing.assert_array_equal(b.maps, a.maps)
+    np.testing.assert_array_equal(b.alm, a.alm)
+    np.testing.assert_array_equal(b.mask, a.mask)
+    assert b.fwhm == a.fwhm and b.maps[2, 7] == hp.UNSEEN
+    assert a.meta == {"seed": 11}  # a COSMO saddlestack file comes back exactly as written
+    assert b.meta == {"seed": 11, "polcconv_in": "IAU", "polcconv": "COSMO"}
+    # The kept E/B a_lm belong to the converted maps: healpy's own analysis of them gives the
+    # same coefficients (max error 1e-7 of the largest; 1e-5 allows for the quadrature), while
+    # analysing the IAU maps as they are stored gives O(1) errors (measured 1.4), so a missing
+    # or doubled flip cannot pass.
+    good = np.where(b.maps == hp.UNSEEN, 0.0, b.maps)
+    good[:, 7] = hp.alm2map(alm, nside, lmax=lmax, pol=True)[:, 7]
+    err = np.abs(hp.map2alm(good, lmax=lmax, iter=3, pol=True) - b.alm).max(axis=1) / np.abs(b.alm).max(axis=1)
+    assert np.all(err < 1e-5), err
+    as_stored = good * np.array([[1], [1], [-1]])
+    wrong = np.abs(hp.map2alm(as_stored, lmax=lmax, iter=3, pol=True) - b.alm)[1:].max() / np.abs(b.alm[1:]).max()
+    assert wrong > 0.1
+
+
+def test_iau_planck_file_reads_as_the_cosmo_one(pr3, tmp_path):
+    iau = iau_copy(pr3["path"], tmp_path / "COM_CMB_IQU-smica_64_R3.00_full.fits")
+    a, b = read_planck(pr3["path"]), read_planck(iau)
+    np.testing.assert_array_equal(b.maps, a.maps)
+    np.testing.assert_array_equal(b.mask, a.mask)
+    assert b.meta["polcconv_in"] == "IAU" and b.meta["polcconv"] == "COSMO"
+    assert {k: v for k, v in b.meta.items() if k not in ("polcconv_in", "source")} == \
+        {k: v for k, v in a.meta.items() if k not in ("polcconv_in", "source")}
+    # U is flipped before the harmonic transform: the re-smoothed a_lm are identical
+    smooth = [read_planck(p, fwhm=30 * ARCMIN, lmax=LMAX) for p in (pr3["path"], iau)]
+    np.testing.assert_array_equal(smooth[1].alm, smooth[0].alm)
+    # a half-difference of a COSMO and an IAU half is that of two COSMO halves
+    both = read_planck_halfdiff(pr3["path"], pr3["path"])
+    mixed = read_planck_halfdiff(pr3["path"], iau)
+    np.testing.assert_array_equal(mixed.maps, both.maps)
+    assert mixed.meta["polcconv_in"] == ["COSMO", "IAU"] and both.meta["polcconv_in"] == "COSMO"
+
+
+def test_missing_polcconv_is_assumed_cosmo(pr3, tmp_path):
+    plain = iau_copy(pr3["path"], tmp_path / "nopolcconv.fits", polcconv=None, negate_u=False)
+    sky = read_planck(plain)
+    np.testing.assert_array_equal(sky.maps, read_planck(pr3["path"]).maps)
+    assert sky.meta["polcconv_in"] == "COSMO (assumed)" and sky.meta["polcconv"] == "COSMO"
+
+
+@pytest.mark.parametrize("reader", [read_sky, read_planck])
+def test_unknown_polcconv_is_an_error(pr3, tmp_path, reader):
+    odd = iau_copy(pr3["path"], tmp_path / "odd.fits", polcconv="HEALPIX", negate_u=False)
+    with pytest.raises(InputError, match="odd.fits: unknown POLCCONV 'HEALPIX' .expected COSMO or IAU"):
+        reader(odd)
+
+
+# -- persistence of catalogues and stacks: one meta serialiser ------------------------------
+AWKWARD_META = {
+    "unit": "µK", "greek": "ν ≥ 2σ, ψ ∈ [0, π)", "lines": "first line\nsecond\ttabbed\r\x00end",
+    "quote": "it's a&b  ", "ends_with_amp": "a&", "backslash": "C:\\dir\\'x'",
+    "long": "µ'&\n" * 400 + "tail", "nested": {"a": {"b": [1, None, True, 2.5e-300, "x&y"]}, "empty": {}},
+    "none": None, "np_float": np.float64(0.1) + np.float64(0.2), "np_f32": np.float32(0.1),
+    "np_int": np.int64(-7), "np_bool": np.bool_(True), "list": [np.int32(3), np.float64(-0.0)],
+}
+
+
+def assert_meta_round_trip(back: dict):
+    assert back == AWKWARD_META
+    # numpy scalars come back as the Python numbers they equal
+    assert type(back["np_float"]) is float and back["np_float"] == 0.30000000000000004
+    assert type(back["np_f32"]) is float and type(back["np_int"]) is int and back["np_bool"] is True
+    assert back["long"] == AWKWARD_META["long"] and back["nested"]["a"]["b"][1] is None
+
+
+def assert_printable_cards(path):
+    """Every header card of the file is printable ASCII, and the meta card has no ' or &."""
+    with fits.open(path) as hdul:
+        for hdu in hdul:
+            text = hdu.header.tostring()
+            assert all(32 <= ord(c) < 127 for c in text)
+            if "SS_META" in hdu.header:
+                assert not set("'&µ\n") & set(hdu.header["SS_META"])
+
+
+def small_points(meta, *, converged=True):
+    rng = np.random.default_rng(5)
+    n = 7
+    return ss.CriticalPoints(
+        theta=rng.uniform(0, np.pi, n), phi=rng.uniform(0, 2 * np.pi, n),
+        kind=np.array(["saddle", "max", "min", "saddle", "max", "min", "saddle"]), pix=rng.integers(0, 3072, n),
+        value=rng.normal(size=n), nu=rng.normal(size=n), grad2=rng.random(n), hessian=rng.normal(size=(n, 3)),
+        eigenvalues=rng.normal(size=(n, 2)), angle=rng.uniform(0, np.pi, n), laplacian=rng.normal(size=n),
+        converged=rng.random(n) > 0.5 if converged else None, meta=meta)
+
+
+def small_stack(meta):
+    rng = np.random.default_rng(6)
+    size, npix = np.radians(3.0), 6
+    centres = -0.5 * size + size / npix * (np.arange(npix) + 0.5)  # bin centres of a patch of side size
+    images = {f: rng.normal(size=(npix, npix)) for f in ("T", "Qr", "Ur")}
+    return ss.Stack(images=images, x=centres, y=centres.copy(), hits=rng.integers(0, 50, (npix, npix)),
+                    n_points=12, meta=dict(meta, size=size))
+
+
+def test_sky_meta_round_trip(tmp_path):
+    sky = Sky(maps=np.zeros((3, 12 * 4**2)), meta=AWKWARD_META)
+    write_sky(sky, tmp_path / "s.fits")
+    assert_meta_round_trip(read_sky(tmp_path / "s.fits").meta)
+    assert_printable_cards(tmp_path / "s.fits")
+
+
+@pytest.mark.parametrize("converged", [True, False])
+def test_points_round_trip(tmp_path, converged):
+    pts = small_points(AWKWARD_META, converged=converged)
+    write_points(pts, tmp_path / "p.fits")
+    back = ss.CriticalPoints(**read_points(tmp_path / "p.fits"))
+    pts.save(tmp_path / "m.fits")  # the method is the same writer
+    via_method = ss.CriticalPoints.load(tmp_path / "m.fits")
+    for got in (back, via_method):
+        for name in ("theta", "phi", "kind", "pix", "value", "nu", "grad2", "hessian", "eigenvalues", "angle",
+                     "laplacian", "converged"):
+            want = getattr(pts, name)
+            if want is None:
+                assert getattr(got, name) is None
+            else:
+                np.testing.assert_array_equal(getattr(got, name), want)  # float64 in FITS: bit-exact
+        assert_meta_round_trip(got.meta)
+    assert_printable_cards(tmp_path / "p.fits")
+    empty = pts[np.zeros(len(pts), bool)]
+    empty.save(tmp_path / "e.fits")
+    assert len(ss.CriticalPoints.load(tmp_path / "e.fits")) == 0
+
+
+def test_stack_round_trip(tmp_path):
+    st = small_stack(AWKWARD_META)
+    write_stack(st, tmp_path / "s.fits")
+    raw = read_stack(tmp_path / "s.fits")
+    assert list(raw["images"]) == ["T", "Qr", "Ur"] and raw["npix"] == 6 and raw["size"] == st.meta["size"]
+    st.save(tmp_path / "m.fits")
+    back = ss.Stack.load(tmp_path / "m.fits")
+    assert back.fields == st.fields and back.n_points == st.n_points
+    for f in st.fields:
+        np.testing.assert_array_equal(back[f], st[f])
+    np.testing.assert_array_equal(back.hits, st.hits)
+    np.testing.assert_array_equal(back.x, st.x)
+    assert_meta_round_trip({k: v for k, v in back.meta.items() if k != "size"})
+    assert_printable_cards(tmp_path / "m.fits")
+    with fits.open(tmp_path / "m.fits") as hdul:  # the grid in degrees, for FITS viewers
+        assert hdul["QR"].header["FIELD"] == "Qr" and hdul["QR"].header["CDELT1"] == pytest.approx(0.5, rel=1e-12)
+
+
+@pytest.mark.parametrize("write, make", [(write_sky, lambda m: Sky(maps=np.zeros((3, 192)), meta=m)),
+                                         (write_points, small_points), (write_stack, small_stack)])
+def test_bad_meta_and_existing_output(tmp_path, write, make):
+    with pytest.raises(InputError, match="meta cannot be stored as JSON"):
+        write(make({"bad": object()}), tmp_path / "x.fits")
+    assert os.listdir(tmp_path) == []
+    write(make({}), tmp_path / "x.fits")
+    with pytest.raises(InputError, match="already exists; pass overwrite=True"):
+        write(make({}), tmp_path / "x.fits", overwrite=False)
+
+
+def test_reading_the_wrong_kind_of_file(tmp_path):
+    write_sky(Sky(maps=np.zeros((3, 192))), tmp_path / "sky.fits")
+    with pytest.raises(InputError, match="not a saddlestack catalogue"):
+        read_points(tmp_path / "sky.fits")
+    with pytest.raises(InputError, match="not a saddlestack stack"):
+        read_stack(tmp_path / "sky.fits")
+    with pytest.raises(InputError, match="missing.fits does not exist"):
+        ss.Stack.load(tmp_path / "missing.fits")
+
+
 # -- read_planck -------------------------------------------------------------------------
 def test_read_planck_native_is_exact(pr3):
     sky = read_planck(pr3["path"])
@@ -183,6 +391,7 @@ def test_read_planck_native_is_exact(pr3):
     meta = sky.meta
     assert (meta["method"], meta["split"], meta["release"], meta["nside"]) == ("smica", "full", "3.00", NSIDE)
     assert meta["ordering_in"] == "NESTED" and meta["coordsys"] == "GALACTIC" and meta["has_pol"]
+    assert meta["polcconv_in"] == "COSMO" and meta["polcconv"] == "COSMO"
     assert meta["units"]["I_STOKES"] == "K_CMB -> uK_CMB" and meta["masks"] == ["TMASK&PMASK"]
     assert meta["fwhm_arcmin"] == pytest.approx(5.0) and meta["smoothed"] is False
     assert read_planck(pr3["path"], field_mask=False).mask is None
@@ -213,6 +422,31 @@ def test_read_planck_resmooth_matches_direct_synthesis(pr3):
 def test_read_planck_default_lmax(pr3):
     sky = read_planck(pr3["path"], fwhm=PLANCK_NATIVE_FWHM)
     assert sky.lmax == 3 * NSIDE - 1
+
+
+def test_pixel_weights_only_from_the_named_directory(pr3, tmp_path, monkeypatch):
+    """Pixel weights come from $SADDLESTACK_PIXEL_WEIGHTS_DIR through healpy's public datapath=;
+    without the file nothing is fetched and map2alm runs with iterations alone."""
+    calls = []
+    real = hp.map2alm
+
+    def spy(*args, **kwargs):
+        calls.append(dict(kwargs))
+        plain = {k: v for k, v in kwargs.items() if k not in ("use_pixel_weights", "datapath")}
+        return real(*args, **plain)  # the empty stand-in file is never opened
+
+    monkeypatch.setattr(hp, "map2alm", spy)
+    monkeypatch.delenv(PIXEL_WEIGHTS_ENV, raising=False)
+    assert read_planck(pr3["path"], fwhm=PLANCK_NATIVE_FWHM, lmax=LMAX).meta["map2alm"] == "iter=3"
+    monkeypatch.setenv(PIXEL_WEIGHTS_ENV, str(tmp_path))
+    assert read_planck(pr3["path"], fwhm=PLANCK_NATIVE_FWHM, lmax=LMAX).meta["map2alm"] == "iter=3"
+    assert not any("use_pixel_weights" in c for c in calls)
+    weights = tmp_path / "full_weights" / f"healpix_full_weights_nside_{NSIDE:04d}.fits"
+    weights.parent.mkdir()
+    weights.write_bytes(b"")  # only its presence matters to the routing checked here
+    sky = read_planck(pr3["path"], fwhm=PLANCK_NATIVE_FWHM, lmax=LMAX)
+    assert sky.meta["map2alm"] == "pixel weights, iter=3"
+    assert calls[-1]["use_pixel_weights"] is True and calls[-1]["datapath"] == str(tmp_path)
 
 
 def test_halfdiff_is_half_the_difference(pr3, tmp_path):

@@ -168,64 +168,17 @@ class CriticalPoints:
 
     # -- persistence ---------------------------------------------------------
     def save(self, path, *, overwrite: bool = True) -> None:
-        """Write the catalogue as a FITS binary table (atomically); meta goes in the header."""
-        import json
-        from pathlib import Path
+        """Write the catalogue as a FITS binary table, atomically (:func:`saddlestack.io.write_points`)."""
+        from . import io
 
-        from astropy.io import fits
-
-        if not overwrite and Path(path).exists():
-            raise InputError(f"{path} exists and overwrite=False")
-        cols = [
-            fits.Column("THETA", "D", unit="rad", array=self.theta),
-            fits.Column("PHI", "D", unit="rad", array=self.phi),
-            fits.Column("KIND", "6A", array=self.kind),
-            fits.Column("PIX", "K", array=self.pix),
-            fits.Column("VALUE", "D", unit="uK", array=self.value),
-            fits.Column("NU", "D", array=self.nu),
-            fits.Column("GRAD2", "D", unit="uK2/rad2", array=self.grad2),
-            fits.Column("HESSIAN", "3D", unit="uK/rad2", array=self.hessian),
-            fits.Column("EIGENVALUES", "2D", unit="uK/rad2", array=self.eigenvalues),
-            fits.Column("ANGLE", "D", unit="rad", array=self.angle),
-            fits.Column("LAPLACIAN", "D", unit="uK/rad2", array=self.laplacian),
-        ]
-        if self.converged is not None:
-            cols.append(fits.Column("CONVERGED", "L", array=self.converged))
-        hdu = fits.BinTableHDU.from_columns(cols, name="POINTS")
-        hdu.header["SS_META"] = json.dumps(self.meta, default=str)
-        hdu.header["NPOINTS"] = len(self)
-        with atomic_path(path, suffix=".fits") as tmp:
-            fits.HDUList([fits.PrimaryHDU(), hdu]).writeto(tmp)
+        io.write_points(self, path, overwrite=overwrite)
 
     @classmethod
     def load(cls, path) -> "CriticalPoints":
-        """Read a catalogue written by :meth:`save`."""
-        import json
+        """Read a catalogue written by :meth:`save` (:func:`saddlestack.io.read_points`)."""
+        from . import io
 
-        from astropy.io import fits
-
-        try:
-            with fits.open(path, memmap=False) as hdul:
-                hdu = hdul["POINTS"]
-                data, header = hdu.data, hdu.header
-                names = [c.upper() for c in hdu.columns.names]
-                need = ["THETA", "PHI", "KIND", "PIX", "VALUE", "NU", "GRAD2", "HESSIAN", "EIGENVALUES",
-                        "ANGLE", "LAPLACIAN"]
-                missing = [c for c in need if c not in names]
-                if missing:
-                    raise InputError(f"{path} is not a saddlestack catalogue: missing columns {missing}")
-                kw = {c.lower(): np.array(data[c]) for c in need}
-                kw["kind"] = np.char.strip(kw["kind"].astype(str))
-                kw["converged"] = np.array(data["CONVERGED"]) if "CONVERGED" in names else None
-                meta = json.loads(header.get("SS_META", "{}"))
-        except InputError:
-            raise
-        except (OSError, KeyError, ValueError) as exc:
-            raise InputError(f"cannot read a critical-point catalogue from {path}: {exc}") from None
-        n = kw["theta"].size
-        kw["hessian"] = kw["hessian"].reshape(n, 3)
-        kw["eigenvalues"] = kw["eigenvalues"].reshape(n, 2)
-        return cls(**kw, meta=meta)
+        return cls(**io.read_points(path))
 
 
 # -- detection on the grid ----------------------------------------------------------------------

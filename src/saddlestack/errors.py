@@ -9,7 +9,8 @@ import math
 
 import numpy as np
 
-__all__ = ["InputError", "check_nside", "check_fwhm", "check_nonnegative", "check_choice"]
+__all__ = ["InputError", "check_nside", "check_fwhm", "check_nonnegative", "check_choice", "bad_pixels",
+           "check_finite_maps", "lmax_of_alm", "nside_from_npix"]
 
 
 class InputError(ValueError):
@@ -85,15 +86,21 @@ def check_choice(value, choices, name: str):
     return value
 
 
+def bad_pixels(maps) -> np.ndarray:
+    """True where ``maps`` is UNSEEN (``healpy.mask_bad``) or not finite; same shape as ``maps``."""
+    import healpy as hp
+
+    maps = np.asarray(maps)
+    return hp.mask_bad(maps) | ~np.isfinite(maps)
+
+
 def check_finite_maps(maps: np.ndarray, mask=None, what: str = "map") -> None:
     """Raise if ``maps`` holds UNSEEN or NaN pixels outside ``mask`` (True = usable).
 
     Spherical-harmonic transforms need a value in every pixel; masked pixels are
     allowed to be bad because callers fill them before transforming.
     """
-    from healpy import UNSEEN
-
-    bad = ~np.isfinite(maps) | np.isclose(maps, UNSEEN, rtol=0, atol=1e-5 * abs(UNSEEN))
+    bad = bad_pixels(maps)
     if maps.ndim > 1:
         bad = bad.any(axis=0)
     if mask is not None:

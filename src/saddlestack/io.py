@@ -6,6 +6,13 @@
   SEVEM; full/hm1/hm2), or any plain healpy map file, converting to RING and µK and
   optionally re-smoothing to a larger Gaussian beam in harmonic space.
 * :func:`read_planck_halfdiff` forms the half-mission half-difference noise estimate.
+* :func:`write_points` / :func:`read_points` and :func:`write_stack` / :func:`read_stack`
+  store critical-point catalogues and stacks (``CriticalPoints.save/load`` and
+  ``Stack.save/load`` call them).
+
+Every file keeps its ``meta`` dict as JSON in the ``SS_META`` card, written by one
+serialiser (:func:`_meta_to_header`) that escapes what FITS cannot hold, so the dict
+comes back equal (tuples come back as lists, numpy scalars as Python numbers).
 
 Layout written by :func:`write_sky` (all values µK, RING, COSMO):
 
@@ -27,10 +34,10 @@ import contextlib
 import json
 import logging
 import math
+import os
 import re
 import warnings
 from dataclasses import dataclass
-from importlib import metadata
 from pathlib import Path
 
 import healpy as hp
@@ -38,11 +45,12 @@ import numpy as np
 from astropy.io import fits
 
 from ._atomic import atomic_path
-from .errors import InputError, check_finite_maps, check_fwhm, check_nside, nside_from_npix
-from .conventions import POLARIZATION_CONVENTION
-from .sky import Sky
+from .conventions import POLARIZATION_CONVENTION, POLARIZATION_CONVENTIONS
+from .errors import InputError, bad_pixels, check_finite_maps, check_fwhm, check_nside, nside_from_npix
+from .sky import Sky, package_version
 
-__all__ = ["write_sky", "read_sky", "read_planck", "read_planck_halfdiff", "read_mask", "PLANCK_NATIVE_FWHM"]
+__all__ = ["write_sky", "read_sky", "read_planck", "read_planck_halfdiff", "read_mask", "write_points",
+           "read_points", "write_stack", "read_stack", "PLANCK_NATIVE_FWHM", "PIXEL_WEIGHTS_ENV"]
 
 log = logging.getLogger(__name__)
 
@@ -79,16 +87,11 @@ def write_sky(sky: Sky, path, *, overwrite: bool = True) -> None:
     """
     if not isinstance(sky, Sky):
         raise InputError(f"write_sky expects a Sky, got {type(sky).__name__}")
-    path = Path(path)
-    if path.is_dir():
-        raise InputError(f"output path {path} is a directory")
-    if path.exists() and not overwrite:
-        raise InputError(f"output file {path} already exists; pass overwrite=True to replace it")
+    path = _check_output(path, overwrite)
     hdus = [fits.PrimaryHDU(), _sky_hdu(sky)]
     if sky.alm is not None:
         hdus.append(_alm_hdu(sky.alm))
-    with atomic_path(path) as tmp:
-        fits.HDUList(hdus).writeto(tmp)
+    _write_hdus(hdus, path)
     log.info("wrote %s (nside %d, alm %s)", path, sky.nside, sky.lmax)
 
 
@@ -97,7 +100,12 @@ def read_sky(path) -> Sky:
 
     Maps, alm, mask, beam and meta come back exactly as written. A foreign file (no
     saddlestack keys) gets ``fwhm`` from its ``FWHM`` card (degrees) or 0, no alm, and
-    ``meta = {'source': path}``; NESTED files are reordered and K/mK units converted.
+    ``meta = {'source': path, 'polcconv_in': ..., 'polcconv': 'COSMO'}``; NESTED files are
+    reordered and K/mK units converted. An IAU file (``POLCCONV = IAU``) has U negated to
+    COSMO; a file without ``POLCCONV`` is taken as COSMO (``polcconv_in = 'COSMO (assumed)'``).
+    Both facts are recorded in ``meta`` (saddlestack files written in COSMO are left as they
+    are). The a_lm of an ``ALM_TEB`` table are kept: E and B are properties of the
+    polarisation pattern, not of the sign convention of U.
     """
     path = Path(path)
     with _open_fits(path, "sky file") as hdul:
@@ -110,20 +118,19 @@ def read_sky(path) -> Sky:
         mask_name = next((n for n in cols.names if n.upper() == "MASK"), None)
         mask = _read_column(hdul[1], mask_name, path, npix) > 0.5 if mask_name else None
         alm = _read_alm(hdul, path) if "ALM_TEB" in hdul else None
-    maps = _to_ring(maps, nside, nest)
-    if mask is not None:
-        mask = _to_ring(mask, nside, nest)
+    convention = _polcconv(hdr, path)
+    maps = _to_cosmo(maps, convention)
+    if nest:
+        maps = hp.reorder(maps, n2r=True)
+        mask = None if mask is None else hp.reorder(mask, n2r=True)
     if "SS_FWHMR" in hdr:
         fwhm = float(hdr["SS_FWHMR"])
     else:
         fwhm = math.radians(float(hdr.get("FWHM", 0.0)))
-    if "SS_META" in hdr:
-        try:
-            meta = json.loads(hdr["SS_META"])
-        except ValueError as exc:
-            raise InputError(f"{path}: SS_META header is not valid JSON ({exc})") from None
-    else:
-        meta = {"source": str(path)}
+    ours = _META_KEY in hdr
+    meta = _meta_from_header(hdr, path) if ours else {"source": str(path)}
+    if not ours or convention != POLARIZATION_CONVENTION:
+        meta.update(polcconv_in=convention, polcconv=POLARIZATION_CONVENTION)
     return Sky(maps=maps, fwhm=fwhm, mask=mask, alm=alm, meta=meta)
 
 
@@ -138,7 +145,9 @@ def read_planck(path, *, fwhm: float | None = None, field_mask: bool = True, nes
         FITS file with columns ``I_STOKES`` and optionally ``Q_STOKES``, ``U_STOKES``
         (healpy's ``TEMPERATURE``, ``Q_POLARISATION``, ``U_POLARISATION`` also accepted),
         ``TMASK``, ``PMASK``; other columns (``*_INP``) are ignored. Without Q and U the
-        polarisation is set to 0 and ``meta['has_pol']`` is False.
+        polarisation is set to 0 and ``meta['has_pol']`` is False. ``POLCCONV = IAU`` files
+        have U negated to COSMO; without ``POLCCONV`` COSMO is assumed (the Planck and
+        healpy convention); ``meta['polcconv_in']`` records which. Other values raise.
     fwhm : float, optional
         Total target Gaussian beam FWHM, radians, >= ``native_fwhm``. When given the maps
         are re-smoothed in harmonic space (T by b_target/b_native, E and B with the spin-2
@@ -189,11 +198,124 @@ def read_planck_halfdiff(hm1, hm2, *, fwhm: float | None = None, field_mask: boo
     meta = dict(a.meta, source=[a.meta["source"], b.meta["source"]],
                 product=[a.meta["product"], b.meta["product"]],
                 has_pol=a.meta["has_pol"] and b.meta["has_pol"],
+                polcconv_in=a.meta["polcconv_in"] if a.meta["polcconv_in"] == b.meta["polcconv_in"]
+                else [a.meta["polcconv_in"], b.meta["polcconv_in"]],
                 halfdiff="(hm1 - hm2)/2: half-mission half-difference noise estimate (signal cancels)")
     masks = [m for m in (a.field_mask, b.field_mask) if m is not None]
     fm = np.logical_and.reduce(masks) if masks else None
     raw = _Raw((a.maps - b.maps) / 2, fm, meta)
     return _finish(raw, mask=mask, **opts)
+
+
+# -- catalogues and stacks ------------------------------------------------------------------------
+# (column, FITS format, unit) of a critical-point catalogue; CONVERGED ("L") is optional
+_POINT_COLUMNS = (("THETA", "D", "rad"), ("PHI", "D", "rad"), ("KIND", "6A", ""), ("PIX", "K", ""),
+                  ("VALUE", "D", "uK"), ("NU", "D", ""), ("GRAD2", "D", "uK2/rad2"),
+                  ("HESSIAN", "3D", "uK/rad2"), ("EIGENVALUES", "2D", "uK/rad2"), ("ANGLE", "D", "rad"),
+                  ("LAPLACIAN", "D", "uK/rad2"))
+
+
+def write_points(points, path, *, overwrite: bool = True) -> None:
+    """Write a :class:`~saddlestack.critical.CriticalPoints` catalogue as a FITS table, atomically.
+
+    HDU1 ``POINTS`` holds one row per point (columns THETA, PHI in rad, KIND, PIX, VALUE in
+    µK, NU, GRAD2, HESSIAN (3 per row), EIGENVALUES (2 per row), ANGLE, LAPLACIAN and, for
+    refined catalogues, CONVERGED), with ``NPOINTS`` and the meta in ``SS_META``.
+    """
+    path = _check_output(path, overwrite)
+    hdr = fits.Header()
+    _meta_to_header(hdr, points.meta, "points")
+    hdr["NPOINTS"] = (len(points), "critical points in the catalogue")
+    cols = [fits.Column(name, fmt, unit=unit or None, array=getattr(points, name.lower()))
+            for name, fmt, unit in _POINT_COLUMNS]
+    if points.converged is not None:
+        cols.append(fits.Column("CONVERGED", "L", array=points.converged))
+    hdu = fits.BinTableHDU.from_columns(cols, header=hdr, name="POINTS")
+    _write_hdus([fits.PrimaryHDU(), hdu], path)
+
+
+def read_points(path) -> dict:
+    """The fields of a catalogue written by :func:`write_points`: ``CriticalPoints(**read_points(p))``."""
+    path = Path(path)
+    with _open_fits(path, "catalogue") as hdul:
+        if "POINTS" not in hdul or not isinstance(hdul["POINTS"], fits.BinTableHDU):
+            raise InputError(f"{path} is not a saddlestack catalogue (no POINTS table)")
+        hdu = hdul["POINTS"]
+        names = [c.upper() for c in hdu.columns.names]
+        missing = [c for c, _, _ in _POINT_COLUMNS if c not in names]
+        if missing:
+            raise InputError(f"{path} is not a saddlestack catalogue: missing columns {missing}")
+        out = {c.lower(): _read_column(hdu, c, path, None) for c, _, _ in _POINT_COLUMNS}
+        out["converged"] = _read_column(hdu, "CONVERGED", path, None) if "CONVERGED" in names else None
+        meta = _meta_from_header(hdu.header, path) if _META_KEY in hdu.header else {}
+    n = out["theta"].size
+    out["kind"] = np.char.strip(out["kind"].astype(str))
+    out["hessian"] = out["hessian"].reshape(n, 3)
+    out["eigenvalues"] = out["eigenvalues"].reshape(n, 2)
+    return dict(out, meta=meta)
+
+
+def write_stack(stack, path, *, overwrite: bool = True) -> None:
+    """Write a :class:`~saddlestack.stacking.Stack` as multi-extension FITS, atomically.
+
+    One image HDU per field and one ``HITS``; image headers carry a linear (x, y) grid in
+    degrees (CTYPE ``X``/``Y``, CRPIX at the patch centre, CRVAL 0, CDELT the bin width)
+    and BUNIT uK; the primary header NPOINTS, SIZE (deg), NPIX, FIELDS and the meta (SS_META).
+    """
+    path = _check_output(path, overwrite)
+    primary = fits.PrimaryHDU()
+    hdr = primary.header
+    _meta_to_header(hdr, stack.meta, "stack")
+    hdr["NPOINTS"] = (stack.n_points, "points stacked")
+    hdr["SIZE"] = (math.degrees(stack.size), "[deg] full side of the patch")
+    hdr["NPIX"] = (stack.x.size, "bins per side")
+    hdr["FIELDS"] = ",".join(stack.images)
+    hdus = [primary]
+    for name, img in list(stack.images.items()) + [("HITS", stack.hits)]:
+        hdu = fits.ImageHDU(img, name=name.upper())
+        h = hdu.header
+        h["FIELD"] = (name, "stacked field" if name != "HITS" else "samples per bin")
+        h["BUNIT"] = "uK" if name != "HITS" else ""
+        for axis, grid, label in ((1, stack.x, "X"), (2, stack.y, "Y")):
+            h[f"CTYPE{axis}"] = (label, "azimuthal equidistant patch coordinate")
+            h[f"CUNIT{axis}"] = "deg"
+            h[f"CRPIX{axis}"] = ((grid.size + 1) / 2.0, "patch centre (1-based pixel)")
+            h[f"CRVAL{axis}"] = 0.0
+            h[f"CDELT{axis}"] = math.degrees(grid[1] - grid[0]) if grid.size > 1 else 0.0
+        h["NPOINTS"] = stack.n_points
+        hdus.append(hdu)
+    _write_hdus(hdus, path)
+
+
+def read_stack(path) -> dict:
+    """The contents of a file written by :func:`write_stack`.
+
+    Returns a dict with ``images`` (field -> array, in the file's field order), ``hits``,
+    ``n_points``, ``meta``, ``size`` (full side, radians, exact from the meta) and ``npix``.
+    """
+    path = Path(path)
+    with _open_fits(path, "stack file") as hdul:
+        hdr = hdul[0].header
+        if _META_KEY not in hdr or "HITS" not in hdul:
+            raise InputError(f"{path} is not a saddlestack stack (no SS_META/HITS)")
+        meta = _meta_from_header(hdr, path)
+        images, hits = {}, None
+        for hdu in hdul[1:]:
+            name = hdu.header.get("FIELD", hdu.name)
+            if name == "HITS":
+                hits = np.array(hdu.data, dtype=np.int64)
+            else:
+                images[name] = np.array(hdu.data, dtype=np.float64)
+        try:
+            n_points, npix = int(hdr["NPOINTS"]), int(hdr["NPIX"])
+            # the exact radians from the meta (SIZE, in degrees, is for readers and does not
+            # survive the deg -> rad round trip bit for bit)
+            size = float(meta["size"]) if "size" in meta else math.radians(float(hdr["SIZE"]))
+        except (KeyError, ValueError, TypeError) as exc:
+            raise InputError(f"{path}: bad stack header ({exc})") from None
+        order = [n for n in str(hdr.get("FIELDS", "")).split(",") if n in images]
+    images = {n: images[n] for n in order} | images
+    return {"images": images, "hits": hits, "n_points": n_points, "meta": meta, "size": size, "npix": npix}
 
 
 # -- options, masks and smoothing ------------------------------------------------------------
@@ -278,8 +400,8 @@ def _user_mask(mask, nside):
         if mnside != nside:
             raise InputError(f"mask file {path} has Nside {mnside} but the maps have Nside {nside}; "
                              "regrade the mask first")
-        good = np.isfinite(values) & (values > 0.5)  # UNSEEN and NaN count as masked
-        return _to_ring(good, nside, mnest), f"file:{path}"
+        good = ~bad_pixels(values) & (values > 0.5)  # UNSEEN and NaN count as masked
+        return (hp.reorder(good, n2r=True) if mnest else good), f"file:{path}"
     arr = np.asarray(mask)
     npix = 12 * nside * nside
     if arr.shape != (npix,):
@@ -303,31 +425,34 @@ def _resmooth(maps, fwhm, native, lmax):
     return hp.alm2map(alm, nside, lmax=lmax, pol=True), alm, method
 
 
+#: Environment variable naming a directory with healpy's pixel-weight files
+#: (``full_weights/healpix_full_weights_nside_XXXX.fits``, as in a healpy-data checkout).
+PIXEL_WEIGHTS_ENV = "SADDLESTACK_PIXEL_WEIGHTS_DIR"
+
+
 def _map2alm(maps, lmax):
-    """healpy map2alm (pol=True) with pixel weights when they are cached locally, else iter=3."""
+    """healpy map2alm (pol=True, iter=3), with pixel weights when ``$SADDLESTACK_PIXEL_WEIGHTS_DIR`` has them.
+
+    The weights go through healpy's public ``datapath=``; without them nothing is downloaded.
+    """
     nside = hp.npix2nside(maps.shape[1])
-    if _pixel_weights_cached(nside):
-        alm = hp.map2alm(maps, lmax=lmax, iter=3, pol=True, use_pixel_weights=True)
+    datapath = _pixel_weights_dir(nside)
+    if datapath is not None:
+        alm = hp.map2alm(maps, lmax=lmax, iter=3, pol=True, use_pixel_weights=True, datapath=datapath)
         return alm, "pixel weights, iter=3"
     return hp.map2alm(maps, lmax=lmax, iter=3, pol=True), "iter=3"
 
 
-def _pixel_weights_cached(nside) -> bool:
-    """True if healpy's pixel-weight file for ``nside`` is available without a download."""
-    from astropy.utils import data
-
-    sph = hp.sphtfunc
-    try:
-        # A probe only: a failed lookup is the expected answer offline, so silence it.
-        with warnings.catch_warnings(), data.conf.set_temp("allow_internet", False), \
-                data.conf.set_temp("dataurl", sph.DATAURL), \
-                data.conf.set_temp("dataurl_mirror", sph.DATAURL_MIRROR):
-            warnings.simplefilter("ignore")
-            data.get_pkg_data_filename(f"full_weights/healpix_full_weights_nside_{nside:04d}.fits",
-                                       package="healpy")
-        return True
-    except Exception:  # noqa: BLE001 - any failure means "not available"
-        return False
+def _pixel_weights_dir(nside) -> str | None:
+    """The directory of ``$SADDLESTACK_PIXEL_WEIGHTS_DIR`` if it holds the weights of ``nside``."""
+    datapath = os.environ.get(PIXEL_WEIGHTS_ENV)
+    if not datapath:
+        return None
+    name = Path(datapath) / "full_weights" / f"healpix_full_weights_nside_{nside:04d}.fits"
+    if not name.is_file():
+        log.info("no pixel weights for nside %d in $%s (%s); using iter=3", nside, PIXEL_WEIGHTS_ENV, name)
+        return None
+    return datapath
 
 
 # -- FITS helpers ------------------------------------------------------------------------------
@@ -428,8 +553,28 @@ def _ordering(header, nest, path, hint="pass nest=True or nest=False") -> bool:
     return file_nest
 
 
-def _to_ring(arr, nside, nest):
-    return arr[..., hp.ring2nest(nside, np.arange(12 * nside * nside))] if nest else arr
+def _polcconv(header, path) -> str:
+    """Polarisation convention of a map file: its ``POLCCONV``, or "COSMO (assumed)" without one."""
+    if "POLCCONV" not in header:
+        return f"{POLARIZATION_CONVENTION} (assumed)"
+    value = str(header["POLCCONV"]).strip().upper()
+    if value not in POLARIZATION_CONVENTIONS:
+        raise InputError(f"{path}: unknown POLCCONV {header['POLCCONV']!r} "
+                         f"(expected {' or '.join(POLARIZATION_CONVENTIONS)})")
+    return value
+
+
+def _to_cosmo(maps: np.ndarray, convention: str) -> np.ndarray:
+    """T, Q, U in COSMO: IAU measures the polarisation angle the other way, so U changes sign.
+
+    No a_lm transform does this: healpy's map2alm of IAU maps mixes multipoles, so E and B
+    are only defined once U is in COSMO.
+    """
+    if convention != "IAU":
+        return maps
+    out = maps.copy()
+    out[2] = np.where(bad_pixels(maps[2]), maps[2], -maps[2])  # UNSEEN stays UNSEEN, not -UNSEEN
+    return out
 
 
 def _unit_factor(col_unit, unit, column, path):
@@ -459,7 +604,7 @@ def _stokes_column(hdu, name, path, npix, *, unit, mark_bad=True):
     """
     raw = _read_column(hdu, name, path, npix).astype(np.float64)
     factor, label = _unit_factor(hdu.columns[name].unit, unit, name, path)
-    bad = ~np.isfinite(raw) | np.isclose(raw, hp.UNSEEN, rtol=0, atol=1e-5 * abs(hp.UNSEEN))
+    bad = bad_pixels(raw)
     if factor != 1.0:
         raw = np.where(bad, raw, raw * factor)
     if mark_bad and bad.any():
@@ -493,13 +638,16 @@ def _load_map_file(path: Path, *, nest, field_mask, unit) -> _Raw:
                 masks.append("TMASK&PMASK")
             else:
                 log.info("%s has no TMASK/PMASK columns; no field mask applied", path)
-    maps = _to_ring(maps, nside, file_nest)
-    if fmask is not None:
-        fmask = _to_ring(fmask, nside, file_nest)
+    convention = _polcconv(hdr, path)
+    maps = _to_cosmo(maps, convention)
+    if file_nest:
+        maps = hp.reorder(maps, n2r=True)
+        fmask = None if fmask is None else hp.reorder(fmask, n2r=True)
     stem = path.name.split(".fits")[0]
     product = re.match(r"^COM_CMB_IQU-(?P<method>.+?)_\d+_R(?P<release>\d+\.\d+)_(?P<split>.+)$", stem)
     meta = {"source": str(path.resolve()), "product": stem, "nside": nside,
             "ordering_in": "NESTED" if file_nest else "RING", "has_pol": has_pol,
+            "polcconv_in": convention, "polcconv": POLARIZATION_CONVENTION,
             "units": {name: f"{u} -> uK_CMB" for name, u in units.items()}, "masks": masks}
     if product:
         meta.update(method=product["method"], split=product["split"], release=product["release"])
@@ -510,21 +658,12 @@ def _load_map_file(path: Path, *, nest, field_mask, unit) -> _Raw:
 
 def _sky_hdu(sky: Sky) -> fits.BinTableHDU:
     """HDU1 of a Sky file: T, Q, U (and MASK) columns with the HEALPix and saddlestack cards."""
-    try:
-        # ASCII JSON; ' and & (FITS string quote, CONTINUE marker) as JSON \u escapes
-        meta_json = json.dumps(sky.meta, default=_json_default)
-        meta_json = meta_json.replace("'", "\\u0027").replace("&", "\\u0026")
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"sky.meta cannot be stored as JSON: {exc}") from None
+    hdr = fits.Header()
+    _meta_to_header(hdr, sky.meta, "sky")  # first: bad meta raises before anything is written
     cols = [fits.Column(name=name, format="D", unit="uK_CMB", array=sky.maps[i])
             for i, name in enumerate(_COLUMNS)]
     if sky.mask is not None:
         cols.append(fits.Column(name="MASK", format="B", array=sky.mask.astype(np.uint8)))
-    try:
-        version = metadata.version("saddlestack")
-    except metadata.PackageNotFoundError:
-        version = "unknown"
-    hdr = fits.Header()
     hdr["EXTNAME"] = "SKYMAP"
     hdr["PIXTYPE"] = ("HEALPIX", "HEALPIX pixelisation")
     hdr["ORDERING"] = ("RING", "Pixel ordering scheme")
@@ -540,9 +679,52 @@ def _sky_hdu(sky: Sky) -> fits.BinTableHDU:
     hdr["SS_FWHMR"] = (repr(float(sky.fwhm)), "[rad] beam FWHM, exact")
     if isinstance(sky.meta.get("coordsys"), str):
         hdr["COORDSYS"] = (sky.meta["coordsys"], "Coordinate system")
-    hdr["SS_VERS"] = (version, "saddlestack version that wrote this file")
-    hdr["SS_META"] = meta_json  # Sky.meta as JSON, in CONTINUE cards when long
+    hdr["SS_VERS"] = (package_version(), "saddlestack version that wrote this file")
     return fits.BinTableHDU.from_columns(cols, header=hdr)
+
+
+# -- the one meta serialiser, and file output ---------------------------------------------------
+_META_KEY = "SS_META"
+
+
+def _meta_to_header(header: fits.Header, meta: dict, what: str) -> None:
+    """Store ``meta`` in ``header["SS_META"]`` as JSON (astropy spreads it over CONTINUE cards).
+
+    The only place meta is turned into FITS: numpy scalars and arrays become numbers and
+    lists, paths strings, tuples lists. ``ensure_ascii`` writes µ, newlines and other
+    control characters as JSON escapes, and ' and & (the FITS quote and CONTINUE marker)
+    are escaped too, so the card is printable ASCII and ``json.loads`` returns the same dict.
+    """
+    try:
+        text = json.dumps(meta, default=_json_default, ensure_ascii=True)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{what}.meta cannot be stored as JSON: {exc}") from None
+    header[_META_KEY] = text.replace("'", "\\u0027").replace("&", "\\u0026")
+
+
+def _meta_from_header(header: fits.Header, path) -> dict:
+    """The meta dict stored by :func:`_meta_to_header`."""
+    try:
+        meta = json.loads(header[_META_KEY])
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{path}: {_META_KEY} header is not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: {_META_KEY} header holds a {type(meta).__name__}, not a dict")
+    return meta
+
+
+def _check_output(path, overwrite: bool) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"output path {path} is a directory")
+    if path.exists() and not overwrite:
+        raise InputError(f"output file {path} already exists; pass overwrite=True to replace it")
+    return path
+
+
+def _write_hdus(hdus, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        fits.HDUList(hdus).writeto(tmp)
 
 
 def _json_default(obj):

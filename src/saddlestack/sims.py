@@ -9,14 +9,12 @@ from __future__ import annotations
 
 import logging
 import math
-import os
-from importlib import metadata
 
 import healpy as hp
 import numpy as np
 
 from .errors import InputError, check_fwhm, check_nonnegative, check_nside, lmax_of_alm
-from .sky import Sky
+from .sky import Sky, package_version
 from .spectra import Spectra, beam_window
 from .threads import n_threads
 
@@ -179,13 +177,6 @@ def simulate_sky(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: i
         "alpha": alpha,
         "pol_noise": pol_noise,
         "pixwin": bool(pixwin),
-        "version": _version(),
+        "version": package_version(),
     }
     return Sky(maps=maps, fwhm=fwhm, alm=alm, meta=meta)
-
-
-def _version() -> str:
-    try:
-        return metadata.version("saddlestack")
-    except metadata.PackageNotFoundError:
-        return "unknown"

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from importlib import metadata
 from typing import Any
 
 import healpy as hp
@@ -10,7 +11,7 @@ import numpy as np
 from .conventions import POLARIZATION_CONVENTION
 from .errors import InputError, nside_from_npix
 
-__all__ = ["Sky", "POLARIZATION_CONVENTION", "sky_fingerprint"]
+__all__ = ["Sky", "POLARIZATION_CONVENTION", "sky_fingerprint", "package_version"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,3 +153,11 @@ def sky_fingerprint(sky: Sky) -> str:
     h = hashlib.sha1(np.ascontiguousarray(sky.maps[:, ::step]).tobytes())
     h.update(str(sky.nside).encode())
     return h.hexdigest()[:16]
+
+
+def package_version() -> str:
+    """The installed saddlestack version ("unknown" when run from an uninstalled tree)."""
+    try:
+        return metadata.version("saddlestack")
+    except metadata.PackageNotFoundError:
+        return "unknown"

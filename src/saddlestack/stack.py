@@ -157,77 +157,19 @@ class Stack:
 
     # -- persistence ---------------------------------------------------------
     def save(self, path, *, overwrite: bool = True) -> None:
-        """Write a multi-extension FITS file (atomically): one image HDU per field, HITS.
+        """Write a multi-extension FITS file, atomically (:func:`saddlestack.io.write_stack`)."""
+        from .io import write_stack
 
-        Image headers carry a linear (x, y) grid in degrees (CTYPE ``X``/``Y``, CRPIX at
-        the patch centre, CRVAL 0, CDELT the bin width), BUNIT uK, and the primary header
-        NPOINTS, SIZE (deg), NPIX and the full meta as JSON (SS_META).
-        """
-        from pathlib import Path
-
-        from astropy.io import fits
-
-        if not overwrite and Path(path).exists():
-            raise InputError(f"{path} exists and overwrite=False")
-        primary = fits.PrimaryHDU()
-        hdr = primary.header
-        hdr["NPOINTS"] = (self.n_points, "points stacked")
-        hdr["SIZE"] = (math.degrees(self.size), "[deg] full side of the patch")
-        hdr["NPIX"] = (self.x.size, "bins per side")
-        hdr["FIELDS"] = ",".join(self.images)
-        hdr["SS_META"] = json.dumps(_jsonable(self.meta))
-        hdus = [primary]
-        for name, img in list(self.images.items()) + [("HITS", self.hits)]:
-            hdu = fits.ImageHDU(img, name=name.upper())
-            h = hdu.header
-            h["FIELD"] = (name, "stacked field" if name != "HITS" else "samples per bin")
-            h["BUNIT"] = "uK" if name != "HITS" else ""
-            for axis, grid, label in ((1, self.x, "X"), (2, self.y, "Y")):
-                h[f"CTYPE{axis}"] = (label, "azimuthal equidistant patch coordinate")
-                h[f"CUNIT{axis}"] = "deg"
-                h[f"CRPIX{axis}"] = ((grid.size + 1) / 2.0, "patch centre (1-based pixel)")
-                h[f"CRVAL{axis}"] = 0.0
-                h[f"CDELT{axis}"] = math.degrees(grid[1] - grid[0]) if grid.size > 1 else 0.0
-            h["NPOINTS"] = self.n_points
-            hdus.append(hdu)
-        with atomic_path(path, suffix=".fits") as tmp:
-            fits.HDUList(hdus).writeto(tmp)
+        write_stack(self, path, overwrite=overwrite)
 
     @classmethod
     def load(cls, path) -> "Stack":
-        """Read a stack written by :meth:`save`."""
-        from astropy.io import fits
+        """Read a stack written by :meth:`save` (:func:`saddlestack.io.read_stack`)."""
+        from .io import read_stack
 
-        try:
-            with fits.open(path, memmap=False) as hdul:
-                hdr = hdul[0].header
-                if "SS_META" not in hdr or "HITS" not in hdul:
-                    raise InputError(f"{path} is not a saddlestack stack (no SS_META/HITS)")
-                meta = json.loads(hdr["SS_META"])
-                names = [n for n in str(hdr.get("FIELDS", "")).split(",") if n]
-                images = {}
-                for hdu in hdul[1:]:
-                    name = hdu.header.get("FIELD", hdu.name)
-                    if name == "HITS":
-                        hits = np.array(hdu.data, dtype=np.int64)
-                    else:
-                        images[name] = np.array(hdu.data, dtype=np.float64)
-                n_points = int(hdr["NPOINTS"])
-                # the exact radians from the JSON meta (SIZE, in degrees, is for readers and
-                # does not survive the deg -> rad round trip bit for bit)
-                size = float(meta["size"]) if "size" in meta else math.radians(float(hdr["SIZE"]))
-                npix = int(hdr["NPIX"])
-        except InputError:
-            raise
-        except (OSError, KeyError, ValueError, TypeError) as exc:
-            raise InputError(f"cannot read a stack from {path}: {exc}") from None
-        images = {n: images[n] for n in names if n in images} | images
-        centres = _bin_centres(size, npix)
-        return cls(images=images, x=centres, y=centres.copy(), hits=hits, n_points=n_points, meta=meta)
-
-
-def _jsonable(meta):
-    return json.loads(json.dumps(meta, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
+        fields = read_stack(path)
+        centres = _bin_centres(fields.pop("size"), fields.pop("npix"))
+        return cls(**fields, x=centres, y=centres.copy())
 
 
 def _bin_centres(size: float, npix: int) -> np.ndarray:
