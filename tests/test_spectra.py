@@ -29,7 +29,8 @@ def test_scalar_units_and_first_peak(scalar_spectra):
 
 def test_vector_and_tensor_have_primordial_b_modes(scalar_spectra, vector_spectra, tensor_spectra):
     # Vector and tensor perturbations source B modes directly (Hu & White 1997), scalars only
-    # through lensing: at l ~ 100 the primordial BB exceeds the lensing BB.
+    # through lensing: at l ~ 100 the primordial BB exceeds the lensing BB. (A qualitative
+    # check; the vector amplitude itself is pinned by test_vector_amplitude_follows_camb_definition.)
     s, v, t = (dl(x, x.bb)[100] for x in (scalar_spectra, vector_spectra, tensor_spectra))
     assert v > 100 * s
     assert t > s
@@ -39,6 +40,63 @@ def test_vector_and_tensor_have_primordial_b_modes(scalar_spectra, vector_spectr
     assert 0.01 < tt[10] / dl(scalar_spectra, scalar_spectra.tt)[10] < 0.2
     assert tt[300] < tt[10] / 100
     assert not vector_spectra.lensed and not tensor_spectra.lensed
+
+
+def test_run_ini_route_matches_camb_results_object():
+    """Vector C_l can only come through camb.run_ini (CAMB's Python results have no vector
+    accessor). Check that route on the scalar mode, which the results object does give: the
+    same CAMBparams through both routes, so the D_l -> C_l and µK scalings are checked. (The
+    vector file's own columns are pinned by test_vector_amplitude_follows_camb_definition;
+    tensor-only params do not survive CAMB's write_ini, so that mode cannot be used here.)"""
+    camb = pytest.importorskip("camb")
+    lmax = 300
+    cosmo = dict(ss.FIDUCIAL_PARAMS)
+    pars = spectra_mod._camb_params("scalar", lmax, False, cosmo)
+    via_ini = spectra_mod._run_ini(pars, lmax, cosmo["TCMB"], "scalar")
+    ref = camb.get_results(pars).get_unlensed_scalar_cls(lmax, CMB_unit="muK", raw_cl=True)[: lmax + 1, :4]
+    # run_ini writes D_l with 6 significant digits (E15.6), a relative rounding of at most 5e-6
+    # (measured 4.8e-6 for the scalars); 1e-5 is twice that. Everything else is the same
+    # Fortran computation, so a wrong column, unit or l(l+1)/2pi factor fails by far more.
+    np.testing.assert_allclose(via_ini[2:], ref[2:], rtol=1e-5, atol=0)
+    assert np.all(via_ini[:2] == 0)
+
+
+def test_vector_amplitude_follows_camb_definition(tmp_path):
+    """The vector C_l against their definition in CAMB (cmbmain.f90, CalcVecCls): with
+    P(k) = A_s (k / 0.05 Mpc^-1)^(n_s - 1) (GetInitPowerArrayVec uses ScalarPower),
+    C_l^TT = (pi/8) l(l+1) int dln k P(k) Delta_l^T(k)^2 T_CMB^2 and C_l^EE,BB the same with
+    (l+2)(l-1), evaluated here from CAMB's vector transfer functions at the multipoles CAMB
+    samples (where it does not interpolate in l)."""
+    camb = pytest.importorskip("camb")
+    lmax = 300
+    spec = ss.camb_spectra("vector", lmax=lmax, cache_path=tmp_path)
+    cosmo = ss.FIDUCIAL_PARAMS
+    pars = spectra_mod._camb_params("vector", lmax, False, dict(cosmo))
+    transfer = camb.get_results(pars).get_cmb_transfer_data("vector")
+    q, ells = transfer.q, transfer.L
+    lnq = np.log(q)
+    weight = np.zeros_like(q)  # trapezoid rule in ln q on CAMB's own q grid
+    weight[:-1] += np.diff(lnq) / 2
+    weight[1:] += np.diff(lnq) / 2
+    power = cosmo["As"] * (q / 0.05) ** (cosmo["ns"] - 1)
+    keep = (ells >= 2) & (ells <= lmax)
+    ell = ells[keep].astype(float)
+    t2 = (cosmo["TCMB"] * 1e6) ** 2
+    delta = transfer.delta_p_l_k[:, keep]  # sources T, E, B
+    ctnorm, lfac = ell * (ell + 1), (ell + 2) * (ell - 1)
+
+    def integral(a, b):
+        return (delta[a] * delta[b] * power * weight).sum(axis=1)
+
+    expected = {"tt": ctnorm * integral(0, 0), "ee": lfac * integral(1, 1), "bb": lfac * integral(2, 2),
+                "te": np.sqrt(ctnorm * lfac) * integral(0, 1)}
+    for name, value in expected.items():
+        got, want = getattr(spec, name)[ells[keep]], np.pi / 8 * value * t2
+        # 1% (of sqrt(TT EE) for TE, which crosses zero): the trapezoid rule is not CAMB's q
+        # quadrature (measured agreement 0.2%). A wrong pi/4 vs pi/8, a missing T_CMB^2, r A_s
+        # instead of A_s, a swapped column or a D_l/C_l mix-up is off by 2x to 1e12.
+        scale = np.sqrt(spec.tt[ells[keep]] * spec.ee[ells[keep]]) if name == "te" else np.abs(want)
+        assert np.max(np.abs(got - want) / scale) < 0.01, name
 
 
 def test_cache_hit_skips_camb(spectra_cache, scalar_spectra, monkeypatch):

@@ -761,6 +761,8 @@ def _read_alm(hdul, path) -> np.ndarray:
     missing = [n for n in ("INDEX", *_ALM_PARTS) if n not in names]
     if missing:
         raise InputError(f"{path}: ALM_TEB table lacks column(s) {', '.join(missing)}")
+    # Hand-written codec: healpy.write_alm/read_alm keep one of T, E, B per HDU (this table holds
+    # all three) and read_alm's float sqrt has no guard against rounding at large l.
     index = _read_column(hdu, "INDEX", path, None).astype(np.int64) - 1
     ell = np.floor(np.sqrt(index)).astype(np.int64)
     ell += (ell + 1) ** 2 <= index  # guard against rounding of the square root

@@ -7,7 +7,10 @@ implemented with massive neutrinos (paper section 2). Amplitudes of the three mo
 * ``scalar``: adiabatic scalar perturbations, A_s = 2.100e-9, n_s = 0.9649 at k = 0.05/Mpc,
   lensed by default.
 * ``vector``: CAMB's regular vector (neutrino-vorticity) mode, with the primordial
-  vector amplitude set by the same A_s, n_s (CAMB's convention for ``get_vector_cls``).
+  vector spectrum set to the scalar one, P(k) = A_s (k / 0.05 Mpc⁻¹)^(n_s − 1) (CAMB's
+  convention: ``GetInitPowerArrayVec`` returns ``ScalarPower``), so that
+  C_ℓ^TT = (π/8) ℓ(ℓ+1) ∫ dln k P(k) Δ_ℓ^T(k)² and C_ℓ^{EE,BB} the same with (ℓ+2)(ℓ−1)
+  (``CalcVecCls`` in CAMB's ``cmbmain.f90``; Δ from ``get_cmb_transfer_data("vector")``).
   Unlensed: lensing is only defined for scalars.
 * ``tensor``: tensor modes only, with A_t = r A_s, n_t = 0 by default, r = 0.1 unless told.
   Unlensed.
@@ -342,7 +345,7 @@ def _run_camb(mode: str, lmax: int, lensed: bool, cosmo: dict) -> np.ndarray:
     pars = _camb_params(mode, lmax, lensed, cosmo)
     log.info("running CAMB (%s, lmax=%d, lensed=%s)", mode, lmax, lensed)
     if mode == "vector":
-        return _run_camb_vector(pars, lmax, cosmo["TCMB"])
+        return _run_ini(pars, lmax, cosmo["TCMB"], mode)
     results = camb.get_results(pars)
     if mode == "tensor":
         cl = results.get_tensor_cls(lmax, CMB_unit="muK", raw_cl=True)
@@ -353,30 +356,38 @@ def _run_camb(mode: str, lmax: int, lensed: bool, cosmo: dict) -> np.ndarray:
     return np.array(cl[: lmax + 1, :4])
 
 
-def _run_camb_vector(pars, lmax: int, tcmb: float) -> np.ndarray:
-    """Vector-mode C_ℓ through CAMB's ini-file driver, which writes ``*_vecCls.dat``.
+# CAMB's ini-driver output for each mode, and the (TT, EE, BB, TE) slot of each column after L
+# (scalCls: TT EE TE [lensing...]; vecCls and tensCls: TT EE BB TE).
+_INI_OUTPUT = {"scalar": ("scalCls", (0, 1, 3)), "vector": ("vecCls", (0, 1, 2, 3)),
+               "tensor": ("tensCls", (0, 1, 2, 3))}
+
+
+def _run_ini(pars, lmax: int, tcmb: float, mode: str) -> np.ndarray:
+    """Unlensed C_ℓ in µK², shape (lmax+1, 4) (TT, EE, BB, TE), through CAMB's ini-file driver.
 
     CAMB's Python results object has no accessor for vector C_ℓ; ``camb.run_ini`` runs the
-    same Fortran pipeline as the command-line program, which does write them (as D_ℓ).
+    same Fortran pipeline as the command-line program, which writes them (as D_ℓ, six
+    significant digits). Used for vectors; the scalar and tensor modes check the route.
     """
     import camb
 
+    name, slots = _INI_OUTPUT[mode]
     with tempfile.TemporaryDirectory(prefix="saddlestack-camb-") as tmp:
-        ini = Path(tmp) / "vector.ini"
+        ini = Path(tmp) / f"{mode}.ini"
         pars.write_ini(str(ini))
         scale = (tcmb * 1e6) ** 2  # D_ℓ output in µK²
         with open(ini, "a") as fh:
             fh.write(f"\noutput_root = {tmp}/out\nCMB_outputscale = {scale!r}\n")
         camb.run_ini(str(ini))
-        out = Path(tmp) / "out_vecCls.dat"
+        out = Path(tmp) / f"out_{name}.dat"
         if not out.exists():
-            raise RuntimeError("CAMB did not write vector C_ell (out_vecCls.dat)")
+            raise RuntimeError(f"CAMB did not write {mode} C_ell (out_{name}.dat)")
         table = np.loadtxt(out)
     ell = table[:, 0].astype(int)
     if ell[0] != 2 or ell[-1] < lmax:
-        raise RuntimeError(f"CAMB vector output covers l={ell[0]}..{ell[-1]}, need 2..{lmax}")
+        raise RuntimeError(f"CAMB {mode} output covers l={ell[0]}..{ell[-1]}, need 2..{lmax}")
     cl = np.zeros((lmax + 1, 4))
     sel = ell <= lmax
     factor = 2 * np.pi / (ell[sel] * (ell[sel] + 1.0))
-    cl[ell[sel]] = table[sel, 1:5] * factor[:, None]
+    cl[np.ix_(ell[sel], slots)] = table[sel, 1:1 + len(slots)] * factor[:, None]
     return cl
