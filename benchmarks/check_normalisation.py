@@ -36,7 +36,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 import saddlestack as ss
-from saddlestack.derivatives import derivatives
+from saddlestack.hessian import derivatives
 from saddlestack.stack import Stack, stack
 from saddlestack.theory.profiles import model_stack
 

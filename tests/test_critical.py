@@ -6,7 +6,7 @@ import pytest
 import saddlestack as ss
 from saddlestack import theory
 from saddlestack.critical import CriticalPoints, find_critical_points, hessian_frame
-from saddlestack.derivatives import derivatives
+from saddlestack.hessian import derivatives
 
 # A sky small enough for exhaustive refinement in a few seconds: Nside 128, 40' beam,
 # lmax 383 (~24,000 saddles). Its beam spans only ~1.5 pixels, so the grid misses many

@@ -12,7 +12,7 @@ from .conventions import POLARIZATION_CONVENTION, RADIAL_SIGN, radial_stokes
 from .sky import Sky
 from . import fourier_bessel, theory
 from .critical import CriticalPoints, find_critical_points
-from .derivatives import Derivatives, derivatives
+from .hessian import Derivatives, derivatives
 from .spectra import FIDUCIAL_PARAMS, Spectra, camb_spectra
 from .stack import Stack, stack
 

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_path
-from .derivatives import Derivatives, derivatives
+from .hessian import Derivatives, derivatives
 from .errors import InputError, check_choice
 from .sky import Sky, sky_fingerprint
 
@@ -350,7 +350,7 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
     if refine:
         from .refine import refine_points
 
-        from .derivatives import field_alm
+        from .hessian import field_alm
 
         points = refine_points(field_alm(sky, field=field, lmax=lmax), derivs, pix, sigma=sigma,
                                usable=None, meta=meta, nthreads=nthreads, exhaustive=refine == "exhaustive")

@@ -194,7 +194,7 @@ def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, out: Pat
 def run_pipeline(config: RunConfig) -> dict:
     """Run the main job; return (and write as ``summary.json``) its summary."""
     from .critical import find_critical_points
-    from .derivatives import derivatives
+    from .hessian import derivatives
     from .plots import plot_stack
     from .stack import stack
 

@@ -12,7 +12,7 @@ single minimum of |∇f|²). Refinement therefore does not start from those mini
    floor (the stiff-direction Newton step), ±0.4 pixel along the soft direction.
 3. Seeds are de-duplicated on a fine sub-pixel grid, then Newton-iterated on the sphere,
    with δ evaluated exactly from the a_ℓm at arbitrary points
-   (:class:`saddlestack.derivatives.PointEvaluator`, ``ducc0.sht.synthesis_general``). Points that
+   (:class:`saddlestack.hessian.PointEvaluator`, ``ducc0.sht.synthesis_general``). Points that
    do not converge within ``max_travel`` pixels of their seed are dropped, and roots reached
    from several seeds are merged.
 
@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from .derivatives import Derivatives, PointEvaluator
+from .hessian import Derivatives, PointEvaluator
 
 __all__ = ["refine_points", "newton", "move"]
 

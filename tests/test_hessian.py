@@ -5,7 +5,7 @@ import pytest
 from scipy.special import sph_harm_y
 
 import saddlestack as ss
-from saddlestack.derivatives import derivatives, evaluate
+from saddlestack.hessian import derivatives, evaluate
 
 
 def ylm_field(lmax, terms):
