@@ -5,7 +5,7 @@ import pytest
 from scipy.special import sph_harm_y
 
 import saddlestack as ss
-from saddlestack.hessian import derivatives, evaluate
+from saddlestack.hessian import derivatives, evaluate, field_alm, hessian_frame
 
 
 def ylm_field(lmax, terms):
@@ -123,6 +123,36 @@ def test_e_field_from_polarisation(scalar_spectra):
     bare = ss.Sky(maps=sky.maps, fwhm=sky.fwhm)
     e2 = derivatives(bare, field="E", lmax=64)
     assert np.sqrt(np.mean((e2.value - e.value) ** 2)) < 1e-3 * e.value.std()
+
+
+def test_hessian_frame_orientation_rule():
+    rng = np.random.default_rng(2)
+    psi = rng.uniform(-np.pi / 2, np.pi / 2, 500)
+    lam = np.sort(rng.normal(size=(500, 2)), axis=1)[:, ::-1]  # lam+ >= lam-
+    c, s = np.cos(psi), np.sin(psi)
+    # H = R(psi) diag(lam+, lam-) R(psi)^T, R rotating e_theta towards e_phi.
+    h = np.stack([lam[:, 0] * c * c + lam[:, 1] * s * s, lam[:, 0] * s * s + lam[:, 1] * c * c,
+                  (lam[:, 0] - lam[:, 1]) * c * s], axis=1)
+    eig, angle = hessian_frame(h)
+    # 1e-12: closed-form eigenvalues of O(1) entries, rounding only. 1e-9 for the angle:
+    # arctan2 of differences, ill-conditioned where the sampled λ₊ ≈ λ₋.
+    np.testing.assert_allclose(eig, lam, atol=1e-12)
+    np.testing.assert_allclose(angle, psi, atol=1e-9)
+    # Rotating the frame by the angle diagonalises H with H_xx - H_yy >= 0.
+    hxx = h[:, 0] * c * c + 2 * h[:, 2] * c * s + h[:, 1] * s * s
+    hyy = h[:, 0] * s * s - 2 * h[:, 2] * c * s + h[:, 1] * c * c
+    hxy = (h[:, 1] - h[:, 0]) * c * s + h[:, 2] * (c * c - s * s)
+    assert np.all(hxx - hyy >= -1e-12)  # rounding of O(1) products
+    np.testing.assert_allclose(hxy, 0, atol=1e-12)
+
+
+def test_truncation_matches_healpy_resize_alm():
+    rng = np.random.default_rng(3)
+    have, lmax = 40, 17
+    alm = rng.normal(size=hp.Alm.getsize(have)) + 1j * rng.normal(size=hp.Alm.getsize(have))
+    # A copy of coefficients: bit-identical.
+    np.testing.assert_array_equal(field_alm(alm, lmax=lmax), hp.resize_alm(alm, have, have, lmax, lmax))
+    np.testing.assert_array_equal(field_alm(alm, lmax=have), alm)
 
 
 def test_bad_input(scalar_spectra):

@@ -1,15 +1,20 @@
 """Numba kernels of the Newton refinement (:mod:`saddlestack.refine`); see only clean arrays.
 
-Each replaces a chain of whole-array numpy expressions over ~10⁶ points (seeds) or ~10⁷
-pixels (seed classification) by one pass without temporaries; the arithmetic is the same
-as the numpy reference :func:`saddlestack.refine.move` and the whole-array Newton step and seed
-classification they replaced (kept in ``tests/test_refine_kernels.py``, tested against them).
+Each is one pass without temporaries over ~10⁶ points (seeds, Newton steps) or ~10⁷
+pixels (seed classification). The Hessian eigenvalues are
+:func:`saddlestack.hessian.hessian_eigenvalues` itself, compiled here. Tested against
+independent references in ``tests/test_refine_kernels.py``: spherical-trigonometry
+destinations, LAPACK solves and eigenvectors, and a field with known critical points.
 """
 from __future__ import annotations
 
 import math
 
 from numba import njit, prange
+
+from .hessian import hessian_eigenvalues
+
+_eigenvalues = njit(cache=True, inline="always")(hessian_eigenvalues)
 
 #: ``newton_update`` status codes.
 ACTIVE, CONVERGED, LOST, DROPPED = 0, 1, 2, 3
@@ -108,9 +113,7 @@ def classify_seeds(g, h, claim, soft_ratio, soft_reach, kind, a, b, c, d):
             kind[i] = 1
             a[i], b[i] = d_t, d_p
             continue
-        half_tr, half_df = 0.5 * (h0 + h1), 0.5 * (h0 - h1)
-        radius = math.hypot(half_df, h2)
-        lam_p, lam_m = half_tr + radius, half_tr - radius
+        lam_p, lam_m = _eigenvalues(h0, h1, h2)
         if abs(lam_m) < abs(lam_p):
             lam_soft, lam_stiff = lam_m, lam_p
         else:

@@ -14,6 +14,10 @@ H is the covariant Hessian of the paper's section 3.1,
 H_θθ = ∂²_θ f, H_φφ = ∂²_φ f / sin²θ + cot θ ∂_θ f,
 H_θφ = ∂_θ∂_φ f / sin θ − cos θ / sin²θ ∂_φ f.
 Units: f in µK, gradient in µK/rad, Hessian in µK/rad².
+
+The Hessian algebra lives here too, each piece defined once: eigenvalues
+(:func:`hessian_eigenvalues`), the frame angle (:func:`hessian_frame`) and the kind of a
+critical point (:func:`classify_hessian`).
 """
 from __future__ import annotations
 
@@ -23,15 +27,62 @@ from dataclasses import dataclass
 import healpy as hp
 import numpy as np
 
-from .errors import InputError, check_choice, check_nside, lmax_of_alm, nside_from_npix
+from .errors import InputError, check_choice, check_finite_maps, check_nside, lmax_of_alm, nside_from_npix
 from .sky import Sky
 from .threads import n_threads
 
-__all__ = ["Derivatives", "derivatives", "field_alm", "evaluate", "PointEvaluator", "FIELDS"]
+__all__ = ["Derivatives", "derivatives", "field_alm", "evaluate", "PointEvaluator", "FIELDS", "KINDS",
+           "hessian_eigenvalues", "hessian_frame", "classify_hessian"]
 
 log = logging.getLogger(__name__)
 
 FIELDS = ("T", "E", "B")
+#: Kinds of non-degenerate critical points, as :func:`classify_hessian` names them.
+KINDS = ("saddle", "max", "min")
+
+
+# -- Hessian algebra ---------------------------------------------------------------------------
+def hessian_eigenvalues(h_tt, h_pp, h_tp):
+    """Eigenvalues (λ₊, λ₋), λ₊ ≥ λ₋, of the symmetric 2×2 H = [[H_θθ, H_θφ], [H_θφ, H_φφ]] (µK/rad²).
+
+    Plain arithmetic on scalars or arrays, so the numba refinement kernel compiles this
+    very function (``numba.njit(hessian_eigenvalues)``): λ± = ½ tr H ± √(¼(H_θθ − H_φφ)² + H_θφ²).
+    """
+    half_trace = 0.5 * (h_tt + h_pp)
+    radius = np.hypot(0.5 * (h_tt - h_pp), h_tp)
+    return half_trace + radius, half_trace - radius
+
+
+def hessian_frame(hessian: np.ndarray):
+    """Eigenvalues and orientation of 2×2 symmetric Hessians.
+
+    Parameters
+    ----------
+    hessian : ndarray, shape (N, 3)
+        (H_θθ, H_φφ, H_θφ) in µK/rad².
+
+    Returns
+    -------
+    eigenvalues : ndarray, shape (N, 2)
+        (λ₊, λ₋) with λ₊ ≥ λ₋ (:func:`hessian_eigenvalues`).
+    angle : ndarray, shape (N,)
+        Direction of the λ₊ eigenvector, radians from e_θ towards e_φ, in (−π/2, π/2]:
+        rotating the (e_θ, e_φ) frame by ``angle`` makes H diagonal with H_xx − H_yy ≥ 0.
+    """
+    h = np.asarray(hessian, dtype=np.float64).reshape(-1, 3)
+    eig = np.stack(hessian_eigenvalues(h[:, 0], h[:, 1], h[:, 2]), axis=1)
+    angle = 0.5 * np.arctan2(h[:, 2], 0.5 * (h[:, 0] - h[:, 1]))
+    angle = np.where(angle <= -0.5 * np.pi, angle + np.pi, angle)
+    return eig, angle
+
+
+def classify_hessian(hessian: np.ndarray) -> np.ndarray:
+    """Kind of the critical point with Hessian ``hessian`` (N, 3) (µK/rad²): "saddle" where
+    det H < 0, else "max" where ∇²f < 0 and "min" otherwise. Returns str array (N,)."""
+    h = np.asarray(hessian, dtype=np.float64).reshape(-1, 3)
+    det = h[:, 0] * h[:, 1] - h[:, 2] ** 2
+    lap = h[:, 0] + h[:, 1]
+    return np.where(det < 0, "saddle", np.where(lap < 0, "max", "min")).astype("<U6")
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,12 +159,8 @@ def field_alm(sky_or_alm, *, field: str = "T", lmax: int | None = None) -> np.nd
 
 
 def _analyse(sky: Sky, field: str, lmax: int | None) -> np.ndarray:
-    import healpy as hp
-
     lmax = 3 * sky.nside - 1 if lmax is None else int(lmax)
     maps = sky.maps if sky.mask is None else np.where(sky.mask, sky.maps, 0.0)
-    from .errors import check_finite_maps
-
     check_finite_maps(maps, sky.mask, "sky")
     log.info("no alm stored with the sky: analysing the %s map (lmax %d, 3 iterations)", field, lmax)
     if field == "T":
@@ -122,6 +169,7 @@ def _analyse(sky: Sky, field: str, lmax: int | None) -> np.ndarray:
 
 
 def _truncate(alm: np.ndarray, have: int, lmax: int) -> np.ndarray:
+    # Not healpy.resize_alm: same values, but it copies the whole input first (0.08 s vs 0.01 s, lmax 3000 -> 2000).
     if lmax == have:
         return alm
     out = np.empty((lmax + 1) * (lmax + 2) // 2, np.complex128)
@@ -198,9 +246,9 @@ class PointEvaluator:
 
     The derivative coefficients (−ℓ(ℓ+1) a_ℓm, √(ℓ(ℓ+1)) a_ℓm, −√((ℓ−1)ℓ(ℓ+1)(ℓ+2)) a_ℓm) are
     built once, so that an iterative caller (Newton refinement) pays only for the
-    ``ducc0.sht.synthesis_general`` transforms: ~0.7 s for the value or the Laplacian
-    (spin 0) and ~1.6 s each for the gradient (spin 1) and the traceless Hessian (spin 2)
-    at lmax 3000 on 2 cores, nearly independent of the number of points.
+    ``ducc0.sht.synthesis_general`` transforms: one spin-0 transform for the value, one
+    spin-1 for the gradient, a spin-0 and a spin-2 for the Hessian, each costing nearly
+    the same for 10³ or 10⁶ points (``benchmarks/bench_points.py`` prints the times).
 
     Parameters
     ----------
