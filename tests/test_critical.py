@@ -5,7 +5,7 @@ import pytest
 
 import saddlestack as ss
 from saddlestack import theory
-from saddlestack.critical import CriticalPoints, find_critical_points, hessian_frame
+from saddlestack.critical import CriticalPoints, find_critical_points
 from saddlestack.hessian import derivatives
 
 # A sky small enough for exhaustive refinement in a few seconds: Nside 128, 40' beam,
@@ -59,25 +59,6 @@ def test_neighbour_method_matches_brute_force(sky, derivs):
     np.testing.assert_array_equal(np.sort(pts.select("max").pix), brute_minima(-derivs.value, NSIDE))
     np.testing.assert_array_equal(np.sort(pts.select("min").pix), brute_minima(derivs.value, NSIDE))
     assert pts.counts()["saddle"] == 0
-
-
-def test_hessian_frame_orientation_rule():
-    rng = np.random.default_rng(2)
-    psi = rng.uniform(-np.pi / 2, np.pi / 2, 500)
-    lam = np.sort(rng.normal(size=(500, 2)), axis=1)[:, ::-1]  # lam+ >= lam-
-    c, s = np.cos(psi), np.sin(psi)
-    # H = R(psi) diag(lam+, lam-) R(psi)^T, R rotating e_theta towards e_phi.
-    h = np.stack([lam[:, 0] * c * c + lam[:, 1] * s * s, lam[:, 0] * s * s + lam[:, 1] * c * c,
-                  (lam[:, 0] - lam[:, 1]) * c * s], axis=1)
-    eig, angle = hessian_frame(h)
-    np.testing.assert_allclose(eig, lam, atol=1e-12)
-    np.testing.assert_allclose(angle, psi, atol=1e-9)
-    # Rotating the frame by the angle diagonalises H with H_xx - H_yy >= 0.
-    hxx = h[:, 0] * c * c + 2 * h[:, 2] * c * s + h[:, 1] * s * s
-    hyy = h[:, 0] * s * s - 2 * h[:, 2] * c * s + h[:, 1] * c * c
-    hxy = (h[:, 1] - h[:, 0]) * c * s + h[:, 2] * (c * c - s * s)
-    assert np.all(hxx - hyy >= -1e-12)
-    np.testing.assert_allclose(hxy, 0, atol=1e-12)
 
 
 def test_exhaustive_refinement_satisfies_morse(exact):

@@ -14,57 +14,25 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
+import healpy as hp
 import numpy as np
 
 from ._atomic import atomic_path
-from .hessian import Derivatives, derivatives
 from .errors import InputError, check_choice
+from .hessian import KINDS, Derivatives, classify_hessian, derivatives, field_alm, hessian_frame
 from .sky import Sky, sky_fingerprint
 
-__all__ = ["CriticalPoints", "find_critical_points", "KINDS", "hessian_frame"]
+__all__ = ["CriticalPoints", "find_critical_points"]
 
 log = logging.getLogger(__name__)
 
-KINDS = ("saddle", "max", "min")
 SELECTIONS = KINDS + ("extrema",)
 METHODS = ("gradient", "neighbour")
 _ARRAYS = ("theta", "phi", "kind", "pix", "value", "nu", "grad2", "hessian", "eigenvalues", "angle",
            "laplacian", "converged")
-
-
-def hessian_frame(hessian: np.ndarray):
-    """Eigenvalues and orientation of 2×2 symmetric Hessians.
-
-    Parameters
-    ----------
-    hessian : ndarray, shape (N, 3)
-        (H_θθ, H_φφ, H_θφ) in µK/rad².
-
-    Returns
-    -------
-    eigenvalues : ndarray, shape (N, 2)
-        (λ₊, λ₋) with λ₊ ≥ λ₋.
-    angle : ndarray, shape (N,)
-        Direction of the λ₊ eigenvector, radians from e_θ towards e_φ, in (−π/2, π/2]:
-        rotating the (e_θ, e_φ) frame by ``angle`` makes H diagonal with H_xx − H_yy ≥ 0.
-    """
-    h = np.asarray(hessian, dtype=np.float64).reshape(-1, 3)
-    half_trace = 0.5 * (h[:, 0] + h[:, 1])
-    half_diff = 0.5 * (h[:, 0] - h[:, 1])
-    radius = np.hypot(half_diff, h[:, 2])
-    eig = np.stack([half_trace + radius, half_trace - radius], axis=1)
-    angle = 0.5 * np.arctan2(h[:, 2], half_diff)
-    angle = np.where(angle <= -0.5 * np.pi, angle + np.pi, angle)
-    return eig, angle
-
-
-def _classify(hessian: np.ndarray) -> np.ndarray:
-    det = hessian[:, 0] * hessian[:, 1] - hessian[:, 2] ** 2
-    lap = hessian[:, 0] + hessian[:, 1]
-    return np.where(det < 0, "saddle", np.where(lap < 0, "max", "min")).astype("<U6")
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,7 +59,7 @@ class CriticalPoints:
         (λ₊, λ₋), λ₊ ≥ λ₋, µK/rad².
     angle : ndarray (N,)
         Orientation of the λ₊ eigenvector from e_θ towards e_φ, radians (see
-        :func:`hessian_frame`): the paper's orientation rule, right-handed frame.
+        :func:`saddlestack.hessian.hessian_frame`): the paper's orientation rule, right-handed frame.
     laplacian : ndarray (N,)
         ∇²f, µK/rad².
     converged : ndarray of bool (N,) or None
@@ -260,7 +228,6 @@ def _grid_minima(values: np.ndarray, nside: int):
 def _disc_coverage(usable: np.ndarray, radius: float, pix: np.ndarray) -> np.ndarray:
     """Fraction of usable sky within ``radius`` of each pixel centre (top-hat smoothing of the
     mask in harmonic space; accurate to ~1% for discs spanning many pixels)."""
-    import healpy as hp
     from scipy.special import eval_legendre
 
     nside = hp.npix2nside(usable.size)
@@ -348,27 +315,17 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
             "nu_min": nu_min, "nu_max": nu_max, "min_coverage": min_coverage,
             "coverage_radius": coverage_radius}
     if refine:
-        from .refine import refine_points
-
-        from .hessian import field_alm
-
-        points = refine_points(field_alm(sky, field=field, lmax=lmax), derivs, pix, sigma=sigma,
-                               usable=None, meta=meta, nthreads=nthreads, exhaustive=refine == "exhaustive")
+        points = _refined(sky, field, lmax, derivs, pix, sigma, meta, nthreads, exhaustive=refine == "exhaustive")
     else:
-        import healpy as hp
-
         theta, phi = hp.pix2ang(nside, pix)
         hess = derivs.hessian[:, pix].T
         if method == "gradient":
-            kind = _classify(hess)
+            kind = classify_hessian(hess)
         else:
             kind = np.where(np.isin(pix, pmax), "max", "min")
             if np.intersect1d(pmax, pmin).size:  # cannot happen for strict comparisons
                 raise RuntimeError("a pixel is both a maximum and a minimum")
-        eig, angle = hessian_frame(hess)
-        points = CriticalPoints(theta=theta, phi=phi, kind=kind, pix=pix, value=derivs.value[pix],
-                                nu=derivs.value[pix] / sigma, grad2=grad2[pix], hessian=hess,
-                                eigenvalues=eig, angle=angle, laplacian=hess[:, 0] + hess[:, 1], meta=meta)
+        points = _catalogue(theta, phi, kind, pix, derivs.value[pix], grad2[pix], hess, sigma, meta)
     keep = np.ones(len(points), bool)
     if usable is not None:
         keep &= _clear_of_mask(usable, points.pix, nside)
@@ -383,6 +340,41 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
         points = points[keep]
     log.info("%r", points)
     return points
+
+
+def _catalogue(theta, phi, kind, pix, value, grad2, hess, sigma, meta, converged=None) -> CriticalPoints:
+    """The one place a CriticalPoints is assembled from per-point arrays (``hess``: (N, 3))."""
+    eig, angle = hessian_frame(hess)
+    return CriticalPoints(theta=theta, phi=phi, kind=kind, pix=pix, value=value, nu=value / sigma, grad2=grad2,
+                          hessian=hess, eigenvalues=eig, angle=angle, laplacian=hess[:, 0] + hess[:, 1],
+                          converged=converged, meta=meta)
+
+
+def _refined(sky, field, lmax, derivs, grid_pix, sigma, meta, nthreads, *, exhaustive) -> CriticalPoints:
+    """Catalogue of the exact roots of ∇f (:func:`saddlestack.refine.refine_points`), in RING pixel
+    order; ``meta`` gains the refinement's statistics and how many grid candidates were not zeros."""
+    from scipy.spatial import cKDTree
+
+    from .refine import refine_points
+
+    roots = refine_points(field_alm(sky, field=field, lmax=lmax), derivs, nthreads=nthreads, exhaustive=exhaustive)
+    nside = derivs.nside
+    pix = hp.ang2pix(nside, roots.theta, roots.phi)
+    # Grid candidates with no exact root within one pixel were minima of |∇f|², not zeros.
+    if roots.theta.size and grid_pix.size:
+        dist, _ = cKDTree(hp.ang2vec(roots.theta, roots.phi)).query(np.transpose(hp.pix2vec(nside, grid_pix)), k=1)
+        not_zeros = int(np.count_nonzero(dist > hp.nside2resol(nside)))
+    else:
+        not_zeros = int(grid_pix.size)
+    log.info("%d of %d grid candidates were not zeros of the gradient", not_zeros, grid_pix.size)
+    meta = dict(meta, n_grid_candidates=int(grid_pix.size), n_grid_not_zeros=not_zeros,
+                newton=roots.stats["newton"], n_roots_full_sky=int(roots.theta.size), tol=roots.stats["tol"],
+                exhaustive=roots.stats["exhaustive"])
+    order = np.lexsort((roots.phi, pix))
+    hess = roots.hessian[:, order].T
+    return _catalogue(roots.theta[order], roots.phi[order], classify_hessian(hess), pix[order],
+                      roots.value[order], (roots.grad[:, order] ** 2).sum(0), hess, sigma, meta,
+                      converged=np.ones(order.size, bool))
 
 
 def _clear_of_mask(usable: np.ndarray, pix: np.ndarray, nside: int) -> np.ndarray:

@@ -18,47 +18,57 @@ single minimum of |∇f|²). Refinement therefore does not start from those mini
 
 One exact evaluation costs nearly the same for 10⁴ or 10⁶ points, so all seeds share
 iterations. Every returned point is a zero of ∇f to |δ| < ``tol`` radians.
+
+This module returns plain arrays (:class:`Roots`); :mod:`saddlestack.critical` alone turns
+them into a :class:`~saddlestack.critical.CriticalPoints` catalogue.
 """
 from __future__ import annotations
 
 import logging
-import math
+from typing import NamedTuple
 
+import healpy as hp
 import numpy as np
 
+from ._refine_kernels import ACTIVE, CONVERGED, LOST, classify_seeds, move_points, newton_update
 from .hessian import Derivatives, PointEvaluator
 
-__all__ = ["refine_points", "newton", "move"]
+__all__ = ["Roots", "refine_points", "newton", "move"]
 
 log = logging.getLogger(__name__)
 
 
-def _basis(theta, phi):
-    st, ct, sp, cp = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
-    p = np.stack([st * cp, st * sp, ct], -1)
-    e_t = np.stack([ct * cp, ct * sp, -st], -1)
-    e_p = np.stack([-sp, cp, np.zeros_like(phi)], -1)
-    return p, e_t, e_p
+class Roots(NamedTuple):
+    """Exact zeros of ∇f (plain arrays, one column per root, in no particular order)."""
+
+    theta: np.ndarray
+    """(N,) colatitude, radians."""
+    phi: np.ndarray
+    """(N,) longitude, radians."""
+    value: np.ndarray
+    """(N,) f, µK."""
+    grad: np.ndarray
+    """(2, N) (∂_θ f, ∂_φ f / sin θ), µK/rad: the residual gradient."""
+    hessian: np.ndarray
+    """(3, N) (H_θθ, H_φφ, H_θφ), µK/rad²."""
+    stats: dict
+    """``newton`` (the :func:`newton` stats), ``tol``, ``exhaustive``."""
 
 
-def _unit(theta, phi):
-    st = np.sin(theta)
-    return np.stack([st * np.cos(phi), st * np.sin(phi), np.cos(theta)], -1)
+def _vec(theta, phi) -> np.ndarray:
+    """Unit vectors (N, 3), C-contiguous for the kernels."""
+    return np.ascontiguousarray(hp.ang2vec(theta, phi))
 
 
 def move(theta, phi, d_theta, d_phi):
     """Follow the great circle from (θ, φ) along the tangent vector d_θ e_θ + d_φ e_φ
-    (radians of arc); return the new (θ, φ)."""
-    theta, phi = np.asarray(theta, float), np.asarray(phi, float)
-    d_theta = np.broadcast_to(d_theta, theta.shape)
-    d_phi = np.broadcast_to(d_phi, theta.shape)
-    p, e_t, e_p = _basis(theta, phi)
-    s = np.hypot(d_theta, d_phi)
-    safe = np.where(s > 0, s, 1.0)
-    t = (d_theta[:, None] * e_t + d_phi[:, None] * e_p) / safe[:, None]
-    q = np.cos(s)[:, None] * p + np.sin(s)[:, None] * t
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return np.arccos(np.clip(q[:, 2], -1, 1)), np.mod(np.arctan2(q[:, 1], q[:, 0]), 2 * np.pi)
+    (radians of arc); return the new (θ, φ), θ in [0, π], φ in [0, 2π)."""
+    shape = np.broadcast(theta, phi, d_theta, d_phi).shape
+    t, p, dt, dp = (np.ascontiguousarray(np.broadcast_to(np.asarray(x, np.float64), shape)).ravel()
+                    for x in (theta, phi, d_theta, d_phi))
+    out_t, out_p = np.empty_like(t), np.empty_like(p)
+    move_points(t, p, dt, dp, out_t, out_p)
+    return out_t.reshape(shape), out_p.reshape(shape)
 
 
 def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 1e-9, max_iter: int = 6,
@@ -99,14 +109,10 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
         ``iterations``, ``seeds``, ``lost`` (abandoned), ``unconverged``, ``converged_per_iteration``,
         ``hessian_lag_max``, ``n_hessian_lagged``.
     """
-    import healpy as hp
-
-    from ._refine_kernels import ACTIVE, CONVERGED, LOST, newton_update
-
     ev = alm if isinstance(alm, PointEvaluator) else PointEvaluator(alm, nthreads=nthreads)
     theta = np.array(theta, dtype=np.float64)
     phi = np.array(phi, dtype=np.float64)
-    start = _unit(theta, phi)
+    start = _vec(theta, phi)
     n = theta.size
     active = np.ones(n, bool)
     converged = np.zeros(n, bool)
@@ -124,7 +130,7 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
         if full_iters is None or iterations <= full_iters:
             h = ev.hessian(theta[idx], phi[idx])
             hess[:, idx] = h
-            hess_at[idx] = _unit(theta[idx], phi[idx])
+            hess_at[idx] = hp.ang2vec(theta[idx], phi[idx])
         else:
             h = np.ascontiguousarray(hess[:, idx])
         grad[:, idx] = g
@@ -141,7 +147,7 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
             dup = np.ones(still.size, bool)
             dup[first] = False
             active[still[dup]] = False
-    lag = np.linalg.norm(_unit(theta[converged], phi[converged]) - hess_at[converged], axis=1)
+    lag = np.linalg.norm(hp.ang2vec(theta[converged], phi[converged]) - hess_at[converged], axis=1)
     stats = {"iterations": iterations, "seeds": n, "lost": int(lost.sum()),
              "unconverged": int((~converged & ~lost).sum()), "converged_per_iteration": per_iter,
              "hessian_lag_max": float(lag.max()) if lag.size else 0.0,
@@ -158,7 +164,7 @@ def _merge(theta, phi, radius):
     n = theta.size
     if n == 0:
         return np.arange(0)
-    pairs = cKDTree(_unit(theta, phi)).query_pairs(radius, output_type="ndarray")
+    pairs = cKDTree(hp.ang2vec(theta, phi)).query_pairs(radius, output_type="ndarray")
     if pairs.size == 0:
         return np.arange(n)
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
@@ -167,11 +173,8 @@ def _merge(theta, phi, radius):
     return np.sort(first)
 
 
-def _all_pixel_seeds(nside: int):
+def _all_pixel_seeds(nside: int, pixsize: float):
     """Every pixel centre, and four points 0.35 pixel from it on the diagonals."""
-    import healpy as hp
-
-    pixsize = math.sqrt(4 * math.pi / (12 * nside * nside))
     theta, phi = hp.pix2ang(nside, np.arange(12 * nside * nside))
     out_t, out_p = [theta], [phi]
     for k in range(4):
@@ -182,14 +185,10 @@ def _all_pixel_seeds(nside: int):
     return np.concatenate(out_t), np.concatenate(out_p)
 
 
-def _seeds(derivs: Derivatives, *, claim: float, soft_ratio: float, soft_reach: float, chunk: int = 1 << 22):
+def _seeds(derivs: Derivatives, pixsize: float, *, claim: float, soft_ratio: float, soft_reach: float,
+           chunk: int = 1 << 22):
     """Taylor and pair seeds (θ, φ) from the grid derivatives, processed in chunks."""
-    import healpy as hp
-
-    from ._refine_kernels import classify_seeds, move_points
-
     nside = derivs.nside
-    pixsize = math.sqrt(4 * math.pi / (12 * nside * nside))
     out_t, out_p = [], []
     npix = 12 * nside * nside
     kind = np.empty(min(chunk, npix), np.int8)
@@ -219,71 +218,42 @@ def _seeds(derivs: Derivatives, *, claim: float, soft_ratio: float, soft_reach: 
     return theta[first], phi[first]
 
 
-def refine_points(alm, derivs: Derivatives, grid_pix, *, sigma, usable, meta, nthreads=None, max_iter: int = 6,
-                  claim: float = 0.8, soft_ratio: float = 0.2, soft_reach: float = 2.0, tol: float = 1e-9,
-                  exhaustive: bool = False):
-    """Exact critical points of the field with coefficients ``alm``; returns CriticalPoints.
+def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6, claim: float = 0.8,
+                  soft_ratio: float = 0.2, soft_reach: float = 2.0, tol: float = 1e-9,
+                  exhaustive: bool = False) -> Roots:
+    """Exact zeros of ∇f over the whole sky, for the field with coefficients ``alm`` (µK) and
+    its grid derivatives ``derivs``; returns :class:`Roots` (positions in radians).
 
     ``exhaustive=True`` seeds Newton from every pixel centre and four points around it
     (trust region 0.3 pixel, up to 30 iterations): slow, but on the tested skies it finds
     every critical point (N_max + N_min − N_saddle = 2 exactly). The default seeding costs
-    a fraction of that and misses a small fraction of points; ``meta`` reports the counts.
+    a fraction of that and misses a small fraction of points.
 
     The default's last iteration only confirms convergence and reuses the previous Hessian
-    (saving a spin-0 and a spin-2 transform, ~2.3 s at lmax 3000): the ~8% of points that
-    converge in it report the Hessian from one step (<~0.01 pixel) before the root. Measured
-    at Nside 1024 (10′, lmax 3000): relative error <= 8e-5 of max |λ| for 99% of all points,
-    3e-3 at worst, orientation 0.33° at worst (a near-degenerate Hessian); the kind never
-    changes. ``meta["newton"]`` reports ``n_hessian_lagged`` and ``hessian_lag_max``
-    (radians). Positions, values and gradients are exact.
-
-    ``grid_pix`` (the grid method's candidates) is only used to report how many of them are
-    not zeros of ∇f (no exact root within one pixel).
+    (saving a spin-0 and a spin-2 transform): the ~8% of points that converge in it report
+    the Hessian from one step (<~0.01 pixel) before the root. Measured at Nside 1024 (10′,
+    lmax 3000): relative error <= 8e-5 of max |λ| for 99% of all points, 3e-3 at worst,
+    orientation 0.33° at worst (a near-degenerate Hessian); the kind never changes.
+    ``stats["newton"]`` reports ``n_hessian_lagged`` and ``hessian_lag_max`` (radians).
+    Positions, values and gradients are exact.
     """
-    import healpy as hp
-
-    from .critical import CriticalPoints, _classify, hessian_frame
-
     nside = derivs.nside
-    pixsize = math.sqrt(4 * math.pi / (12 * nside * nside))
+    pixsize = hp.nside2resol(nside)
     fine = min(1 << 20, nside << 10)
     ev = PointEvaluator(alm, nthreads=nthreads)
     if exhaustive:
-        seed_t, seed_p = _all_pixel_seeds(nside)
+        seed_t, seed_p = _all_pixel_seeds(nside, pixsize)
         theta, phi, g, h, stats = newton(ev, seed_t, seed_p, max_step=0.3 * pixsize, max_travel=3 * pixsize,
                                          tol=tol, max_iter=30, dedupe_nside=fine)
     else:
-        seed_t, seed_p = _seeds(derivs, claim=claim, soft_ratio=soft_ratio, soft_reach=soft_reach)
+        seed_t, seed_p = _seeds(derivs, pixsize, claim=claim, soft_ratio=soft_ratio, soft_reach=soft_reach)
         # The last iteration only confirms convergence (the steps left are ~1e-5 pixel or
         # less): it reuses the previous Hessian and evaluates only the gradient.
         theta, phi, g, h, stats = newton(ev, seed_t, seed_p, max_step=0.5 * pixsize,
                                          max_travel=1.5 * pixsize, tol=tol, max_iter=max_iter,
                                          dedupe_nside=fine, full_iters=max_iter - 1)
     keep = _merge(theta, phi, 1e-3 * pixsize)
-    theta, phi, g, h = theta[keep], phi[keep], g[:, keep], h[:, keep]
-    value = ev.value(theta, phi)
-    rpix = hp.ang2pix(nside, theta, phi)
-    n_all = theta.size
-    # Grid candidates with no exact root within one pixel were minima of |∇f|², not zeros.
-    from scipy.spatial import cKDTree
-
-    gt, gp = hp.pix2ang(nside, np.asarray(grid_pix))
-    if n_all and len(grid_pix):
-        dist, _ = cKDTree(_unit(theta, phi)).query(_unit(gt, gp), k=1)
-        not_zeros = int(np.count_nonzero(dist > pixsize))
-    else:
-        not_zeros = int(len(grid_pix))
-    sel = np.ones(n_all, bool) if usable is None else usable[rpix]
-    sel = np.flatnonzero(sel)
-    sel = sel[np.lexsort((phi[sel], rpix[sel]))]
-    hess = h[:, sel].T
-    eig, angle = hessian_frame(hess)
-    kinds = _classify(hess)
-    meta = dict(meta, n_grid_candidates=int(len(grid_pix)), n_grid_not_zeros=not_zeros, newton=stats,
-                n_roots_full_sky=int(n_all), tol=tol, exhaustive=bool(exhaustive))
-    log.info("refined: %d seeds -> %d exact roots (%d iterations); %d of %d grid candidates were not zeros",
-             stats["seeds"], n_all, stats["iterations"], not_zeros, len(grid_pix))
-    return CriticalPoints(theta=theta[sel], phi=phi[sel], kind=kinds, pix=rpix[sel], value=value[sel],
-                          nu=value[sel] / sigma, grad2=(g[:, sel] ** 2).sum(0), hessian=hess, eigenvalues=eig,
-                          angle=angle, laplacian=hess[:, 0] + hess[:, 1], converged=np.ones(sel.size, bool),
-                          meta=meta)
+    theta, phi = theta[keep], phi[keep]
+    log.info("refined: %d seeds -> %d exact roots (%d iterations)", stats["seeds"], theta.size, stats["iterations"])
+    return Roots(theta=theta, phi=phi, value=ev.value(theta, phi), grad=g[:, keep], hessian=h[:, keep],
+                 stats={"newton": stats, "tol": tol, "exhaustive": bool(exhaustive)})
