@@ -1,19 +1,13 @@
-"""Numba kernels of the Newton refinement against the plain numpy expressions they replace."""
+"""Newton refinement and its numba kernels against independent references: spherical
+trigonometry for the great-circle move, LAPACK for the Newton step and the eigenvectors,
+and an ℓ = 2 field whose critical points and Hessians are known in closed form."""
+import healpy as hp
 import numpy as np
+import pytest
 
 from saddlestack import refine
-from saddlestack._refine_kernels import ACTIVE, CONVERGED, LOST, classify_seeds, move_points, newton_update
-
-
-def _newton_step(g, h):
-    """The numpy Newton step the kernels replaced: δ = −H⁻¹g for g (2, N), h (3, N); singular flags."""
-    det = h[0] * h[1] - h[2] ** 2
-    scale = np.abs(h[0]) + np.abs(h[1]) + np.abs(h[2])
-    singular = ~(np.abs(det) > 1e-14 * scale**2)
-    det = np.where(singular, 1.0, det)
-    d_t = -(h[1] * g[0] - h[2] * g[1]) / det
-    d_p = -(-h[2] * g[0] + h[0] * g[1]) / det
-    return d_t, d_p, singular
+from saddlestack._refine_kernels import ACTIVE, CONVERGED, DROPPED, LOST, classify_seeds, newton_update
+from saddlestack.hessian import classify_hessian, evaluate, hessian_frame
 
 
 def _random_points(rng, n):
@@ -24,98 +18,185 @@ def _random_points(rng, n):
     return theta, phi
 
 
-def _unit(theta, phi):
-    return np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1)
+def _destination(theta, phi, d_t, d_p):
+    """The navigator's destination-point formula: start at latitude φ₁ = π/2 − θ, go a
+    distance s along the bearing β (from north towards east; e_θ points south)."""
+    lat1, s = 0.5 * np.pi - theta, np.hypot(d_t, d_p)
+    bearing = np.arctan2(d_p, -d_t)
+    lat2 = np.arcsin(np.sin(lat1) * np.cos(s) + np.cos(lat1) * np.sin(s) * np.cos(bearing))
+    lon2 = phi + np.arctan2(np.sin(bearing) * np.sin(s) * np.cos(lat1), np.cos(s) - np.sin(lat1) * np.sin(lat2))
+    return 0.5 * np.pi - lat2, lon2
 
 
-def test_move_matches_numpy_reference():
+def test_move_follows_the_great_circle():
     rng = np.random.default_rng(0)
     theta, phi = _random_points(rng, 2000)
     d_t, d_p = rng.normal(0, 1e-3, (2, theta.size))
     d_t[10] = d_p[10] = 0.0
-    ref = _unit(*refine.move(theta, phi, d_t, d_p))
-    out_t, out_p = np.empty_like(theta), np.empty_like(phi)
-    move_points(theta, phi, d_t, d_p, out_t, out_p)
-    # Same great-circle arithmetic; the kernel's θ = atan2(ρ, z) is more accurate than the
-    # reference's arccos(z) near the poles (1e-8 rad there): compare unit vectors to 1e-8.
-    assert np.abs(_unit(out_t, out_p) - ref).max() < 1e-8
+    out_t, out_p = refine.move(theta, phi, d_t, d_p)
+    # 1e-8: arcsin loses digits where the destination is near a pole (latitude error
+    # ~ eps / cos(lat) there); elsewhere the two agree to ~1e-15.
+    assert np.abs(hp.ang2vec(out_t, out_p) - hp.ang2vec(*_destination(theta, phi, d_t, d_p))).max() < 1e-8
     assert np.all((out_p >= 0) & (out_p < 2 * np.pi)) and np.all((out_t >= 0) & (out_t <= np.pi))
-    # Moving is along the arc: the chord of a step s is 2 sin(s/2).
+    assert out_t[10] == theta[10] and out_p[10] == phi[10]
+    # Moving is along the arc: the chord of a step s is 2 sin(s/2). rtol 1e-7: the chord of
+    # a ~1e-3 rad step, from unit vectors good to ~1e-16, carries a relative rounding error
+    # ~1e-13; atol covers the zero step.
     s = np.hypot(d_t, d_p)
-    chord = np.linalg.norm(_unit(out_t, out_p) - _unit(theta, phi), axis=1)
-    # rtol 1e-7: the chord of a ~1e-3 rad step, from unit vectors good to ~1e-16, carries
-    # a relative rounding error ~1e-13; atol covers the zero step.
+    chord = np.linalg.norm(hp.ang2vec(out_t, out_p) - hp.ang2vec(theta, phi), axis=1)
     assert np.allclose(chord, 2 * np.sin(s / 2), rtol=1e-7, atol=1e-12)
 
 
-def test_newton_update_matches_numpy_reference():
+def test_move_across_the_pole_and_the_seam():
+    # Northwards (−e_θ) over the north pole: the longitude jumps by π.
+    t, p = refine.move(1e-4, 0.3, -3e-4, 0.0)
+    assert t == pytest.approx(2e-4, abs=1e-15) and p == pytest.approx(0.3 + np.pi, abs=1e-11)
+    # Southwards over the south pole.
+    t, p = refine.move(np.pi - 1e-4, 5.0, 3e-4, 0.0)
+    assert t == pytest.approx(np.pi - 2e-4, abs=1e-15) and p == pytest.approx(5.0 - np.pi, abs=1e-11)
+    # Eastwards along the equator over φ = 2π, and westwards back below φ = 0.
+    t, p = refine.move(0.5 * np.pi, 2 * np.pi - 1e-3, 0.0, 3e-3)
+    assert t == pytest.approx(0.5 * np.pi, abs=1e-15) and p == pytest.approx(2e-3, abs=1e-15)
+    t, p = refine.move(0.5 * np.pi, 1e-3, 0.0, -3e-3)
+    assert p == pytest.approx(2 * np.pi - 2e-3, abs=1e-12)
+    # (abs tolerances: a few ulps of the angles involved.)
+
+
+def _quadratic_field(rotation):
+    """alm of f(n) = nᵀ A' n with A' = R diag(3, −1, −2) Rᵀ (pure ℓ = 2), and R.
+
+    With R = 1, f = 2(x² − y²) − (3z² − 1) = 2·2Re[a₂₂Y₂₂] + a₂₀Y₂₀. Its critical points are
+    the eigenvectors ±R e_i: maxima along ±R e_x, saddles along ±R e_y, minima along ±R e_z,
+    and at R e_i the covariant Hessian has eigenvalues 2(a_j − a_i), j ≠ i, with
+    eigenvectors R e_j."""
+    lmax = 2
+    alm = np.zeros(hp.Alm.getsize(lmax), complex)
+    alm[hp.Alm.getidx(lmax, 2, 0)] = -4 * np.sqrt(np.pi / 5)
+    alm[hp.Alm.getidx(lmax, 2, 2)] = 4 * np.sqrt(2 * np.pi / 15)
+    if rotation is None:
+        return alm, np.eye(3)
+    rot = hp.Rotator(rot=rotation, deg=True)
+    return rot.rotate_alm(alm, lmax=lmax), rot.mat
+
+
+@pytest.mark.parametrize("rotation", [None, (40.0, 25.0, 70.0)], ids=["poles-and-seam", "rotated"])
+@pytest.mark.parametrize("full_iters", [None, 6], ids=["newton", "chord"])
+def test_newton_finds_the_known_critical_points(rotation, full_iters):
+    alm, R = _quadratic_field(rotation)
+    a = np.array([3.0, -1.0, -2.0])
+    rng = np.random.default_rng(5)
+    theta = np.arccos(rng.uniform(-1, 1, 300))
+    phi = rng.uniform(0, 2 * np.pi, 300)
+    n = hp.ang2vec(theta, phi)
+    # The field is what it says (values to the transforms' 1e-10 accuracy).
+    f = np.einsum("ni,ij,nj->n", n, R @ np.diag(a) @ R.T, n)
+    assert np.abs(evaluate(alm, theta, phi)[0] - f).max() < 1e-9
+    # Seeds 0.1 rad (random directions) from each of the six critical points ±R e_i.
+    roots = np.concatenate([R.T, -R.T])  # rows: R e_x, R e_y, R e_z, then their antipodes
+    which = np.repeat(np.arange(6), 20)
+    rt, rp = hp.vec2ang(roots[which])
+    st, sp = refine.move(rt, rp, *rng.normal(0, 0.1 / np.sqrt(2), (2, which.size)))
+    t, p, g, h, stats = refine.newton(alm, st, sp, max_step=0.05, max_travel=0.5, tol=1e-9, max_iter=30,
+                                      full_iters=full_iters)
+    assert t.size == which.size and stats["lost"] == 0 and stats["unconverged"] == 0
+    # Every seed lands on its own root: within 1e-8 rad (the last step was < tol = 1e-9;
+    # the transforms' 1e-10 relative accuracy moves the root by ~1e-11).
+    assert np.abs(hp.ang2vec(t, p) - roots[which]).max() < 1e-8
+    # ... with a zero gradient (|∇f| ~ 10 rad⁻¹ × 1e-9 rad) and the analytic Hessian.
+    assert np.abs(g).max() < 1e-7
+    axis = which % 3
+    others = np.array([[1, 2], [0, 2], [0, 1]])[axis]  # j != i
+    expected = np.sort(2 * (a[others] - a[axis, None]), axis=1)[:, ::-1]  # (λ₊, λ₋)
+    eig, angle = hessian_frame(h.T)
+    err = np.abs(eig - expected).max()
+    assert np.array_equal(classify_hessian(h.T), np.array(["max", "saddle", "min"])[axis])
+    if full_iters is not None:
+        # Chord iterations reuse a Hessian from up to ``hessian_lag_max`` (rad) before the
+        # root. For H(u, v) = 2uᵀA'v − 2f uᵀv, |dH/ds| ≤ 8‖A'‖ = 24 along a geodesic.
+        lag = stats["hessian_lag_max"]
+        assert 0 < lag < 1e-3 and err <= 24 * lag
+        return
+    # Evaluated at the root: the transforms' 1e-10 relative accuracy times |H| ~ 10.
+    assert err < 1e-8
+    # The λ₊ eigenvector (the frame angle) is the axis R e_j with the larger 2(a_j − a_i).
+    e_t = np.stack([np.cos(t) * np.cos(p), np.cos(t) * np.sin(p), -np.sin(t)], -1)
+    e_p = np.stack([-np.sin(p), np.cos(p), np.zeros_like(p)], -1)
+    u = np.cos(angle)[:, None] * e_t + np.sin(angle)[:, None] * e_p
+    j_plus = np.argmax(np.where(np.arange(3)[None] == axis[:, None], -np.inf, a[None, :]), axis=1)
+    # Axes are defined up to sign. 1e-8: the eigenvalue gap is ≥ 2, so the eigenvector is
+    # as accurate as H (1e-9) over the gap.
+    assert np.allclose(np.abs(np.einsum("ni,ni->n", u, R.T[j_plus])), 1.0, rtol=0, atol=1e-8)
+
+
+def test_newton_update_statuses_and_trust_region():
     rng = np.random.default_rng(1)
     n = 3000
     theta, phi = _random_points(rng, n)
     g = rng.normal(0, 1, (2, n))
     h = rng.normal(0, 1e3, (3, n))
-    g[:, :100] *= 1e-10     # converged: step < tol
+    g[:, :100] *= 1e-10     # converged: the step is below tol
     h[:, 100:110] = 0.0     # singular
     h[:, 110:120] = [[1e3], [1e3], [1e3]]  # det = 0 exactly
-    start = _unit(theta, phi)
-    start[200:300] = _unit(theta[200:300] + 0.2, phi[200:300])  # far from their start: lost
+    start = hp.ang2vec(theta, phi)
+    start[200:300] = hp.ang2vec(theta[200:300] + 0.2, phi[200:300])  # far from their start
+    start[:50] = start[200:250]  # converged, but far from their start: dropped
+    start = np.ascontiguousarray(start)
     tol, max_step, max_travel = 1e-9, 5e-4, 0.05
-    d_t, d_p, singular = _newton_step(g, h)
-    step = np.hypot(d_t, d_p)
-    clip = np.minimum(1.0, max_step / np.where(step > 0, step, 1.0))
-    done = (step < tol) & ~singular
-    ref_t, ref_p = refine.move(theta, phi, np.where(done | singular, 0, d_t * clip), np.where(done | singular, 0, d_p * clip))
-    travel = np.linalg.norm(_unit(ref_t, ref_p) - start, axis=1)
-    gone = singular | (travel > max_travel)
     t, p = theta.copy(), phi.copy()
     status = np.empty(n, np.int8)
     newton_update(t, p, np.arange(n), g, h, start, tol, max_step, max_travel, status)
-    assert np.array_equal(status == CONVERGED, done & ~gone)
-    assert np.array_equal(status == LOST, gone & ~done)
-    assert np.array_equal(status == ACTIVE, ~done & ~gone)
-    assert np.count_nonzero(status == CONVERGED) >= 90 and np.count_nonzero(status == LOST) >= 100
-    assert np.abs(_unit(t, p) - _unit(ref_t, ref_p)).max() < 1e-8   # as in the move test
+    # The Newton step by LAPACK, H δ = −g, clipped to the trust region.
+    hm = np.stack([np.stack([h[0], h[2]], -1), np.stack([h[2], h[1]], -1)], -2)
+    with np.errstate(all="ignore"):
+        delta = np.linalg.solve(hm[120:], -g.T[120:, :, None])[..., 0]
+    step = np.hypot(*delta.T)
+    clip = np.minimum(1.0, max_step / step)[:, None]
+    ref_t, ref_p = refine.move(theta[120:], phi[120:], *(delta * clip).T)
+    # 1e-10: the kernel's 2×2 inverse and LAPACK's LU agree to ~cond(H) eps ≲ 1e-10 of the step.
+    assert np.abs(hp.ang2vec(t[120:], p[120:]) - hp.ang2vec(ref_t, ref_p)).max() < 1e-10
+    far = np.zeros(n, bool)
+    far[200:300] = True
+    expected = np.full(n, ACTIVE)
+    expected[far] = LOST
+    expected[:50], expected[50:100] = DROPPED, CONVERGED
+    expected[100:120] = LOST  # singular: lost, not moved
+    assert np.array_equal(status, expected)
+    assert np.array_equal(t[:120], theta[:120]) and np.array_equal(p[:120], phi[:120])
 
 
-def _classify_reference(g, h, claim, soft_ratio, soft_reach):
-    """The numpy seed classification the kernel replaced (eigen-angle route)."""
-    d_t, d_p, singular = _newton_step(g, h)
-    taylor = (np.hypot(d_t, d_p) < claim) & ~singular
-    half_tr, half_df = 0.5 * (h[0] + h[1]), 0.5 * (h[0] - h[1])
-    radius = np.hypot(half_df, h[2])
-    lam_p, lam_m = half_tr + radius, half_tr - radius
-    angle = 0.5 * np.arctan2(h[2], half_df)
-    soft_is_m = np.abs(lam_m) < np.abs(lam_p)
-    lam_soft = np.where(soft_is_m, lam_m, lam_p)
-    lam_stiff = np.where(soft_is_m, lam_p, lam_m)
-    a_soft = np.where(soft_is_m, angle + 0.5 * np.pi, angle)
-    us = np.array([np.cos(a_soft), np.sin(a_soft)])
-    ust = np.array([-us[1], us[0]])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        stiff_step = -(g * ust).sum(0) / lam_stiff
-        soft_step = -(g * us).sum(0) / lam_soft
-        ratio = np.abs(lam_soft) / np.abs(lam_stiff)
-    pair = ~taylor & (np.abs(stiff_step) < claim) & (ratio < soft_ratio) & (np.abs(soft_step) < soft_reach)
-    return taylor, pair, d_t, d_p, stiff_step * ust, us
-
-
-def test_classify_seeds_matches_numpy_reference():
+def test_classify_seeds_against_lapack():
     rng = np.random.default_rng(2)
     n = 200_000
     h = rng.normal(0, 1.0, (3, n))
     h[:, : n // 4] *= [[1.0], [0.05], [0.02]]   # many nearly degenerate Hessians
     g = rng.normal(0, 0.3, (2, n))
     claim, soft_ratio, soft_reach = 0.8, 0.2, 2.0
-    taylor, pair, d_t, d_p, stiff, us = _classify_reference(g, h, claim, soft_ratio, soft_reach)
     kind = np.empty(n, np.int8)
     a, b, c, d = (np.zeros(n) for _ in range(4))
     classify_seeds(g, h, claim, soft_ratio, soft_reach, kind, a, b, c, d)
+    hm = np.stack([np.stack([h[0], h[2]], -1), np.stack([h[2], h[1]], -1)], -2)
+    # Taylor seeds: the Newton step −H⁻¹g lands within ``claim``.
+    delta = np.linalg.solve(hm, -g.T[:, :, None])[..., 0]
+    taylor = np.hypot(*delta.T) < claim
+    # Pair seeds: otherwise, a soft eigenvalue (|λ_s| < soft_ratio |λ_stiff|) with the
+    # stiff-direction step within ``claim`` and the soft-direction step within ``soft_reach``.
+    lam, vec = np.linalg.eigh(hm)
+    soft = np.argmin(np.abs(lam), axis=1)
+    rows = np.arange(n)
+    lam_s, lam_st = lam[rows, soft], lam[rows, 1 - soft]
+    u_s, u_st = vec[rows, :, soft], vec[rows, :, 1 - soft]
+    stiff = -(np.einsum("ni,in->n", u_st, g) / lam_st)[:, None] * u_st
+    soft_step = -np.einsum("ni,in->n", u_s, g) / lam_s
+    pair = (~taylor & (np.abs(lam_s) < soft_ratio * np.abs(lam_st)) & (np.hypot(*stiff.T) < claim)
+            & (np.abs(soft_step) < soft_reach))
     assert taylor.sum() > 1000 and pair.sum() > 1000
     assert np.array_equal(kind == 1, taylor) and np.array_equal(kind == 2, pair)
-    # Taylor steps: the same expression as the reference, up to fused multiply-adds (1e-12).
-    assert np.allclose(a[taylor], d_t[taylor], rtol=1e-12) and np.allclose(b[taylor], d_p[taylor], rtol=1e-12)
-    # The stiff step is sign-free; the soft eigenvector is defined up to sign (seeds go both ways).
-    # Tolerance 1e-9: eigenvector by algebra vs by the eigen-angle, ill-conditioned near λ+ = λ-.
-    assert np.allclose(a[pair], stiff[0, pair], atol=1e-9) and np.allclose(b[pair], stiff[1, pair], atol=1e-9)
-    dot = np.abs(c[pair] * us[0, pair] + d[pair] * us[1, pair])
-    assert np.allclose(dot, 1.0, atol=1e-9)
+    # 1e-9: 2×2 inverse vs LU, error ~ cond(H) eps; a Taylor step < claim with |g| ~ 0.3
+    # bounds cond(H) to ≲ 1e5 here.
+    np.testing.assert_allclose(np.stack([a, b], -1)[taylor], delta[taylor], rtol=0, atol=1e-9)
+    # Pair seeds have well-separated eigenvalues (gap ≥ 0.8 |λ_stiff|), so their
+    # eigenvectors are well conditioned: 1e-9 is loose. The soft eigenvector's sign is
+    # arbitrary (seeds go both ways along it).
+    np.testing.assert_allclose(np.stack([a, b], -1)[pair], stiff[pair], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.abs(np.einsum("ni,ni->n", np.stack([c, d], -1)[pair], u_s[pair])), 1.0,
+                               rtol=0, atol=1e-9)
