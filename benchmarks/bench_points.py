@@ -3,7 +3,9 @@
 Baseline (the paper's recipe, measured in the same run): alm2map_der1 for the gradient,
 map2alm + alm2map_der1 of each gradient map for the second derivatives, and a numpy
 comparison of |grad T|^2 with healpy's neighbour lists. Prints wall times, ratios and
-peak memory (each step in a fresh subprocess).
+peak memory (each step in a fresh subprocess). With refinement, also the cost of one exact
+evaluation at arbitrary points (``PointEvaluator``: value, gradient, Hessian), against 10^3
+and 10^6 points: the refinement's per-iteration cost, nearly independent of the count.
 
     python benchmarks/bench_points.py [--nsides 1024 2048] [--no-refine]
 """
@@ -34,6 +36,14 @@ elif which == "refine":
     pts = ss.find_critical_points(sky, derivs=d, refine=True)
     out["refine_total"] = time.perf_counter() - t
     out["n_refined"] = len(pts); out["euler"] = pts.euler
+    from saddlestack.hessian import PointEvaluator
+    ev = PointEvaluator(sky.alm[0])
+    rng = np.random.default_rng(0)
+    for n in (1000, 1000000):
+        th, ph = np.arccos(rng.uniform(-1, 1, n)), rng.uniform(0, 2 * np.pi, n)
+        for part in ("value", "gradient", "hessian"):
+            t = time.perf_counter(); getattr(ev, part)(th, ph)
+            out[f"{part}_{n}"] = time.perf_counter() - t
 else:
     _, gt, gp = hp.alm2map_der1(sky.alm[0], nside, lmax=lmax)
     _, gtt, gtp = hp.alm2map_der1(hp.map2alm(gt, lmax=lmax, iter=0), nside, lmax=lmax)
@@ -75,6 +85,10 @@ def main():
             ref = run("refine", nside)
             print(f"  refine=True: {ref['refine_total']:.1f} s, {ref['n_refined']} exact points, Euler {ref['euler']},"
                   f" peak {ref['peak_gb']:.2f} GB")
+            for n in (1000, 1000000):
+                print(f"  one exact evaluation at {n:>7} points: value {ref[f'value_{n}']:.2f} s (spin 0), gradient"
+                      f" {ref[f'gradient_{n}']:.2f} s (spin 1), Hessian {ref[f'hessian_{n}']:.2f} s (spin 0 + spin 2;"
+                      f" the refinement's last iteration skips it)")
 
 
 if __name__ == "__main__":
