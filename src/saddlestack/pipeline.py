@@ -401,7 +401,7 @@ def run_pipeline(config: RunConfig) -> dict:
 
 def _run_steps(config: RunConfig, out: Path, timer: _Timer) -> dict:
     from .critical import find_critical_points
-    from .derivatives import derivatives
+    from .hessian import derivatives
     from .plots import plot_stack
     from .stack import stack
 
