@@ -130,10 +130,16 @@ def test_mask_and_thresholds(sky, derivs):
     assert np.all((hot.nu >= 1.0) & (hot.nu <= 3.0)) and len(hot) > 0
     np.testing.assert_allclose(hot.nu, hot.value / hot.meta["sigma"])
     # Coverage: points near the cut lose their 5-degree discs.
-    covered = find_critical_points(sky, derivs=derivs, mask=mask, min_coverage=0.99,
-                                   coverage_radius=np.radians(5))
+    covered = find_critical_points(sky, derivs=derivs, mask=mask, min_disc_usable=0.99,
+                                   disc_radius=np.radians(5))
     lat = 90 - np.degrees(covered.theta)
     assert len(covered) < len(pts) and np.all(np.abs(lat) > 11.5 + 4.0)
+    # the former names still work for one release, with a DeprecationWarning
+    with pytest.deprecated_call(match="min_disc_usable"):
+        old = find_critical_points(sky, derivs=derivs, mask=mask, min_coverage=0.99, disc_radius=np.radians(5))
+    np.testing.assert_array_equal(old.pix, covered.pix)
+    with pytest.raises(ss.InputError, match="unexpected keyword"):
+        find_critical_points(sky, derivs=derivs, min_cover=0.9)
 
 
 def test_save_load_and_empty(tmp_path, sky, derivs):

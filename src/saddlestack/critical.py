@@ -13,6 +13,7 @@ off the grid (:mod:`saddlestack.refine`), so the catalogue holds genuine critica
 from __future__ import annotations
 
 import logging
+import warnings
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -178,7 +179,7 @@ def _grid_minima(values: np.ndarray, nside: int):
     return pix[keep], nb[keep]
 
 
-def _disc_coverage(usable: np.ndarray, radius: float, pix: np.ndarray) -> np.ndarray:
+def _disc_usable(usable: np.ndarray, radius: float, pix: np.ndarray) -> np.ndarray:
     """Fraction of usable sky within ``radius`` of each pixel centre (top-hat smoothing of the
     mask in harmonic space; accurate to ~1% for discs spanning many pixels)."""
     from scipy.special import eval_legendre
@@ -198,9 +199,9 @@ def _disc_coverage(usable: np.ndarray, radius: float, pix: np.ndarray) -> np.nda
 
 def find_critical_points(sky, *, field: str = "T", method: str = "gradient", refine: bool = False, mask=None,
                          nu_min: float | None = None, nu_max: float | None = None,
-                         min_coverage: float | None = None, coverage_radius: float | None = None,
+                         min_disc_usable: float | None = None, disc_radius: float | None = None,
                          lmax: int | None = None, nthreads: int | None = None,
-                         derivs: Derivatives | None = None) -> CriticalPoints:
+                         derivs: Derivatives | None = None, **deprecated) -> CriticalPoints:
     """Saddles, maxima and minima of one field of a sky (positions in radians, values in µK).
 
     Parameters
@@ -218,9 +219,11 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
         True = usable. A point is kept only if its pixel and all its neighbours are usable.
     nu_min, nu_max : float, optional
         Keep points with nu_min <= f/σ_f <= nu_max (σ_f: rms of f over the usable sky).
-    min_coverage, coverage_radius : float, optional
-        Also require at least this usable fraction within ``coverage_radius`` (radians) of the
-        point, e.g. the half-size of the stacking patch.
+    min_disc_usable, disc_radius : float, optional
+        Also require at least this usable fraction of the disc of radius ``disc_radius``
+        (radians) about the point, e.g. the half-size of the stacking patch. The fraction is
+        the mask smoothed by a disc in harmonic space (not the pixel count the stacker's
+        ``min_patch_usable`` uses). ``min_coverage``/``coverage_radius`` are deprecated aliases.
     lmax : int, optional
         Band limit of the derivatives.
     derivs : Derivatives, optional
@@ -239,13 +242,23 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
         raise InputError(f"refine must be False, True or 'exhaustive', got {refine!r}")
     if refine and method != "gradient":
         raise InputError("refine=True needs method='gradient' (it refines zeros of the gradient)")
+    for old, new in (("min_coverage", "min_disc_usable"), ("coverage_radius", "disc_radius")):
+        if old in deprecated:
+            warnings.warn(f"find_critical_points({old}=) is deprecated; use {new}=", DeprecationWarning, stacklevel=2)
+            if (min_disc_usable if new == "min_disc_usable" else disc_radius) is not None:
+                raise InputError(f"pass {new}= or its deprecated alias {old}=, not both")
+            value = deprecated.pop(old)
+            min_disc_usable, disc_radius = ((value, disc_radius) if new == "min_disc_usable"
+                                            else (min_disc_usable, value))
+    if deprecated:
+        raise InputError(f"find_critical_points() got unexpected keyword(s) {', '.join(sorted(deprecated))}")
     usable = sky.usable(mask)
     if nu_min is not None and nu_max is not None and not nu_min < nu_max:
         raise InputError(f"nu_min={nu_min} must be below nu_max={nu_max}")
-    if (min_coverage is None) != (coverage_radius is None):
-        raise InputError("min_coverage and coverage_radius go together")
-    if min_coverage is not None and not (0 < min_coverage <= 1 and 0 < coverage_radius < math.pi):
-        raise InputError("min_coverage must be in (0, 1] and coverage_radius in (0, pi) radians")
+    if (min_disc_usable is None) != (disc_radius is None):
+        raise InputError("min_disc_usable and disc_radius go together")
+    if min_disc_usable is not None and not (0 < min_disc_usable <= 1 and 0 < disc_radius < math.pi):
+        raise InputError("min_disc_usable must be in (0, 1] and disc_radius in (0, pi) radians")
     if derivs is None:
         derivs = derivatives(sky, field=field, lmax=lmax, nthreads=nthreads)
     elif derivs.nside != sky.nside:
@@ -265,8 +278,8 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
 
     meta = {"nside": nside, "field": field, "method": method, "refine": refine, "sigma": sigma,
             "lmax": derivs.lmax, "sky": sky_fingerprint(sky), "masked": usable is not None,
-            "nu_min": nu_min, "nu_max": nu_max, "min_coverage": min_coverage,
-            "coverage_radius": coverage_radius}
+            "nu_min": nu_min, "nu_max": nu_max, "min_disc_usable": min_disc_usable,
+            "disc_radius": disc_radius}
     if refine:
         points = _refined(sky, field, lmax, derivs, pix, sigma, meta, nthreads, exhaustive=refine == "exhaustive")
     else:
@@ -286,9 +299,9 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
         keep &= points.nu >= nu_min
     if nu_max is not None:
         keep &= points.nu <= nu_max
-    if min_coverage is not None:
+    if min_disc_usable is not None:
         base = usable if usable is not None else np.ones(12 * nside * nside, bool)
-        keep &= _disc_coverage(base, coverage_radius, points.pix) >= min_coverage
+        keep &= _disc_usable(base, disc_radius, points.pix) >= min_disc_usable
     if not keep.all():
         points = points[keep]
     log.info("%r", points)
