@@ -165,7 +165,7 @@ def test_e_mode_sign_convention_matches_healpy(scalar_spectra):
     near = theta < 0.4 * DEG  # the mean E of these spots stays positive out to 0.45°
     assert e_map[pix][near].min() > 0  # a positive E spot
     assert np.all(q_map[pix][near] < 0)  # healpy: Q in (e_θ, e_φ) at the pole is Q_r: tangential
-    prof = extremum_profile(scalar_spectra, theta, kind="max", field="E", nu_min=1.0, fwhm=fwhm,
+    prof = extremum_profile(scalar_spectra, theta, kind="max", point_field="E", nu_min=1.0, fwhm=fwhm,
                             flat=False, lmax=lmax, fields=("T", "E", "Qr", "Ur"))
     assert np.all(prof["Qr"][near] < 0)
     # Both sides are exact sums over the same multipoles (healpy's synthesis at the pixel
@@ -278,7 +278,7 @@ def test_birefringence_rotates_polarisation_profiles(scalar_spectra, tensor_spec
     # E points: exact only if BB = EB = 0 (then E' = E cos 2α has the same critical points).
     no_b = Spectra(ell=scalar_spectra.ell, tt=scalar_spectra.tt, ee=scalar_spectra.ee,
                    bb=np.zeros_like(scalar_spectra.bb), te=scalar_spectra.te)
-    kw = dict(kind="saddle", field="E", fwhm=10 * ARCMIN, flat=flat, fields=("Qr", "Ur"))
+    kw = dict(kind="saddle", point_field="E", fwhm=10 * ARCMIN, flat=flat, fields=("Qr", "Ur"))
     ref = saddle_profile(no_b, r, psi, **kw)
     new = saddle_profile(no_b.rotated(alpha), r, psi, **kw)
     want = (ref["Qr"] + 1j * ref["Ur"]) * np.exp(2j * alpha)

@@ -123,45 +123,21 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer):
 def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, out: Path) -> tuple[dict, list]:
     """Model stacks, residual χ², the Q m = 0 profile and the Fourier–Bessel spectra.
 
-    The χ² uses the paper's diagonal covariance with σ_pix the rms of the stacked field's map
-    (signal, plus noise if any): bins are treated as independent, which the beam-correlated
-    sky violates, so χ²/dof and the amplitude errors are indicative, not exact.
+    The analysis (model settings, σ, the hot/cold-spot T plateau) is
+    :func:`saddlestack.theory.compare_stack`; here only its calls, the figures and the
+    summary numbers. ``rms`` is the sky's map rms (µK), from which it takes σ per pixel.
     """
     from . import fourier_bessel as fb
     from .plots import plot_fb_power, plot_profiles, plot_stack_comparison
-    from .theory import compare, model_stack
+    from .theory import SPOT_THRESHOLDS, compare_stack
 
-    lmax = min(sky.lmax or spec.lmax, spec.lmax)
-    flat = config.patch_size <= math.radians(5.0)  # 20 deg tensor stacks need the curved-sky kernels
     results, figures = {}, []
     for kind, st in stacks.items():
         if st.n_points == 0:
             continue
-        nu = {"max": dict(nu_min=0.0), "min": dict(nu_max=0.0)}.get(kind, {})
-        # the pixel sampler measures bin averages: so must the model (5x5 sub-bins: < 0.05%)
-        model = model_stack(spec, st.x, st.y, kind=kind, oriented=bool(st.meta.get("oriented")),
-                            fields=st.fields, fwhm=sky.fwhm, flat=flat, lmax=lmax, field=config.field,
-                            bin_average=5, **nu)
-        sigma = {f: rms["T"] if f == "T" else math.hypot(rms["Q"], rms["U"]) / math.sqrt(2) for f in st.fields}
-        fields = [f for f in st.fields if f in sigma and f in model]
-        comp = compare(st, model, noise_rms=sigma, fields=fields).as_dict()
-        if kind != "saddle" and "T" in fields:
-            # T around nu > 0 hot spots sits on a plateau set by the sky's own large-scale power
-            # (13.5 uK against the model's 10.1 on the default sky; ~8% scatter between skies,
-            # which this diagonal covariance ignores): compare T within 1 deg, each image taken
-            # relative to its mean over the outer ring 1.5-2 deg (for the default 4 deg patch),
-            # so that the profile is tested
-            r_max, ring_lo, ring_hi = (f * st.size for f in (EXTREMUM_T_RADIUS, *EXTREMUM_T_RING))
-            ring = (st.radius() > ring_lo) & (st.radius() < ring_hi)
-            if ring.any():
-                rel = replace(st, images={"T": st["T"] - st["T"][ring].mean()})
-                rel_model = {"T": model["T"] - model["T"][ring].mean()}
-                comp["T"] = compare(rel, rel_model, noise_rms=sigma, r_max=r_max).as_dict()["T"]
-                comp["T"].update(r_max_deg=math.degrees(r_max),
-                                 relative_to_ring_deg=[math.degrees(ring_lo), math.degrees(ring_hi)],
-                                 plateau_uK={"stack": float(st["T"][ring].mean()),
-                                             "model": float(model["T"][ring].mean())})
-        results[kind] = {"model": "flat" if flat else "curved", **comp}
+        analysis = compare_stack(st, spec, sky, map_rms=rms, **SPOT_THRESHOLDS.get(kind, {}))
+        model = analysis.model
+        results[kind] = analysis.as_dict()
         figures.append(plot_stack_comparison(st, model, out / f"stack-{kind}-model.png",
                                              fields=[f for f in ("T", "Qr", "Ur") if f in st.fields]).name)
         if kind != "saddle":

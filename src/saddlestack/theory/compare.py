@@ -12,20 +12,42 @@ Two covariances are offered, both per field and per bin of the stack image:
   bins with the Hartlap et al. (2007) de-biasing of its inverse (``full=True``, needs more
   simulations than bins).
 
-Units: µK throughout; the radius limit ``r_max`` is in radians.
+:func:`compare` refuses a model made with other conventions than the stack (radial sign,
+beam, pixel window, orientation, kind, field set). :func:`compare_stack` is the analysis
+policy of ``saddlestack run``: it builds the model that matches a stack from the stack's own
+``meta`` and compares them.
+
+Units: µK throughout; radii (``r_max``, rings) are in radians.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from scipy import stats
 
+from ..conventions import RADIAL_SIGN
 from ..errors import InputError
+from ..sky import sky_fingerprint
+from .points import KINDS
+from .profiles import ModelStack, model_stack
 
-__all__ = ["Comparison", "compare", "simulation_covariance"]
+__all__ = ["Comparison", "compare", "check_conventions", "simulation_covariance", "StackComparison", "compare_stack",
+           "SPOT_THRESHOLDS", "FLAT_MAX_SIZE", "PIXEL_BIN_AVERAGE", "SPOT_T_RADIUS", "SPOT_T_RING"]
+
+#: Paper App. A: hot spots are maxima with ν > 0, cold spots minima with ν < 0.
+SPOT_THRESHOLDS = {"max": {"nu_min": 0.0}, "min": {"nu_max": 0.0}}
+#: Patches up to this side (radians, 5°) use the flat-sky kernels; 20° tensor stacks the curved.
+FLAT_MAX_SIZE = math.radians(5.0)
+#: Sub-bins per side of the model of a pixel-sampler stack (bin averages): 5² leave < 0.05 %
+#: in 3′ bins (benchmarks/check_normalisation.py).
+PIXEL_BIN_AVERAGE = 5
+#: Hot/cold-spot T is compared within this fraction of the patch side (1° of 4°), each image
+#: taken relative to its mean over the ring between these fractions (1.5°–2° of 4°).
+SPOT_T_RADIUS = 0.25
+SPOT_T_RING = (0.375, 0.5)
 
 
 @dataclass(frozen=True)
@@ -112,10 +134,13 @@ def compare(stack, model, *, fields=None, noise_rms=None, covariance=None, r_max
     ----------
     stack : Stack
         Data stack (its ``hits`` set the diagonal covariance).
-    model : Stack or dict field -> (ny, nx) array
+    model : ModelStack, Stack or dict field -> (ny, nx) array
         Model on the same grid, e.g. :func:`~saddlestack.theory.model_stack` at ``stack.x, stack.y``.
+        A :class:`~saddlestack.theory.ModelStack` is checked by :func:`check_conventions`
+        (InputError on a mismatch); a plain dict carries no conventions and is not.
     fields : sequence of str, optional
-        Default: the fields present in both.
+        Default: every field of the stack for a ModelStack (all must be modelled), the fields
+        present in both for a dict.
     noise_rms : float or dict field -> float, optional
         σ_pix in µK per map pixel for the paper's diagonal covariance σ²_pix / hits.
     covariance : dict, optional
@@ -128,6 +153,14 @@ def compare(stack, model, *, fields=None, noise_rms=None, covariance=None, r_max
     Comparison
     """
     images = model.images if hasattr(model, "images") else dict(model)
+    if isinstance(model, ModelStack):
+        if fields is None:
+            missing = [f for f in stack.fields if f not in images]
+            if missing:
+                raise InputError(f"field set differs: the stack has {', '.join(missing)}, the model only "
+                                 f"{', '.join(images)}; make the model with fields=stack.fields or pass fields=")
+            fields = tuple(stack.fields)
+        check_conventions(stack, model, fields)
     fields = tuple(fields) if fields is not None else tuple(f for f in stack.fields if f in images)
     if not fields:
         raise InputError(f"stack ({', '.join(stack.fields)}) and model ({', '.join(images)}) share no field")
@@ -186,6 +219,167 @@ def compare(stack, model, *, fields=None, noise_rms=None, covariance=None, r_max
         out["amplitude"][f] = float(m @ icov(d)) / fisher if fisher > 0 else math.nan
         out["amplitude_error"][f] = 1.0 / math.sqrt(fisher) if fisher > 0 else math.nan
     return Comparison(**out, covariance=label, meta={"r_max": r_max, "n_points": stack.n_points})
+
+
+def check_conventions(stack, model: ModelStack, fields=None) -> None:
+    """Raise InputError naming every convention in which ``model`` differs from ``stack``.
+
+    Each is compared where the stack's ``meta`` records it: ``radial_sign`` (when Qr or Ur
+    are among ``fields``), ``fwhm``, the HEALPix pixel window (``pixwin_nside``, or
+    ``pixwin`` with ``nside``), ``orientation`` ("hessian" against any other: "random",
+    "natural" or its old name "none" all keep only the m = 0 part), ``kind`` and the field
+    whose points were stacked (``catalogue_field``).
+
+    Parameters
+    ----------
+    stack : Stack
+    model : ModelStack
+    fields : sequence of str, optional
+        The fields to be compared (default: the stack's).
+    """
+    sm, mm = stack.meta, model.meta
+    fields = tuple(stack.fields if fields is None else fields)
+    problems = []
+    if {"Qr", "Ur"} & set(fields) and sm.get("radial_sign") is not None:
+        if int(sm["radial_sign"]) != mm.get("radial_sign", RADIAL_SIGN):
+            problems.append(f"radial_sign (stack {int(sm['radial_sign']):+d}, model "
+                            f"{mm.get('radial_sign', RADIAL_SIGN):+d})")
+    # 1e-9 relative: the same beam in radians, whatever unit round trip (arcmin, FITS) it took
+    if sm.get("fwhm") is not None and not math.isclose(float(sm["fwhm"]), float(mm.get("fwhm", 0.0)),
+                                                         rel_tol=1e-9, abs_tol=1e-15):
+        problems.append(f"fwhm (stack {float(sm['fwhm']):.6g} rad, model {float(mm.get('fwhm', 0.0)):.6g} rad)")
+    if "pixwin_nside" in sm or ("pixwin" in sm and "nside" in sm):
+        pix = sm["pixwin_nside"] if "pixwin_nside" in sm else (sm["nside"] if sm["pixwin"] else None)
+        if pix != mm.get("pixwin_nside"):
+            problems.append(f"pixel window (stack pixwin_nside={pix}, model {mm.get('pixwin_nside')})")
+    if sm.get("orientation") is not None:
+        oriented, model_oriented = sm["orientation"] == "hessian", mm.get("orientation") == "hessian"
+        if oriented != model_oriented:
+            problems.append(f"orientation (stack {sm['orientation']!r}, model {mm.get('orientation')!r})")
+    if sm.get("kind") in KINDS and sm["kind"] != mm.get("kind"):
+        problems.append(f"kind (stack {sm['kind']!r}, model {mm.get('kind')!r})")
+    if sm.get("catalogue_field") is not None and sm["catalogue_field"] != mm.get("point_field"):
+        problems.append(f"point field (stack of {sm['catalogue_field']} points, model of "
+                        f"{mm.get('point_field')} points)")
+    if problems:
+        raise InputError("the model was made with other conventions than the stack: "
+                         + "; ".join(problems) + ". Build it from the stack's meta (theory.compare_stack)")
+
+
+@dataclass(frozen=True)
+class StackComparison:
+    """Result of :func:`compare_stack`: the matching model and its comparison with the stack.
+
+    Attributes
+    ----------
+    comparison : Comparison
+        Every field of the stack against ``model`` (paper's diagonal covariance σ²/hits).
+    model : ModelStack
+        The model built from the stack's meta.
+    noise_rms : dict field -> float
+        σ per map pixel used (µK).
+    spot_t : Comparison or None
+        Hot/cold spots only: T within ``spot_t_meta["r_max"]``, stack and model each taken
+        relative to their mean over the ring ``spot_t_meta["ring"]`` (radians); None otherwise.
+    spot_t_meta : dict
+        ``r_max``, ``ring`` (radians) and ``plateau`` {"stack", "model"}: the ring means, µK.
+    """
+
+    comparison: Comparison
+    model: ModelStack
+    noise_rms: dict
+    spot_t: Comparison | None = None
+    spot_t_meta: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        """Plain numbers for a JSON summary (radii in degrees, keys suffixed ``_deg``): the model
+        ("flat"/"curved") and per field χ², dof, p, amplitude; for spots T is the ring-relative fit."""
+        out = {"model": "flat" if self.model.meta["flat"] else "curved", **self.comparison.as_dict()}
+        if self.spot_t is not None:
+            info = self.spot_t_meta
+            out["T"] = dict(self.spot_t.as_dict()["T"], r_max_deg=math.degrees(info["r_max"]),
+                            relative_to_ring_deg=[math.degrees(r) for r in info["ring"]],
+                            plateau_uK=dict(info["plateau"]))
+        return out
+
+
+def compare_stack(stack, spectra, sky, *, nu_min: float | None = None, nu_max: float | None = None,
+                  map_rms: dict | None = None) -> StackComparison:
+    """Compare a stack (µK) with the model of its own settings: the analysis of ``saddlestack run``.
+
+    The model (:func:`~saddlestack.theory.model_stack`) takes from ``stack.meta`` the kind,
+    orientation, radial sign, beam and the field whose points were stacked; from ``sky``
+    the band limit (with ``spectra``'s) and the pixel window (``sky.meta["pixwin"]``). Policy:
+
+    * flat-sky kernels for patches up to :data:`FLAT_MAX_SIZE` (5°), curved beyond;
+    * pixel-sampler stacks are bin averages, so the model is averaged over
+      :data:`PIXEL_BIN_AVERAGE`² sub-bins; exact-sampler stacks over their ``oversample``²;
+    * σ per map pixel (the paper's diagonal covariance σ²/hits) is the rms of the stacked
+      field's map over the usable sky: T's for T, (rms Q ⊕ rms U)/√2 for every other field
+      (signal, plus noise if any). Bins are treated as independent, which the beam-correlated
+      sky violates, so χ²/dof and the amplitude errors are indicative, not exact;
+    * hot/cold spots (un-oriented maxima, minima): T sits on a plateau set by the sky's own
+      large-scale power (≈ 8 % scatter between skies, which this covariance ignores), so T is
+      also compared within :data:`SPOT_T_RADIUS` of the side, stack and model each taken
+      relative to their mean over the ring :data:`SPOT_T_RING` (``spot_t``).
+
+    Parameters
+    ----------
+    stack : Stack
+        A stack of one kind of point (``meta["kind"]`` "saddle", "max" or "min") on ``sky``.
+    spectra : Spectra
+        C_ℓ in µK² the sky is drawn from.
+    sky : Sky
+        The sky that was stacked (its fingerprint must match ``stack.meta["sky"]``).
+    nu_min, nu_max : float, optional
+        The threshold on ν of the stacked points (e.g. ``**SPOT_THRESHOLDS["max"]``).
+    map_rms : dict, optional
+        {"T", "Q", "U"} -> rms of the sky's maps over its usable pixels (µK), if already at hand
+        (``pipeline.sky_summary``); default: computed from ``sky``.
+
+    Returns
+    -------
+    StackComparison
+    """
+    meta = stack.meta
+    kind = meta.get("kind")
+    if kind not in KINDS:
+        raise InputError(f"stack.meta['kind'] is {kind!r}; compare_stack needs a stack of one kind "
+                         f"({', '.join(KINDS)}): stack points.select(kind)")
+    if stack.n_points == 0:
+        raise InputError("the stack is empty (n_points = 0): there is nothing to compare")
+    if meta.get("sky") is not None and meta["sky"] != sky_fingerprint(sky):
+        raise InputError("the stack was not made on this sky (its meta['sky'] fingerprint differs)")
+    method = meta.get("method", "pixel")
+    bin_average = PIXEL_BIN_AVERAGE if method == "pixel" else int(meta.get("oversample", 1))
+    model = model_stack(spectra, stack.x, stack.y, kind=kind,
+                        oriented=meta.get("orientation", "hessian") == "hessian",
+                        fields=stack.fields, fwhm=float(meta.get("fwhm", sky.fwhm)),
+                        flat=stack.size <= FLAT_MAX_SIZE, lmax=min(sky.lmax or spectra.lmax, spectra.lmax),
+                        nu_min=nu_min, nu_max=nu_max,
+                        pixwin_nside=sky.nside if sky.meta.get("pixwin") else None,
+                        point_field=meta.get("catalogue_field") or "T", bin_average=bin_average,
+                        radial_sign=meta.get("radial_sign", RADIAL_SIGN))
+    rms = map_rms
+    if rms is None:
+        usable = np.ones(sky.npix, bool) if sky.mask is None else sky.mask
+        rms = {name: float(np.sqrt(np.mean(m[usable] ** 2))) for name, m in zip("TQU", sky.maps)}
+    noise_rms = {f: rms["T"] if f == "T" else math.hypot(rms["Q"], rms["U"]) / math.sqrt(2)
+                 for f in stack.fields}
+    comparison = compare(stack, model, noise_rms=noise_rms)
+    spot_t, spot_meta = None, {}
+    if kind != "saddle" and "T" in stack.fields:
+        r_max, ring_lo, ring_hi = (f * stack.size for f in (SPOT_T_RADIUS, *SPOT_T_RING))
+        radius = stack.radius()
+        ring = (radius > ring_lo) & (radius < ring_hi)
+        if ring.any():
+            plateau = {"stack": float(stack["T"][ring].mean()), "model": float(model["T"][ring].mean())}
+            rel = replace(stack, images={"T": stack["T"] - plateau["stack"]})
+            rel_model = replace(model, images={"T": model["T"] - plateau["model"]})
+            spot_t = compare(rel, rel_model, noise_rms=noise_rms, r_max=r_max)
+            spot_meta = {"r_max": r_max, "ring": (ring_lo, ring_hi), "plateau": plateau}
+    return StackComparison(comparison=comparison, model=model, noise_rms=noise_rms,
+                           spot_t=spot_t, spot_t_meta=spot_meta)
 
 
 def _selection(stack, r_max):

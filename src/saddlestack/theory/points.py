@@ -71,7 +71,8 @@ from scipy import integrate, special
 from ..errors import InputError, check_choice, check_fwhm, check_nside
 from ..spectra import Spectra, beam_window
 
-__all__ = ["KINDS", "HessianMoments", "PointStatistics", "hessian_moments", "point_counts"]
+__all__ = ["KINDS", "HessianMoments", "PointStatistics", "hessian_moments", "point_counts",
+           "kac_rice_integral", "det_weight"]
 
 #: The three kinds of non-degenerate critical points of a function on a surface.
 KINDS = ("saddle", "max", "min")
@@ -347,58 +348,62 @@ def _check_threshold(value, name: str, default: float) -> float:
     return out
 
 
-# -- the kernel: integrals over x = κ/σκ in units σκ = 1 -------------------------
-def _integrals(q: float, rho: float, lo: float, hi: float) -> dict:
-    """E[w 1(kind) 1(ν)], E[x w ...], E[|ε| w ...] for each kind, and the naive fraction.
+# -- the one Kac–Rice integrator: integrals over x = κ/σκ in units σκ = 1 --------
+def kac_rice_integral(f, kind: str, rho: float, nu_min: float = -math.inf,
+                      nu_max: float = math.inf, *, nu_moment: int = 0) -> float:
+    """∫ φ(x) f(x) E[ν^k 1(ν_min < ν < ν_max) | x] dx over the x = κ/σκ of one kind of point.
 
-    ``q`` = σε²/σκ², ``rho`` = σ1²/(σ0 σκ); weights w = |det H| in units σκ², |ε| in σκ.
-    Returns kind -> (J, J_x, J_eps) and "naive" -> (numerator, denominator).
+    φ is the standard normal density of x and ν | x ~ N(−ρx, 1 − ρ²) (module docstring); k is
+    ``nu_moment`` (0: the threshold probability, 1: the truncated first moment of ν). The range
+    is the kind's: x < 0 for maxima, x > 0 for minima, every x for saddles (pass "saddle" for an
+    average over all x). Done with :func:`scipy.integrate.quad`, broken where the integrand
+    changes fastest: 0 (the max/min boundary), where a threshold cuts (x = −ν/ρ) and at the
+    conditional mean x = −ρν of each threshold. Threshold probabilities are differences of
+    survival functions in the tail they lie in, so deep thresholds keep their relative accuracy.
+
+    Parameters
+    ----------
+    f : callable float -> float
+        The rest of the integrand, e.g. a |det H| weight from :func:`det_weight`.
+    kind : {"saddle", "max", "min"}
+    rho : float
+        σ1²/(σ0 σκ) in [0, 1].
+    nu_min, nu_max : float
+        Thresholds on ν (±inf: unbounded).
+    nu_moment : {0, 1}
+
+    Returns
+    -------
+    float
     """
+    lo, hi = nu_min, nu_max
     s = math.sqrt(max(0.0, 1.0 - rho * rho))
     if s < _MIN_CONDITIONAL_SD:  # ν is (to that accuracy) a function of κ: use the step
         s = 0.0
-    sqrt_q = math.sqrt(q)
-
-    def prob(x):  # Pr(lo < ν < hi | x), with ν | x ~ N(−ρx, 1 − ρ²)
-        m = -rho * x
-        if s == 0.0:  # ρ = 1 (a single multipole): ν = −x exactly
-            return 1.0 if lo < m < hi else 0.0
-        za, zb = (lo - m) / s, (hi - m) / s
-        if za > 0:  # both in the upper tail: difference of survival functions
-            return 0.5 * (math.erfc(za / math.sqrt(2)) - math.erfc(zb / math.sqrt(2)))
-        if zb < 0:
-            return 0.5 * (math.erfc(-zb / math.sqrt(2)) - math.erfc(-za / math.sqrt(2)))
-        return 1.0 - 0.5 * (math.erfc(zb / math.sqrt(2)) + math.erfc(-za / math.sqrt(2)))
-
+    sqrt2 = math.sqrt(2.0)
     unbounded = lo == -math.inf and hi == math.inf
 
-    def density(x):
-        g = _INV_SQRT_2PI * math.exp(-0.5 * x * x)
-        return g if unbounded else g * prob(x)
+    def window(x):  # E[ν^k 1(lo < ν < hi) | x]
+        m = -rho * x
+        if unbounded:
+            return 1.0 if nu_moment == 0 else m
+        if s == 0.0:  # ρ = 1 (a single multipole): ν = −x exactly
+            if not lo < m < hi:
+                return 0.0
+            return 1.0 if nu_moment == 0 else m
+        za, zb = (lo - m) / s, (hi - m) / s
+        if za > 0:  # both in the upper tail: difference of survival functions
+            p = 0.5 * (math.erfc(za / sqrt2) - math.erfc(zb / sqrt2))
+        elif zb < 0:
+            p = 0.5 * (math.erfc(-zb / sqrt2) - math.erfc(-za / sqrt2))
+        else:
+            p = 1.0 - 0.5 * (math.erfc(zb / sqrt2) + math.erfc(-za / sqrt2))
+        if nu_moment == 0:
+            return p
+        pdf_a = _INV_SQRT_2PI * math.exp(-0.5 * za * za) if math.isfinite(za) else 0.0
+        pdf_b = _INV_SQRT_2PI * math.exp(-0.5 * zb * zb) if math.isfinite(zb) else 0.0
+        return m * p + s * (pdf_a - pdf_b)  # truncated-normal first moment
 
-    if q > 0:
-        def w_saddle(x):
-            return 0.25 * q * math.exp(-x * x / q)
-
-        def w_extremum(x):
-            return 0.25 * q * _h(x * x / q)
-
-        def e_saddle(x):
-            return 0.25 * q * sqrt_q * _a(abs(x) / sqrt_q)
-
-        def e_extremum(x):
-            return 0.25 * q * sqrt_q * _b(abs(x) / sqrt_q)
-    else:  # no power at ℓ >= 2 (a dipole): no saddles, every critical point an extremum
-        def w_saddle(x):
-            return 0.0
-
-        def w_extremum(x):
-            return 0.25 * x * x
-
-        e_saddle = e_extremum = w_saddle
-
-    # Break the line where the integrand changes fastest: 0 (max/min boundary), where the
-    # threshold cuts (x = −ν/ρ) and around the conditional mean x = −ρν of each threshold.
     points = {0.0}
     for nu in (lo, hi):
         if math.isfinite(nu):
@@ -406,28 +411,65 @@ def _integrals(q: float, rho: float, lo: float, hi: float) -> dict:
             if rho > 0:
                 points.add(-nu / rho)
     points = sorted(p for p in points if abs(p) < 60.0)
-    neg = [-math.inf] + [p for p in points if p < 0] + [0.0]
-    pos = [0.0] + [p for p in points if p > 0] + [math.inf]
+    edges = {"saddle": [-math.inf] + points + [math.inf],
+             "max": [-math.inf] + [p for p in points if p < 0] + [0.0],
+             "min": [0.0] + [p for p in points if p > 0] + [math.inf]}[kind]
 
-    def integral(f, edges):
-        total = 0.0
-        for a, b in zip(edges[:-1], edges[1:]):
-            val, _ = integrate.quad(lambda x: density(x) * f(x), a, b, epsabs=0.0,
-                                    epsrel=_EPSREL, limit=200)
-            total += val
-        return total
+    def integrand(x):
+        return _INV_SQRT_2PI * math.exp(-0.5 * x * x) * window(x) * f(x)
 
-    every = neg[:-1] + pos
-    out = {}
-    for kind, edges, w, e in (("saddle", every, w_saddle, e_saddle),
-                              ("max", neg, w_extremum, e_extremum),
-                              ("min", pos, w_extremum, e_extremum)):
-        out[kind] = (integral(w, edges), integral(lambda x, w=w: x * w(x), edges), integral(e, edges))
+    total = 0.0
+    for a, b in zip(edges[:-1], edges[1:]):
+        val, _ = integrate.quad(integrand, a, b, epsabs=0.0, epsrel=_EPSREL, limit=200)
+        total += val
+    return total
+
+
+def det_weight(kind: str, q: float):
+    """The |det H| weight of Kac–Rice averaged over |ε|² given x = κ/σκ, in units σκ².
+
+    ``q`` = σε²/σκ² (1 flat). Saddles: (q/4) e^{−x²/q}; extrema: (q/4)(k² − 1 + e^{−k²}),
+    k² = x²/q (module docstring); for q = 0 (a dipole) no saddles and x²/4 for extrema.
+    Returns a callable float -> float.
+    """
     if q > 0:
-        numerator = integral(lambda x: math.exp(-x * x / q), every)
-    else:
-        numerator = 0.0
-    out["naive"] = (numerator, integral(lambda x: 1.0, every))
+        if kind == "saddle":
+            return lambda x: 0.25 * q * math.exp(-x * x / q)
+        return lambda x: 0.25 * q * _h(x * x / q)
+    if kind == "saddle":
+        return lambda x: 0.0
+    return lambda x: 0.25 * x * x
+
+
+def _integrals(q: float, rho: float, lo: float, hi: float) -> dict:
+    """E[w 1(kind) 1(ν)], E[x w ...], E[|ε| w ...] for each kind, and the naive fraction.
+
+    ``q`` = σε²/σκ², ``rho`` = σ1²/(σ0 σκ); weights w = |det H| in units σκ², |ε| in σκ.
+    Returns kind -> (J, J_x, J_eps) and "naive" -> (numerator, denominator).
+    """
+    sqrt_q = math.sqrt(q)
+    if q > 0:
+        def e_saddle(x):
+            return 0.25 * q * sqrt_q * _a(abs(x) / sqrt_q)
+
+        def e_extremum(x):
+            return 0.25 * q * sqrt_q * _b(abs(x) / sqrt_q)
+    else:  # no power at ℓ >= 2 (a dipole): no saddles, every critical point an extremum
+        def e_saddle(x):
+            return 0.0
+
+        e_extremum = e_saddle
+
+    def integral(f, kind):
+        return kac_rice_integral(f, kind, rho, lo, hi)
+
+    out = {}
+    for kind, e in (("saddle", e_saddle), ("max", e_extremum), ("min", e_extremum)):
+        w = det_weight(kind, q)
+        out[kind] = (integral(w, kind), integral(lambda x, w=w: x * w(x), kind), integral(e, kind))
+    # the naive fraction averages over all x, the range of "saddle"
+    numerator = integral(lambda x: math.exp(-x * x / q), "saddle") if q > 0 else 0.0
+    out["naive"] = (numerator, integral(lambda x: 1.0, "saddle"))
     return out
 
 

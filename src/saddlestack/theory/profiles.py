@@ -109,20 +109,22 @@ from __future__ import annotations
 import hashlib
 import math
 import threading
+import warnings
 from collections import OrderedDict
+from collections.abc import Mapping
 from dataclasses import dataclass, field as dc_field
 from typing import Any
 
 import numpy as np
-from scipy import integrate, special
+from scipy import special
 
-from ..conventions import CENTRE_EPS
+from ..conventions import CENTRE_EPS, RADIAL_SIGN, check_radial_sign
 from ..errors import InputError, check_choice
 from ..spectra import Spectra, beam_window
-from .points import KINDS, HessianMoments, point_counts
+from .points import KINDS, HessianMoments, det_weight, kac_rice_integral, point_counts
 
 __all__ = ["PROFILE_FIELDS", "ProfileBiases", "profile_biases", "saddle_profile",
-           "extremum_profile", "model_stack"]
+           "extremum_profile", "ModelStack", "model_stack"]
 
 #: Fields whose mean profile can be computed (T, E, B scalars; Q, U in the patch basis;
 #: Q_r, U_r radial Stokes parameters).
@@ -135,9 +137,6 @@ _BEAM = {"T": 0, "E": 1, "B": 1}
 _PAIR = {frozenset("T"): "tt", frozenset("E"): "ee", frozenset("B"): "bb",
          frozenset("TE"): "te", frozenset("TB"): "tb", frozenset("EB"): "eb"}
 
-_EPSREL = 1e-12
-_MIN_CONDITIONAL_SD = 1e-6  # as in points: below it ν is a step function of κ
-_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 #: Below this Bessel argument J2, J4 come from scipy.special.jv; above, from j0, j1 by the
 #: upward recurrence, which is accurate to 2e-15 absolute there (and 10x faster).
 _JV_SWITCH = 2.0
@@ -287,7 +286,8 @@ def profile_biases(spectra: Spectra, *, kind: str = "saddle", fwhm: float = 0.0,
 def saddle_profile(spectra: Spectra, r, psi=None, *, fwhm: float = 0.0, kind: str = "saddle",
                    flat: bool = True, fields=("T", "Q", "U", "Qr", "Ur"), lmax: int | None = None,
                    nu_min: float | None = None, nu_max: float | None = None,
-                   pixwin_nside: int | None = None, field: str = "T") -> dict:
+                   pixwin_nside: int | None = None, point_field: str = "T",
+                   radial_sign: int = RADIAL_SIGN, field: str | None = None) -> dict:
     """Mean fields (µK) around oriented critical points (saddles by default) of T or E.
 
     The patch has the λ+ eigenvector along x (see the module docstring for every convention).
@@ -308,15 +308,19 @@ def saddle_profile(spectra: Spectra, r, psi=None, *, fwhm: float = 0.0, kind: st
     flat : bool
         Flat-sky Hankel transforms (True) or exact spherical kernels (False).
     fields : sequence of str
-        Among "T", "E", "B", "Q", "U", "Qr", "Ur".
+        Among "T", "E", "B", "Q", "U", "Qr", "Ur" (the fields returned).
     lmax : int, optional
         Highest multipole (default: all of ``spectra``).
     nu_min, nu_max : float, optional
         Threshold on ν = f/σ0 of the selected points.
     pixwin_nside : int, optional
         Also apply the HEALPix pixel window of this Nside.
-    field : {"T", "E", "B"}
+    point_field : {"T", "E", "B"}
         Field whose critical points are selected.
+    radial_sign : {+1, −1}
+        Sign convention of Qr, Ur (:func:`saddlestack.conventions.radial_stokes`).
+    field : str, optional
+        Deprecated alias of ``point_field``.
 
     Returns
     -------
@@ -326,18 +330,22 @@ def saddle_profile(spectra: Spectra, r, psi=None, *, fwhm: float = 0.0, kind: st
         T, E, B, Q_r, U_r and m = 0, 2, 4 for Q, U (each mode that can be non-zero; m = 0 modes
         are real-valued).
     """
+    point_field = _point_field(point_field, field, "saddle_profile")
     fields = _check_fields(fields)
+    radial_sign = check_radial_sign(radial_sign)
     r, psi = _check_angles(r, psi, flat)
-    biases = profile_biases(spectra, kind=kind, fwhm=fwhm, field=field, lmax=lmax, nu_min=nu_min,
-                            nu_max=nu_max, pixwin_nside=pixwin_nside, flat=flat)
-    return _profile(spectra, r, psi, biases, fields, fwhm, pixwin_nside, oriented=True)
+    biases = profile_biases(spectra, kind=kind, fwhm=fwhm, field=point_field, lmax=lmax,
+                            nu_min=nu_min, nu_max=nu_max, pixwin_nside=pixwin_nside, flat=flat)
+    return _profile(spectra, r, psi, biases, fields, fwhm, pixwin_nside, oriented=True,
+                    radial_sign=radial_sign)
 
 
 def extremum_profile(spectra: Spectra, r, psi=None, *, kind: str = "max",
                      nu_min: float | None = None, nu_max: float | None = None,
                      fwhm: float = 0.0, flat: bool = True, fields=("T", "Qr", "Ur"),
                      lmax: int | None = None, pixwin_nside: int | None = None,
-                     field: str = "T") -> dict:
+                     point_field: str = "T", radial_sign: int = RADIAL_SIGN,
+                     field: str | None = None) -> dict:
     """Mean fields (µK) around un-oriented maxima or minima of T or E (hot/cold spots).
 
     Randomly oriented stacks keep the m = 0 part of :func:`saddle_profile` (the b_ν and b_κ
@@ -345,7 +353,7 @@ def extremum_profile(spectra: Spectra, r, psi=None, *, kind: str = "max",
 
     Parameters
     ----------
-    spectra, fwhm, flat, lmax, pixwin_nside, field
+    spectra, fwhm, flat, lmax, pixwin_nside, point_field, radial_sign, field
         As in :func:`saddle_profile`.
     r : array_like
         Angular distance, radians.
@@ -365,31 +373,74 @@ def extremum_profile(spectra: Spectra, r, psi=None, *, kind: str = "max",
         field -> real array of r's shape (µK): the m = 0 profile, or the 2-D values if
         ``psi`` is given.
     """
+    point_field = _point_field(point_field, field, "extremum_profile")
     fields = _check_fields(fields)
+    radial_sign = check_radial_sign(radial_sign)
     if psi is None and any(f in ("Q", "U") for f in fields):
         raise InputError("fields Q and U of an un-oriented stack have no m = 0 part: pass psi, "
                          "or ask for Qr and Ur")
     r, psi = _check_angles(r, psi, flat)
-    biases = profile_biases(spectra, kind=kind, fwhm=fwhm, field=field, lmax=lmax, nu_min=nu_min,
-                            nu_max=nu_max, pixwin_nside=pixwin_nside, flat=flat)
-    out = _profile(spectra, r, psi, biases, fields, fwhm, pixwin_nside, oriented=False)
+    biases = profile_biases(spectra, kind=kind, fwhm=fwhm, field=point_field, lmax=lmax,
+                            nu_min=nu_min, nu_max=nu_max, pixwin_nside=pixwin_nside, flat=flat)
+    out = _profile(spectra, r, psi, biases, fields, fwhm, pixwin_nside, oriented=False,
+                   radial_sign=radial_sign)
     if psi is None:
         return {name: modes[0].real.copy() for name, modes in out.items()}
     return out
 
 
+@dataclass(frozen=True, eq=False)
+class ModelStack(Mapping):
+    """Model stack images (µK) on a patch grid, with the conventions they were made with.
+
+    A read-only mapping field -> (ny, nx) image, so ``model["T"]`` and ``model.items()`` work
+    as for a dict; :func:`~saddlestack.theory.compare` checks :attr:`meta` against the
+    stack's.
+
+    Attributes
+    ----------
+    images : dict field -> ndarray (ny, nx)
+        µK, indexed ``[iy, ix]``.
+    x, y : ndarray (nx,), (ny,)
+        Bin centres, radians.
+    meta : dict
+        kind, orientation ("hessian" or "random": the m = 0 part), point_field, fields,
+        fwhm (rad), pixwin_nside (None: no HEALPix pixel window), bin_average (sub-bins per
+        side averaged in each bin; 1: bin-centre values), radial_sign, flat, lmax, nu_min,
+        nu_max.
+    """
+
+    images: dict
+    x: np.ndarray
+    y: np.ndarray
+    meta: dict[str, Any] = dc_field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.images[name]
+
+    def __iter__(self):
+        return iter(self.images)
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        """Names of the model images."""
+        return tuple(self.images)
+
+
 def model_stack(spectra: Spectra, x, y, *, kind: str = "saddle", oriented: bool | None = None,
                 fields=("T", "Q", "U", "Qr", "Ur"), fwhm: float = 0.0, flat: bool = True,
                 lmax: int | None = None, nu_min: float | None = None, nu_max: float | None = None,
-                pixwin_nside: int | None = None, field: str = "T", bin_average: int = 1) -> dict:
+                pixwin_nside: int | None = None, point_field: str = "T", bin_average: int = 1,
+                radial_sign: int = RADIAL_SIGN, field: str | None = None) -> ModelStack:
     """Model stack images (µK) on a patch grid, for comparison with data stacks.
 
     The pixel sampler of :func:`saddlestack.stack` averages each field over the map pixels
     in a bin, so its stacks are bin averages: compare them with ``bin_average`` > 1 (the
-    model averaged over bin_average² sub-bin centres). Bin-centre values are low by
-    0.5–1.3% at Nside 1024 in 3′ bins and 2.6–5% at Nside 256 in 15′ bins (T, Q_r);
-    5 sub-bins per side leave < 0.05% at 3′, 11 leave < 0.03% at 15′ (measured,
-    benchmarks/check_normalisation.py).
+    model averaged over bin_average² sub-bin centres; how many sub-bins a grid needs is
+    measured by ``benchmarks/check_normalisation.py``, see docs/theory.md#bin-averages).
 
     Parameters
     ----------
@@ -403,18 +454,19 @@ def model_stack(spectra: Spectra, x, y, *, kind: str = "saddle", oriented: bool 
         Oriented stack (λ+ along x) or randomly oriented; default: oriented for saddles,
         un-oriented for extrema.
     fields : sequence of str
-        Among "T", "E", "B", "Q", "U", "Qr", "Ur".
-    fwhm, flat, lmax, nu_min, nu_max, pixwin_nside, field
+        Among "T", "E", "B", "Q", "U", "Qr", "Ur" (the images returned).
+    fwhm, flat, lmax, nu_min, nu_max, pixwin_nside, point_field, radial_sign, field
         As in :func:`saddle_profile`.
     bin_average : int
         Average over bin_average² sub-bin centres of each bin (uniform x, y needed).
 
     Returns
     -------
-    dict
-        field -> (ny, nx) array, µK. At r = 0, Q_r = U_r = 0 (their azimuthal average), as in
-        the stacker.
+    ModelStack
+        field -> (ny, nx) array, µK, and the conventions in ``meta``. At r = 0,
+        Q_r = U_r = 0 (their azimuthal average), as in the stacker.
     """
+    point_field = _point_field(point_field, field, "model_stack")
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
     for name, arr in (("x", x), ("y", y)):
@@ -422,45 +474,59 @@ def model_stack(spectra: Spectra, x, y, *, kind: str = "saddle", oriented: bool 
             raise InputError(f"{name} must be a non-empty 1-D array of finite angles (radians)")
     if isinstance(bin_average, bool) or int(bin_average) != bin_average or bin_average < 1:
         raise InputError(f"bin_average must be a positive integer, got {bin_average!r}")
-    if bin_average > 1:
+    if oriented is None:
+        oriented = kind == "saddle"
+    fields = _check_fields(fields)
+    radial_sign = check_radial_sign(radial_sign)
+    b = int(bin_average)
+    if b > 1:
         fine = []
         for name, arr in (("x", x), ("y", y)):
             step = np.diff(arr)
             if arr.size < 2 or not np.allclose(step, step[0], rtol=1e-9, atol=0):
                 raise InputError(f"bin_average needs uniform bin centres; {name} is not uniform")
-            sub = ((np.arange(bin_average) + 0.5) / bin_average - 0.5) * step[0]
+            sub = ((np.arange(b) + 0.5) / b - 0.5) * step[0]
             fine.append((arr[:, None] + sub[None, :]).ravel())
-        out = model_stack(spectra, fine[0], fine[1], kind=kind, oriented=oriented, fields=fields, fwhm=fwhm,
-                          flat=flat, lmax=lmax, nu_min=nu_min, nu_max=nu_max, pixwin_nside=pixwin_nside,
-                          field=field)
-        b = int(bin_average)
-        return {f: v.reshape(y.size, b, x.size, b).mean(axis=(1, 3)) for f, v in out.items()}
-    if oriented is None:
-        oriented = kind == "saddle"
-    fields = _check_fields(fields)
-    gx, gy = np.meshgrid(x, y)
+    else:
+        fine = [x, y]
+    gx, gy = np.meshgrid(*fine)
     r, psi = _check_angles(np.hypot(gx, gy), np.arctan2(gy, gx), flat)
-    biases = profile_biases(spectra, kind=kind, fwhm=fwhm, field=field, lmax=lmax, nu_min=nu_min,
-                            nu_max=nu_max, pixwin_nside=pixwin_nside, flat=flat)
-    out = _profile(spectra, r, psi, biases, fields, fwhm, pixwin_nside, oriented=bool(oriented))
+    biases = profile_biases(spectra, kind=kind, fwhm=fwhm, field=point_field, lmax=lmax,
+                            nu_min=nu_min, nu_max=nu_max, pixwin_nside=pixwin_nside, flat=flat)
+    out = _profile(spectra, r, psi, biases, fields, fwhm, pixwin_nside, oriented=bool(oriented),
+                   radial_sign=radial_sign)
     centre = r < CENTRE_EPS
     if centre.any():
         for name in ("Qr", "Ur"):
             if name in out:
                 out[name][centre] = 0.0
-    return out
+    if b > 1:
+        out = {f: v.reshape(y.size, b, x.size, b).mean(axis=(1, 3)) for f, v in out.items()}
+    meta = {"kind": kind, "orientation": "hessian" if oriented else "random",
+            "point_field": point_field, "fields": list(fields), "fwhm": float(fwhm),
+            "pixwin_nside": None if pixwin_nside is None else int(pixwin_nside),
+            "bin_average": b, "radial_sign": radial_sign, "flat": bool(flat),
+            "lmax": biases.moments.lmax, "nu_min": biases.nu_min, "nu_max": biases.nu_max}
+    return ModelStack(images=out, x=x, y=y, meta=meta)
+
+
+def _point_field(point_field: str, field: str | None, caller: str) -> str:
+    """``point_field``, or the deprecated ``field=`` alias (DeprecationWarning)."""
+    if field is None:
+        return point_field
+    warnings.warn(f"{caller}(field=...) is deprecated: the field whose critical points are "
+                  "selected is now point_field=", DeprecationWarning, stacklevel=3)
+    if point_field != "T" and point_field != field:
+        raise InputError(f"point_field={point_field!r} and its deprecated alias field={field!r} disagree")
+    return field
 
 
 # -- assembly ------------------------------------------------------------------
 def _check_fields(fields) -> tuple:
-    if isinstance(fields, str):
-        fields = (fields,)
-    fields = tuple(fields)
-    if not fields:
+    names = (fields,) if isinstance(fields, str) else tuple(fields)
+    if not names:
         raise InputError("fields must name at least one of " + ", ".join(PROFILE_FIELDS))
-    for name in fields:
-        check_choice(name, PROFILE_FIELDS, "field in fields")
-    return fields
+    return tuple(check_choice(name, PROFILE_FIELDS, "field in fields") for name in names)
 
 
 def _check_angles(r, psi, flat: bool):
@@ -479,9 +545,10 @@ def _check_angles(r, psi, flat: bool):
 
 
 def _profile(spectra, r, psi, biases: ProfileBiases, fields, fwhm, pixwin_nside,
-             oriented: bool) -> dict:
+             oriented: bool, radial_sign: int) -> dict:
     """Modes (psi None) or values of each field, from checked inputs; ``biases`` fixes lmax,
-    the constrained field and flat/curved."""
+    the constrained field and flat/curved. The kernels give P_r = (Q + iU) e^{−2iψ}, and
+    Q_r + iU_r = radial_sign · P_r (:func:`~saddlestack.conventions.radial_stokes`)."""
     flat = biases.flat
     lmax = biases.moments.lmax
     f = biases.field
@@ -530,7 +597,7 @@ def _profile(spectra, r, psi, biases: ProfileBiases, fields, fwhm, pixwin_nside,
     # p_{−2}, p_0, p_{+2} of Q_r + iU_r = Σ_n p_n e^{inψ}
     pol_modes = tuple(mode(("P", n), complex) for n in (-2, 0, 2)) if polar else None
 
-    out = {}
+    out, patch = {}, None
     for name in fields:
         if name in _SCALARS:
             z0, z2 = scalar_modes[name]
@@ -543,19 +610,26 @@ def _profile(spectra, r, psi, biases: ProfileBiases, fields, fwhm, pixwin_nside,
         if psi is None:
             # Q_r = Re P_r, U_r = Im P_r: Z_m = (p_m ± conj p_{−m})/2 (/i); Q + iU = P_r e^{2iψ}
             # has modes p_{n−2} at n = 0, 2, 4.
+            # Q_r + iU_r = radial_sign · P_r (radial_stokes is linear in its sign)
             if name == "Qr":
-                out[name] = {0: p0.real.astype(complex), 2: 0.5 * (pp2 + np.conj(pm2))}
+                out[name] = {0: radial_sign * p0.real.astype(complex),
+                             2: radial_sign * 0.5 * (pp2 + np.conj(pm2))}
             elif name == "Ur":
-                out[name] = {0: p0.imag.astype(complex), 2: (pp2 - np.conj(pm2)) / 2j}
+                out[name] = {0: radial_sign * p0.imag.astype(complex),
+                             2: radial_sign * (pp2 - np.conj(pm2)) / 2j}
             elif name == "Q":
                 out[name] = {0: pm2.real.astype(complex), 2: 0.5 * p0, 4: 0.5 * pp2}
             else:
                 out[name] = {0: pm2.imag.astype(complex), 2: p0 / 2j, 4: pp2 / 2j}
             continue
-        rot = np.exp(2j * psi)
-        pr = p0 + pm2 * np.conj(rot) + pp2 * rot  # Q_r + iU_r
-        value = {"Qr": pr.real, "Ur": pr.imag, "Q": (pr * rot).real, "U": (pr * rot).imag}[name]
-        out[name] = np.ascontiguousarray(value)
+        if patch is None:
+            rot = np.exp(2j * psi)
+            pr = p0 + pm2 * np.conj(rot) + pp2 * rot  # P_r = (Q + iU) e^{−2iψ}
+            # Q_r + iU_r = radial_sign · P_r, the definition of conventions.radial_stokes
+            # (tested against it); taken from P_r, not from Q, U, so that exact zeros stay zero
+            patch = {"Qr": radial_sign * pr.real, "Ur": radial_sign * pr.imag,
+                     "Q": (pr * rot).real, "U": (pr * rot).imag}
+        out[name] = np.ascontiguousarray(patch[name])
     return out
 
 
@@ -691,67 +765,11 @@ def _wigner_d(lmax: int, mp: int, m: int, theta: np.ndarray) -> np.ndarray:
 def _nu_integrals(q: float, rho: float, lo: float, hi: float, kind: str) -> tuple[float, float]:
     """(E[ν w 1(kind) 1(ν)], E[w 1(kind) 1(ν)]) in units σκ² for w = |det H| (points' weights).
 
-    ``q`` = σε²/σκ², ``rho`` = σ1²/(σ0 σκ), thresholds lo < ν < hi.
+    ``q`` = σε²/σκ², ``rho`` = σ1²/(σ0 σκ), thresholds lo < ν < hi; both by
+    :func:`~saddlestack.theory.points.kac_rice_integral`, the counts' own quadrature.
     """
-    s = math.sqrt(max(0.0, 1.0 - rho * rho))
-    if s < _MIN_CONDITIONAL_SD:
-        s = 0.0
-    sqrt2 = math.sqrt(2.0)
-
-    def moments(x):  # (Pr(lo<ν<hi | x), E[ν 1(lo<ν<hi) | x]), ν | x ~ N(−ρx, s²)
-        m = -rho * x
-        if s == 0.0:
-            inside = lo < m < hi
-            return (1.0, m) if inside else (0.0, 0.0)
-        za, zb = (lo - m) / s, (hi - m) / s
-        if za > 0:
-            p = 0.5 * (math.erfc(za / sqrt2) - math.erfc(zb / sqrt2))
-        elif zb < 0:
-            p = 0.5 * (math.erfc(-zb / sqrt2) - math.erfc(-za / sqrt2))
-        else:
-            p = 1.0 - 0.5 * (math.erfc(zb / sqrt2) + math.erfc(-za / sqrt2))
-        pdf_a = _INV_SQRT_2PI * math.exp(-0.5 * za * za) if math.isfinite(za) else 0.0
-        pdf_b = _INV_SQRT_2PI * math.exp(-0.5 * zb * zb) if math.isfinite(zb) else 0.0
-        return p, m * p + s * (pdf_a - pdf_b)
-
-    if q > 0:
-        if kind == "saddle":
-            def weight(x):
-                return 0.25 * q * math.exp(-x * x / q)
-        else:
-            def weight(x):  # 0.25 q h(k²), h = k² − (1 − e^{−k²}) by its series at small k²
-                k2 = x * x / q
-                if k2 < 1e-3:
-                    return 0.25 * q * k2 * k2 * (0.5 - k2 * (1.0 / 6.0 - k2 / 24.0))
-                return 0.25 * q * (k2 + math.expm1(-k2))
-    else:  # a dipole: no saddles
-        def weight(x):
-            return 0.0 if kind == "saddle" else 0.25 * x * x
-
-    points = {0.0}
-    for nu in (lo, hi):
-        if math.isfinite(nu):
-            points.add(-rho * nu)
-            if rho > 0:
-                points.add(-nu / rho)
-    points = sorted(p for p in points if abs(p) < 60.0)
-    if kind == "saddle":
-        edges = [-math.inf] + [p for p in points] + [math.inf]
-    elif kind == "max":
-        edges = [-math.inf] + [p for p in points if p < 0] + [0.0]
-    else:
-        edges = [0.0] + [p for p in points if p > 0] + [math.inf]
-
-    def integral(index):
-        total = 0.0
-        for a, b in zip(edges[:-1], edges[1:]):
-            val, _ = integrate.quad(
-                lambda x: _INV_SQRT_2PI * math.exp(-0.5 * x * x) * weight(x) * moments(x)[index],
-                a, b, epsabs=0.0, epsrel=_EPSREL, limit=200)
-            total += val
-        return total
-
-    den = integral(0)
+    weight = det_weight(kind, q)
+    den = kac_rice_integral(weight, kind, rho, lo, hi)
     if not den > 0:
         raise InputError(f"no {kind} points expected with {lo} < nu < {hi}")
-    return integral(1), den
+    return kac_rice_integral(weight, kind, rho, lo, hi, nu_moment=1), den
