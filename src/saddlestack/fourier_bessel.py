@@ -48,6 +48,7 @@ import logging
 import math
 import numbers
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from typing import Iterable
 
 import numpy as np
@@ -194,11 +195,43 @@ def _modes_on_circles(sampler: _Sampler, r: np.ndarray, ms: np.ndarray, n_phi: i
     return fft[:, np.mod(ms, n_phi)]
 
 
+@lru_cache(maxsize=64)
 def _zeros_and_norm(m: int, n_max: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """x_mn (n = 1..n_max) and N_nm = (s²/2) J²_{m+1}(x_mn) (valid for negative m, see module doc)."""
+    """x_mn (n = 1..n_max) and N_nm = (s²/2) J²_{m+1}(x_mn) (valid for negative m, see module doc).
+
+    Cached (read-only arrays): the zeros are found by iteration, the slow part of a transform."""
     zeros = special.jn_zeros(abs(m), n_max)
     norm = 0.5 * radius**2 * special.jv(m + 1, zeros) ** 2
+    zeros.flags.writeable = norm.flags.writeable = False
     return zeros, norm
+
+
+@lru_cache(maxsize=16)
+def _fb_kernels(radius: float, nr: int, n_max: int, m_max: int) -> tuple[np.ndarray, tuple]:
+    """Gauss–Legendre nodes r (nr,) on [0, s] and, for |m| = 0..m_max, the (n_max, nr) matrices
+    J_|m|(x_mn r/s) sqrt(2π/N_nm) w r that map f_m(r) to P_nm (times (−1)^m for m < 0).
+
+    Cached (read-only): a stack's images share the grid, so repeated transforms (Q + iU,
+    Q_r + iU_r, T, simulations) pay for the nodes and Bessel functions once."""
+    t, w = np.polynomial.legendre.leggauss(nr)
+    r = 0.5 * radius * (t + 1)
+    w = 0.5 * radius * w
+    kernels = []
+    for mu in range(m_max + 1):
+        zeros, norm = _zeros_and_norm(mu, n_max, radius)
+        kernel = special.jv(mu, np.outer(zeros / radius, r)) * np.sqrt(2 * np.pi / norm)[:, None] * (w * r)
+        kernel.flags.writeable = False
+        kernels.append(kernel)
+    r.flags.writeable = False
+    return r, tuple(kernels)
+
+
+def _disc_image(image, x, y, r_max):
+    """Checked image and grid, the disc radius (default and maximum: origin to the nearest
+    outer pixel edge) and the pixel size h = min(dx, dy)."""
+    img, x, y, dx, dy, half = _check_image(image, x, y)
+    r_max = half if r_max is None else _check_radius(r_max, half, "r_max")
+    return img, x, y, dx, dy, r_max, min(dx, dy)
 
 
 # -- results --------------------------------------------------------------------------
@@ -245,11 +278,9 @@ class FBCoefficients:
         radius = float(self.radius)
         if not math.isfinite(radius) or radius <= 0:
             raise InputError(f"radius must be a positive angle in radians, got {self.radius!r}")
-        object.__setattr__(self, "coeffs", coeffs)
-        object.__setattr__(self, "n", n)
-        object.__setattr__(self, "m", m)
-        object.__setattr__(self, "radius", radius)
-        object.__setattr__(self, "real", bool(self.real))
+        checked = {"coeffs": coeffs, "n": n, "m": m, "radius": radius, "real": bool(self.real)}
+        for name, value in checked.items():  # frozen: normalise the fields in place
+            object.__setattr__(self, name, value)
 
     @property
     def n_max(self) -> int:
@@ -327,7 +358,8 @@ class FBCoefficients:
             bessel = special.jv(mu, np.outer(r, zeros / self.radius)) / np.sqrt(2 * np.pi * norm)
             for m in orders:
                 sign = (-1) ** mu if m < 0 else 1
-                radial = sign * (bessel @ self.coeffs[:, m + self.m_max])
+                c = self.coeffs[:, m + self.m_max]
+                radial = sign * (bessel @ c.real + 1j * (bessel @ c.imag))  # BLAS: real @ real
                 total += radial[r_index] * np.exp(1j * m * phi)
         out = np.zeros(rr.shape, dtype=np.complex128)
         out[inside] = total
@@ -419,21 +451,20 @@ def fb_transform(image, x, y, *, radius: float, n_max: int = 30, m_max: int = 8)
     m_max = _check_int(m_max, "m_max", 0)
     h = min(dx, dy)
     ms = np.arange(-m_max, m_max + 1)
-    kmax = float(special.jn_zeros(m_max, n_max)[-1]) / s
+    kmax = float(_zeros_and_norm(m_max, n_max, s)[0][-1]) / s
     nr, nphi = _n_r(s, h, kmax), _n_phi(s, h, m_max)
-    t, w = np.polynomial.legendre.leggauss(nr)
-    r = 0.5 * s * (t + 1)
-    w = 0.5 * s * w
+    r, kernels = _fb_kernels(s, nr, n_max, m_max)
     fm = _modes_on_circles(_Sampler(img, x, y, dx, dy), r, ms, nphi)
     log.debug("fb_transform: %d radial x %d azimuthal nodes for n_max=%d, m_max=%d", nr, nphi, n_max, m_max)
     coeffs = np.empty((n_max, ms.size), dtype=np.complex128)
-    for mu in range(m_max + 1):
-        zeros, norm = _zeros_and_norm(mu, n_max, s)
-        # (n_max, nr), times sqrt(2π/N) and the quadrature weights; J_{-m} = (-1)^m J_m.
-        kernel = special.jv(mu, np.outer(zeros / s, r)) * np.sqrt(2 * np.pi / norm)[:, None] * (w * r)
-        for m in {mu, -mu}:
-            sign = (-1) ** mu if m < 0 else 1
-            coeffs[:, m + m_max] = sign * (kernel @ fm[:, m + m_max])
+    for mu, kernel in enumerate(kernels):  # J_{-m} = (-1)^m J_m
+        cols = sorted({m_max + mu, m_max - mu})
+        block = fm[:, cols]
+        # real kernel times real and imaginary parts: BLAS, where real @ complex is not
+        block = kernel @ block.real + 1j * (kernel @ block.imag)
+        if mu % 2:
+            block[:, 0] *= -1  # column m = −mu
+        coeffs[:, cols] = block
     return FBCoefficients(coeffs, np.arange(1, n_max + 1), ms, s, real=not np.iscomplexobj(img))
 
 
@@ -466,10 +497,8 @@ def azimuthal_modes(image, x, y, *, m_max: int = 8, nr: int | None = None,
     modes : ndarray of complex, shape (nr, 2 m_max + 1)
         f_m(r_i) at ``modes[i, m + m_max]``.
     """
-    img, x, y, dx, dy, half = _check_image(image, x, y)
+    img, x, y, dx, dy, r_max, h = _disc_image(image, x, y, r_max)
     m_max = _check_int(m_max, "m_max", 0)
-    r_max = half if r_max is None else _check_radius(r_max, half, "r_max")
-    h = min(dx, dy)
     nr = max(1, int(round(r_max / h))) if nr is None else _check_int(nr, "nr", 1)
     r = (np.arange(nr) + 0.5) * r_max / nr
     ms = np.arange(-m_max, m_max + 1)
@@ -489,10 +518,8 @@ def m_filter(image, x, y, m_keep, *, complement: bool = False, r_max: float | No
 
     Parameters
     ----------
-    image : array_like, shape (npix, npix)
-        Real or complex image in µK, ``img[iy, ix]``.
-    x, y : array_like, shape (npix,)
-        Uniform bin centres in radians (x along axis 1, y along axis 0).
+    image, x, y
+        As in :func:`azimuthal_modes`.
     m_keep : int or sequence of int
         Azimuthal orders to keep (any sign; duplicates ignored).
     complement : bool
@@ -500,8 +527,8 @@ def m_filter(image, x, y, m_keep, *, complement: bool = False, r_max: float | No
         image's native resolution: ``m_filter(Q, x, y, [0], complement=True)`` is Q without
         its monopole (the m = 4 part of a saddle-stack Q).
     r_max : float, optional
-        Radius in radians within which the modes are computed; default (and maximum) the
-        distance from the origin to the nearest outer pixel edge.
+        Radius in radians within which the modes are computed (default as in
+        :func:`azimuthal_modes`).
     fill_value : float
         Value of the pixels beyond r_max, where circles leave the image (the corners).
 
@@ -511,10 +538,8 @@ def m_filter(image, x, y, m_keep, *, complement: bool = False, r_max: float | No
         Real if ``image`` is real and ``m_keep`` is symmetric under m → −m (then the kept
         part of a real image is real), else complex.
     """
-    img, x, y, dx, dy, half = _check_image(image, x, y)
+    img, x, y, dx, dy, r_max, h = _disc_image(image, x, y, r_max)
     keep = _check_m_list(m_keep)
-    r_max = half if r_max is None else _check_radius(r_max, half, "r_max")
-    h = min(dx, dy)
     real_out = not np.iscomplexobj(img) and _symmetric(keep)
     rr = np.hypot(x[None, :], y[:, None])
     pp = np.arctan2(y[:, None], x[None, :])
@@ -541,15 +566,10 @@ def radial_profile(image, x, y, nbins: int, *, r_max: float | None = None) -> tu
 
     Parameters
     ----------
-    image : array_like, shape (npix, npix)
-        Real or complex image in µK, ``img[iy, ix]``.
-    x, y : array_like, shape (npix,)
-        Uniform bin centres in radians (x along axis 1, y along axis 0).
+    image, x, y, r_max
+        As in :func:`azimuthal_modes`.
     nbins : int
         Number of radial bins of equal width on [0, r_max].
-    r_max : float, optional
-        Outer radius in radians; default (and maximum) the distance from the origin to the
-        nearest outer pixel edge.
 
     Returns
     -------

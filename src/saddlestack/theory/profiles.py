@@ -228,19 +228,9 @@ def profile_biases(spectra: Spectra, *, kind: str = "saddle", fwhm: float = 0.0,
 
     Parameters
     ----------
-    spectra : Spectra
-        C_ℓ in µK².
+    spectra, fwhm, field, lmax, nu_min, nu_max, pixwin_nside
+        As in :func:`~saddlestack.theory.points.point_counts` (``field``: whose points).
     kind : {"saddle", "max", "min"}
-    fwhm : float
-        Gaussian beam FWHM in radians.
-    field : {"T", "E", "B"}
-        Field whose critical points are selected.
-    lmax : int, optional
-        Highest multipole (default: all of ``spectra``).
-    nu_min, nu_max : float, optional
-        Keep points with nu_min < f/σ0 < nu_max.
-    pixwin_nside : int, optional
-        Also apply the HEALPix pixel window of this Nside.
     flat : bool
         Flat-sky statistics (σε = σκ) instead of the exact spherical ones.
 
