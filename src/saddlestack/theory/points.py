@@ -2,62 +2,20 @@ r"""Expected numbers of saddles, maxima and minima of an isotropic Gaussian fiel
 
 Exact on the sphere (Kac–Rice formula with the covariant Hessian), with the flat-sky limit
 as an option; everything is a one-dimensional quadrature (scipy), no Monte Carlo.
+Derivations: docs/theory.md#kac-rice-counts.
 
-Setup
------
-The field f (T, E or B) has spectrum C_ℓ b_ℓ² (Gaussian beam b_ℓ, times the HEALPix pixel
-window if asked), ℓ = 0..lmax; with w_ℓ = (2ℓ+1)/(4π) C_ℓ b_ℓ² and L = ℓ(ℓ+1),
-
-* σ0² = Σ w_ℓ = ⟨f²⟩,
-* σ1² = Σ w_ℓ L = ⟨|∇f|²⟩ = −⟨f ∇²f⟩,
-* σκ² = Σ w_ℓ L² = ⟨κ²⟩, κ ≡ ∇²f = H_θθ + H_φφ,
-* σε² = Σ w_ℓ (ℓ−1)ℓ(ℓ+1)(ℓ+2) = Σ w_ℓ L(L−2) = ⟨|ε|²⟩, with ε = (H_θθ − H_φφ) + 2i H_θφ
-  the spin-2 (trace-free) part of the covariant Hessian H in an orthonormal frame
-  (ε = ðð f, and ðð Y_ℓm = √((ℓ−1)ℓ(ℓ+1)(ℓ+2)) ₂Y_ℓm).
-
-At one point, rotations about that point give f, κ spin 0, ∇f spin 1 and ε spin 2, so by
-isotropy the gradient (two components, each of variance σ1²/2) is independent of (f, κ, ε),
-ε is a circular complex Gaussian (Re, Im each of variance σε²/2) independent of (f, κ), and
-(f, κ) are bivariate Gaussian with correlation −ρ, ρ = σ1²/(σ0 σκ). Hence, with ν = f/σ0 and
-x = κ/σκ, ν | x ~ N(−ρx, 1 − ρ²) and X ≡ |ε|² ~ Exponential(mean σε²).
-
-The Hessian has det H = (κ² − |ε|²)/4 and eigenvalues λ± = (κ ± |ε|)/2. A critical point is a
-saddle if |ε| > |κ|, a maximum if |ε| < |κ| and κ < 0, a minimum if |ε| < |κ| and κ > 0.
-
-Kac–Rice: the expected number of critical points of one kind with ν in (ν_min, ν_max) over the
-whole sphere is N = 4π p_∇(0) E[|det H| 1(kind) 1(ν)], with p_∇(0) = 1/(π σ1²), since H and f
-are independent of ∇f. Averages *over critical points* carry the same |det H| weight (paper
-App. B): ⟨λ±⟩ = E[λ± |det H| 1] / E[|det H| 1]. The inner average over X is closed form,
-
-* E[(X − κ²) 1(X > κ²) | κ] = σε² e^{−κ²/σε²},
-* E[(κ² − X) 1(X < κ²) | κ] = κ² − σε² (1 − e^{−κ²/σε²}),
-* E[|ε|(X − κ²) 1(X > κ²) | κ] = σε³ A(k), A(k) = (3/2) k e^{−k²} + √π erfc(k) (3/4 − k²/2),
-* E[|ε|(κ² − X) 1(X < κ²) | κ] = σε³ B(k), B(k) = √π (k²/2 − 3/4) + A(k),
-
-with k = |κ|/σε, and the threshold enters as P(x) = Pr(ν_min < ν < ν_max | x)
-= Φ((ν_max + ρx)/√(1−ρ²)) − Φ((ν_min + ρx)/√(1−ρ²)). What is left is one integral over x
-against the standard normal density, done with :func:`scipy.integrate.quad`.
-
-Checks built into the algebra (and tested): N_max + N_min − N_saddle = 4 E[det H]/σ1²
-= (σκ² − σε²)/σ1² = 2 exactly on the sphere, because ℓ²(ℓ+1)² − (ℓ−1)ℓ(ℓ+1)(ℓ+2) = 2ℓ(ℓ+1)
-(Morse theory: the Euler characteristic of S²). With a threshold ν > u the same combination
-is the expected Euler characteristic of the excursion set (Gaussian kinematic formula),
-2 (1 − Φ(u)) + (σ1²/σ0²) u φ(u).
-
-Flat-sky limit (``flat=True``): σε² → σκ² (large ℓ), so E[det H] = 0, the Euler
-characteristic vanishes, N_saddle = N_max + N_min and the saddle fraction is exactly 1/2; then
-N_max = N_min = σκ²/(2√3 σ1²), the classic 2-D density n_max = σκ²/(8√3 π σ1²) per steradian
-(Longuet-Higgins 1957; Bond & Efstathiou 1987 with θ* = √2 σ1/σκ: n_max = 1/(4√3 π θ*²)).
-Conditioning on a critical point *at* the origin without the |det H| weight gives instead the
-"naive" saddle fraction E[e^{−κ²/σε²}] = 1/√3 (reported as ``saddle_fraction_naive``).
-
-Units of the paper
-------------------
-The paper's flat-sky covariance (its eq. XX) has var(∂xx f) = 3σ²/a⁴ and var(∂xy f) = σ²/a⁴,
-so var(∇²f) = 8σ²/a⁴, i.e. σ/a² = σκ/√8; ``mean_eigenvalues_flat_units`` uses that unit.
-In it the flat-sky saddle eigenvalues are ⟨λ±⟩ = ±(10 + 3√2 arccot√2)/(2√(3π)) σ/a²
-= ±2.054 σ/a², twice the paper's 1.027: App. B of the paper takes var(h0) = 2,
-var(h+) = var(h×) = 1 where eq. XX gives 8, 4, 4, so its σ/a² there is σκ/√2.
+* Moments of C_ℓ b_ℓ², w_ℓ = (2ℓ+1)/(4π) C_ℓ b_ℓ², L = ℓ(ℓ+1): σ0² = Σ w, σ1² = Σ w L,
+  σκ² = Σ w L², σε² = Σ w L(L−2); ρ = σ1²/(σ0 σκ); ν = f/σ0, x = κ/σκ, ν | x ~ N(−ρx, 1−ρ²)
+  (docs/theory.md#moments).
+* Counts N = 4π p_∇(0) E[|det H| 1(kind) 1(ν)], p_∇(0) = 1/(π σ1²); means over points carry
+  the same |det H| weight: ⟨λ±⟩ = E[λ± |det H| 1]/E[|det H| 1], det H = (κ² − |ε|²)/4,
+  λ± = (κ ± |ε|)/2. The |ε| average is closed form; one integral over x remains,
+  :func:`kac_rice_integral`, the one integrator (also of the profiles' ⟨ν⟩).
+* Checks (tested): N_max + N_min − N_saddle = 2 on the sphere (Euler characteristic), and
+  0 with saddle fraction 1/2 in the flat limit σε² = σκ²; the naive fraction without the
+  |det H| weight is 1/√3 (``saddle_fraction_naive``).
+* The paper's unit σ/a² = σκ/√8 (``mean_eigenvalues_flat_units``): flat-sky saddles have
+  ⟨λ±⟩ = ±2.054 σ/a², not its 1.027 (docs/theory.md#mean-eigenvalues).
 """
 from __future__ import annotations
 
@@ -93,7 +51,7 @@ _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 @dataclass(frozen=True)
 class HessianMoments:
-    """Spectral moments of a field, in µK, µK/rad and µK/rad² (see the module docstring).
+    """Spectral moments of a field, in µK, µK/rad and µK/rad² (docs/theory.md#moments).
 
     Attributes
     ----------
@@ -274,7 +232,7 @@ def point_counts(spectra: Spectra, fwhm: float = 0.0, *, field: str = "T", lmax:
                  pixwin_nside: int | None = None, flat: bool = False) -> PointStatistics:
     """Expected numbers of saddles, maxima, minima on the whole sky and their mean Hessian eigenvalues (µK/rad²).
 
-    Kac–Rice on the sphere for an isotropic Gaussian field; see the module docstring.
+    Kac–Rice on the sphere for an isotropic Gaussian field (docs/theory.md#kac-rice-counts).
 
     Parameters
     ----------
@@ -353,7 +311,7 @@ def kac_rice_integral(f, kind: str, rho: float, nu_min: float = -math.inf,
                       nu_max: float = math.inf, *, nu_moment: int = 0) -> float:
     """∫ φ(x) f(x) E[ν^k 1(ν_min < ν < ν_max) | x] dx over the x = κ/σκ of one kind of point.
 
-    φ is the standard normal density of x and ν | x ~ N(−ρx, 1 − ρ²) (module docstring); k is
+    φ is the standard normal density of x and ν | x ~ N(−ρx, 1 − ρ²) (docs/theory.md#moments); k is
     ``nu_moment`` (0: the threshold probability, 1: the truncated first moment of ν). The range
     is the kind's: x < 0 for maxima, x > 0 for minima, every x for saddles (pass "saddle" for an
     average over all x). Done with :func:`scipy.integrate.quad`, broken where the integrand
@@ -429,7 +387,7 @@ def det_weight(kind: str, q: float):
     """The |det H| weight of Kac–Rice averaged over |ε|² given x = κ/σκ, in units σκ².
 
     ``q`` = σε²/σκ² (1 flat). Saddles: (q/4) e^{−x²/q}; extrema: (q/4)(k² − 1 + e^{−k²}),
-    k² = x²/q (module docstring); for q = 0 (a dipole) no saddles and x²/4 for extrema.
+    k² = x²/q (docs/theory.md#kac-rice-counts); for q = 0 (a dipole) no saddles and x²/4 for extrema.
     Returns a callable float -> float.
     """
     if q > 0:

@@ -1,108 +1,24 @@
 r"""Mean T, E, B, Q, U, Q_r, U_r profiles (µK) around critical points of T or E, flat or curved.
 
-The profile is the conditional mean of a Gaussian field Z given the local variables of the
-constrained field f (T, E or B) at the point, averaged over the points of one kind with the
-|det H| weight of Kac–Rice (:mod:`saddlestack.theory.points`). This is the bias formalism of
-Marcos-Caballero et al. 2016 (MC2016, b_ν, b_κ, b_ε) and, for saddles in the flat sky, eqs.
-(TEBk)–(QrUrprof) of Jow et al. ("Taller in the saddle") with the prefactor corrected.
+The profile is the conditional mean of a Gaussian field Z given the constrained field f
+(T, E or B) at the point, averaged over the points of one kind with the |det H| weight of
+Kac–Rice (:mod:`saddlestack.theory.points`): the bias formalism of Marcos-Caballero et al.
+2016 and, for flat-sky saddles, the paper's eqs. (TEBk)–(QrUrprof) with the prefactor
+corrected. Derivations and conventions: docs/theory.md#mean-profiles.
 
-Conditional mean
-----------------
-At the point (the origin of the patch, see Conventions), with κ = ∇²f and the spin-2 part of
-the Hessian ε = (H_xx − H_yy) + 2i H_xy = ε₁ + iε₂, the variables (f, κ), ∇f, ε₁, ε₂ are
-four independent Gaussian blocks: var ε₁ = var ε₂ = σε²/2, (f, κ) has covariance
-Σ = [[σ0², −σ1²], [−σ1², σκ²]] (moments of :func:`~saddlestack.theory.points.hessian_moments`).
-Given them (and ∇f = 0, which adds nothing to a mean), Z is Gaussian with mean
-
-    Z̄(r) = [cov(Z(r), f(0)), cov(Z(r), κ(0))] Σ⁻¹ (f, κ)ᵀ + cov(Z(r), ε₁(0)) 2ε₁/σε²
-           + cov(Z(r), ε₂(0)) 2ε₂/σε²,
-
-linear in the constrained values, so the average over points replaces them by their
-|det H|-weighted means. The patch is oriented with the eigenvector of λ+ (the larger
-eigenvalue) along x, so that H_xy = 0, ε₂ = 0 and ε₁ = λ+ − λ− = |ε| ≥ 0 at every point;
-then ⟨ε₁⟩ = ⟨λ+⟩ − ⟨λ−⟩ and ⟨κ⟩ = ⟨λ+⟩ + ⟨λ−⟩ (``point_counts(...).mean_eigenvalues``), and
-⟨ν⟩ = ⟨f⟩/σ0 is computed here by quadrature with the same weight (below). With
-A_f, A_κ = Σ⁻¹ (⟨f⟩, ⟨κ⟩) and A_ε = 2⟨ε₁⟩/σε²,
-
-    Z̄(r) = A_f cov(Z(r), f(0)) + A_κ cov(Z(r), κ(0)) + A_ε cov(Z(r), ε₁(0)).
-
-In MC2016's notation b_ν = A_f (1/µK), b_κ = −A_κ (rad²/µK; their κ is −∇²f/σκ) and
-b_ε = ⟨ε₁⟩/σε² = A_ε/2 (rad²/µK); see :class:`ProfileBiases`. For saddles without thresholds
-the weight is even in κ, so ⟨κ⟩ = ⟨ν⟩ = 0 and b_ν = b_κ = 0 *exactly* (on the sphere too):
-only the quadrupole survives. Un-oriented stacks (:func:`extremum_profile`) average the ε
-term away (ε₁ has a uniformly random phase), leaving the m = 0 part.
-
-Self-consistency (tested): applying the Hessian to the model T̄ of T-points at r = 0 gives
-T̄(0) = ⟨f⟩, ∇²T̄(0) = ⟨κ⟩ and (∂xx − ∂yy)T̄(0) = A_ε σε²/2 = ⟨ε₁⟩, because
-cov(ε₁(0), ε₁(0)) = σε²/2. This pins the normalisation independently of the paper.
-
-*The paper's prefactor.* In the paper's units σ/a² = σκ/√8 (its eq. XX: var ∂xx T = 3σ²/a⁴),
-the flat-sky saddle means are ⟨λ±⟩ = ±λ̄ with λ̄ = (10 + 3√2 arccot√2)/(2√(3π)) σ/a² = 2.054 σ/a²
-(App. B takes var h0 = 2 instead of 8), and σε² = σκ² = 8σ²/a⁴, so
-A_ε = 2·2λ̄/σκ² = λ̄/(2σ²/a⁴): eq. (TEBk) reads T̄(ℓ) = −1.027 (a²/σ) (ℓx² − ℓy²) P_TT(ℓ),
-not 0.513 (:attr:`ProfileBiases.paper_prefactor`). The paper's closed form
-(10 + 3√2 arccot√2)/(4√(3π)) = 1.027 is this prefactor, mislabelled as λ̄.
-
-Conventions
------------
-Patch coordinates (x, y), radians: x along the λ+ eigenvector, y completing a right-handed
-frame with the outward normal (on the sphere (e_θ, e_φ) at the point); r is the angular
-distance (the stacker's azimuthal-equidistant radius) and ψ the angle from x towards y.
-Polarisation is COSMO (healpy): Q + iU is spin 2 in the (x, y) basis, Q_r + iU_r =
-(Q + iU) e^{−2iψ}, Q_r > 0 for radial polarisation; on the sphere Q_r + iU_r is (Q + iU) in
-the local (e_θ, e_φ) frame of the sky with the point moved to the north pole. E and B
-follow healpy, Q + iU = −Σ (a_E + i a_B) ₂Y_ℓm, which in the flat sky is (measured with
-healpy.alm2map on an axisymmetric a_E(ℓ, 0) > 0 at the pole, and tested)
-
-    Q + iU = + ∫ d²ℓ/(2π)² [E(ℓ) + iB(ℓ)] e^{2iφ_ℓ} e^{iℓ·x},
-
-so a positive E spot is ringed by *tangential* polarisation: Q_r = −∫ℓdℓ/2π E(ℓ) J2(ℓr).
-The paper's eq. (QrUrprof) has the E terms of this convention but the opposite sign of B
-(it is Q_r + iU_r = ∫(E − iB)e^{2i(φ−ψ)}…), which flips the sign of TB-driven U_r: use the
-healpy form for maps made with healpy.
-
-Kernels
--------
-With w_ℓ = (2ℓ+1)/(4π) C^{Zf}_ℓ b^Z_ℓ b^f_ℓ (b_T for T maps, b_P for E, B, Q, U; times the
-pixel window if asked), L = ℓ(ℓ+1), M_ℓ = √((ℓ−1)ℓ(ℓ+1)(ℓ+2)) and c_ℓ = C^{Ef} + iC^{Bf}
-(beamed) for polarisation:
-
-=====================  ==================================  ==========================================
-covariance             flat sky (k = √L)                   sphere
-=====================  ==================================  ==========================================
-cov(Z, f(0))           Σ w J0(kr)                          Σ w P_ℓ(cos r)
-cov(Z, κ(0))           −Σ w L J0(kr)                       −Σ w L P_ℓ(cos r)
-cov(Z, ε₁(0))          cos 2ψ Σ w L J2(kr)                 cos 2ψ Σ w P_ℓ²(cos r)
-cov(P_r, f(0))         −Σ w_c J2(kr)                       −Σ w_c d^ℓ_20(r)
-cov(P_r, κ(0))         +Σ w_c L J2(kr)                     +Σ w_c L d^ℓ_20(r)
-cov(P_r, ε₁(0))        −½ Σ w_c L [e^{−2iψ}J0 + e^{2iψ}J4] −½ Σ w_c M [e^{−2iψ}d^ℓ_22 + e^{2iψ}d^ℓ_{2,−2}]
-=====================  ==================================  ==========================================
-
-(P_r = Q_r + iU_r, w_c the complex w with c_ℓ.) The flat sky uses k = √(ℓ(ℓ+1)) and the
-measure Σ_ℓ (2ℓ+1)/(4π) = ∫ k dk/(2π) exactly (annuli ℓ ≤ k < ℓ+1), so its moments (σκ² =
-Σ w L² etc.) are those of :mod:`~saddlestack.theory.points`, with σε² → σκ² (``flat=True``).
-k = √(ℓ(ℓ+1)) ≈ ℓ + ½ also makes the flat kernels the leading (Hilb) asymptotics of the
-spherical ones: for tensor spectra the flat T profile is off by 0.5 % at 10° and 2 % at 20°,
-where k = ℓ would be off by 5 % and 11 %.
-On the sphere the spin-2 kernels follow from the addition theorem for ₛY_ℓm with the point at
-the pole: only m = 0 (f, κ) and m = ∓2 (ε, ε̄) survive, giving the Wigner d^ℓ_{2,0}, d^ℓ_{2,2},
-d^ℓ_{2,−2}; P_ℓ²(x) = M_ℓ d^ℓ_20 and, with MC2016's functions,
-P_ℓ^+ = (M²/4)(d^ℓ_22 + d^ℓ_{2,−2}), P_ℓ^− = (M²/4)(d^ℓ_{2,−2} − d^ℓ_22): the paper's eqs.
-(x2)–(pl+_pl-) agree with the table (checked numerically), they are just singular at r = 0,
-which the d-function recursion is not. The flat and curved kernels agree for r ≪ 1
-(d^ℓ_{m'm}(r) → J_{m−m'}(kr)); every sign is tested against healpy maps.
-
-Radial modes: a real field is Z(r, ψ) = Z_0 + 2 Re Σ_{m>0} Z_m e^{imψ}, Z_m = (1/2π)∫Z e^{−imψ}dψ
-(the paper's f_m). With TB = 0, Q_r = q(r) cos 2ψ and U_r = u(r) sin 2ψ for saddles with two
-*different* radial functions (q ∝ Σ w L C^TE (J0 + J4), u ∝ Σ w L C^TE (J4 − J0)): U_r's m = 2
-mode does not vanish, it is imaginary (the i of the paper's eq. ur2). TB ≠ 0 rotates the
-pattern: since P̄ is linear in C^{TE} + iC^{TB}, the profiles of ``spectra.rotated(α)`` around
-T points are exactly (Q_r + iU_r) e^{2iα} (whatever BB, TB were), and around E points when
-BB = EB = 0 (and cos 2α > 0).
-
-Thresholds: ⟨ν⟩ = E[ν w 1(kind) 1(ν)]/E[w 1(kind) 1(ν)] with w = |det H|; given x = κ/σκ,
-ν ~ N(−ρx, 1 − ρ²), so E[ν 1(ν_min < ν < ν_max) | x] = m P + s(φ(z_min) − φ(z_max)) (truncated
-normal, m = −ρx, s = √(1−ρ²)), integrated over x like the counts of ``points`` (one quad).
+* Z̄(r) = A_f cov(Z(r), f(0)) + A_κ cov(Z(r), κ(0)) + A_ε cov(Z(r), ε₁(0)), with
+  (A_f, A_κ) = Σ⁻¹ (⟨f⟩, ⟨κ⟩), Σ = [[σ0², −σ1²], [−σ1², σκ²]], A_ε = 2⟨ε₁⟩/σε² and the
+  |det H|-weighted means ⟨f⟩ = σ0⟨ν⟩, ⟨κ⟩ = ⟨λ+ + λ−⟩, ⟨ε₁⟩ = ⟨λ+ − λ−⟩ (:class:`ProfileBiases`).
+  Un-oriented stacks drop the ε term. Self-consistency (tested): the model's own Hessian at
+  r = 0 is the mean Hessian of its points (docs/theory.md#normalisation).
+* Patch: x along the λ+ eigenvector, ψ from x towards y; COSMO polarisation;
+  Q_r + iU_r = radial_sign · (Q + iU) e^{−2iψ} (:mod:`saddlestack.conventions`);
+  a positive E spot is ringed by tangential polarisation (docs/theory.md#conventions).
+* Kernels, with w_ℓ = (2ℓ+1)/(4π) C^{Zf}_ℓ b^Z_ℓ b^f_ℓ: flat sky Σ w J_n(kr), k = √(ℓ(ℓ+1));
+  sphere Σ w d^ℓ_{m'm}(r) by the d-function recursion (docs/theory.md#kernels; the paper's
+  P_ℓ^± forms: docs/theory.md#curved-sky).
+* Where the paper is wrong (prefactor 1.027, not 0.513; the TB sign of its flat Q_r, U_r
+  formula): docs/theory.md#where-the-paper-is-wrong.
 """
 from __future__ import annotations
 
@@ -138,7 +54,7 @@ _PAIR = {frozenset("T"): "tt", frozenset("E"): "ee", frozenset("B"): "bb",
          frozenset("TE"): "te", frozenset("TB"): "tb", frozenset("EB"): "eb"}
 
 #: Below this Bessel argument J2, J4 come from scipy.special.jv; above, from j0, j1 by the
-#: upward recurrence, which is accurate to 2e-15 absolute there (and 10x faster).
+#: upward recurrence, which is accurate to 2e-15 absolute there.
 _JV_SWITCH = 2.0
 #: Kernel matrices ((lmax+1) x distinct radii, float64) are cached up to this many bytes in
 #: all; a radius set whose matrices would exceed it is done in uncached chunks instead.
@@ -280,7 +196,7 @@ def saddle_profile(spectra: Spectra, r, psi=None, *, fwhm: float = 0.0, kind: st
                    radial_sign: int = RADIAL_SIGN, field: str | None = None) -> dict:
     """Mean fields (µK) around oriented critical points (saddles by default) of T or E.
 
-    The patch has the λ+ eigenvector along x (see the module docstring for every convention).
+    The patch has the λ+ eigenvector along x (docs/theory.md#conventions).
 
     Parameters
     ----------
@@ -698,7 +614,7 @@ def _bessel(k: np.ndarray, radii: np.ndarray):
     """(J0, J2, J4)(k r), each a (k.size, radii.size) matrix.
 
     Upward recurrence from j0, j1 where k r >= ``_JV_SWITCH``, scipy's jv below (where the
-    recurrence loses relative accuracy): a few times faster than jv everywhere.
+    recurrence loses relative accuracy); benchmarks/bench_profiles.py times the kernels.
     """
     z = np.multiply.outer(k, radii)
     small = z < _JV_SWITCH
