@@ -4,7 +4,10 @@ Times ``theory.model_stack`` (T, Q, U, Qr, Ur around saddles, 10' beam, lmax 300
 4 deg, 80 x 80 grid of a stack: the first call (Hankel / Wigner-d kernels built) and a
 repeat (kernels cached), flat and curved; the baseline, measured in the same run, is a
 direct 2-D numerical Fourier integral of the flat-sky T profile on the same grid (the
-brute-force route the cached Hankel transforms replace).
+brute-force route the cached Hankel transforms replace). Also: the Bessel kernels J0, J2, J4
+by recurrence against scipy's jv, and ``fourier_bessel.fb_transform`` of an 80 x 80 image
+(n_max 30, m_max 8, as in ``saddlestack run``), first call (nodes and Bessel kernels built)
+against repeats (cached).
 
     python benchmarks/bench_profiles.py
 """
@@ -54,6 +57,46 @@ def main():
     t_ours = time.perf_counter() - t0
     print(f"T only: direct 2-D Fourier quadrature {t_direct:.2f} s, model_stack {t_ours:.3f} s "
           f"-> {t_direct / t_ours:.0f}x")
+    bench_bessel(lmax, c)
+    bench_fb(size, c)
+
+
+def bench_bessel(lmax, c):
+    """The profiles' J0, J2, J4 (upward recurrence above k r = 2) against scipy.special.jv."""
+    from scipy import special
+
+    from saddlestack.theory.profiles import _bessel
+
+    k = np.sqrt(np.arange(lmax + 1) * np.arange(1.0, lmax + 2))
+    radii = np.unique(np.hypot(*np.meshgrid(c, c)))
+    t0 = time.perf_counter()
+    _bessel(k, radii)
+    t1 = time.perf_counter()
+    z = np.multiply.outer(k, radii)
+    for n in (0, 2, 4):
+        special.jv(n, z)
+    t2 = time.perf_counter()
+    print(f"J0, J2, J4 on {z.size} points: recurrence {t1 - t0:.3f} s, jv {t2 - t1:.3f} s "
+          f"-> {(t2 - t1) / (t1 - t0):.1f}x")
+
+
+def bench_fb(size, c):
+    """fb_transform of an 80 x 80 complex image: first call against cached repeats."""
+    from saddlestack import fourier_bessel as fb
+
+    rng = np.random.default_rng(0)
+    img = rng.normal(size=(c.size, c.size)) + 1j * rng.normal(size=(c.size, c.size))
+    fb._fb_kernels.cache_clear()
+    fb._zeros_and_norm.cache_clear()
+    t0 = time.perf_counter()
+    fb.fb_transform(img, c, c, radius=size / 2, n_max=30, m_max=8)
+    t1 = time.perf_counter()
+    repeats = 10
+    for _ in range(repeats):
+        fb.fb_transform(img, c, c, radius=size / 2, n_max=30, m_max=8)
+    t_rep = (time.perf_counter() - t1) / repeats
+    print(f"fb_transform 80x80 (n_max 30, m_max 8): first {t1 - t0:.3f} s, repeat {t_rep:.4f} s "
+          f"-> {(t1 - t0) / t_rep:.1f}x")
 
 
 if __name__ == "__main__":

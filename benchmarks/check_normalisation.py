@@ -32,13 +32,13 @@ import argparse
 import math
 import time
 
+import healpy as hp
 import numpy as np
 from scipy.spatial import cKDTree
 
 import saddlestack as ss
-from saddlestack.derivatives import derivatives
-from saddlestack.stack import Stack, stack
-from saddlestack.theory.profiles import model_stack
+from saddlestack import Stack, derivatives, stack
+from saddlestack.theory import model_stack
 
 FIELDS = ("T", "Qr", "Ur")
 
@@ -101,7 +101,7 @@ def main():
 
     fwhm = math.radians(args.fwhm / 60)
     size = math.radians(args.size)
-    pixsize = math.sqrt(4 * math.pi / (12 * args.nside**2))
+    pixsize = hp.nside2resol(args.nside)  # radians
     t0 = time.perf_counter()
     spec = ss.camb_spectra("scalar", lmax=args.spectra_lmax or args.lmax)
     print(f"Nside {args.nside}, beam {args.fwhm:g}', lmax {args.lmax}, no pixel window; patch {args.size:g} deg "

@@ -6,7 +6,6 @@ finite differences of the model (its own Hessian at the point), the paper's P_â„
 and a Monte Carlo of the point weights.
 """
 import math
-import time
 
 import healpy as hp
 import numpy as np
@@ -286,16 +285,11 @@ def test_birefringence_rotates_polarisation_profiles(scalar_spectra, tensor_spec
     assert np.abs(new["Qr"] + 1j * new["Ur"] - want).max() < 1e-12 * np.abs(want).max()
 
 
-# -- 5. speed (printed, never asserted) --------------------------------------------------------
-def test_model_stack_shapes_and_timing(scalar_spectra):
+# -- 5. shapes and axes (timings: benchmarks/bench_profiles.py) -------------------------------
+def test_model_stack_shapes_and_axes(scalar_spectra):
     x = np.linspace(-2, 2, 80) * DEG
     y = np.linspace(-1.5, 1.5, 80) * DEG
-    t0 = time.perf_counter()
     stack = model_stack(scalar_spectra, x, y, fwhm=10 * ARCMIN)
-    t1 = time.perf_counter()
-    model_stack(scalar_spectra, x, y, fwhm=10 * ARCMIN)
-    t2 = time.perf_counter()
-    print(f"\n80x80 model stack: {t1 - t0:.3f} s first call, {t2 - t1:.3f} s cached")
     assert set(stack) == {"T", "Q", "U", "Qr", "Ur"}
     assert all(v.shape == (80, 80) for v in stack.values())
     # x along axis 1, y along axis 0: the mean T rises from the saddle along the Î»+ axis (x)
