@@ -6,7 +6,6 @@ finite differences of the model (its own Hessian at the point), the paper's P_�
 and a Monte Carlo of the point weights.
 """
 import math
-import time
 
 import healpy as hp
 import numpy as np
@@ -165,7 +164,7 @@ def test_e_mode_sign_convention_matches_healpy(scalar_spectra):
     near = theta < 0.4 * DEG  # the mean E of these spots stays positive out to 0.45°
     assert e_map[pix][near].min() > 0  # a positive E spot
     assert np.all(q_map[pix][near] < 0)  # healpy: Q in (e_θ, e_φ) at the pole is Q_r: tangential
-    prof = extremum_profile(scalar_spectra, theta, kind="max", field="E", nu_min=1.0, fwhm=fwhm,
+    prof = extremum_profile(scalar_spectra, theta, kind="max", point_field="E", nu_min=1.0, fwhm=fwhm,
                             flat=False, lmax=lmax, fields=("T", "E", "Qr", "Ur"))
     assert np.all(prof["Qr"][near] < 0)
     # Both sides are exact sums over the same multipoles (healpy's synthesis at the pixel
@@ -278,7 +277,7 @@ def test_birefringence_rotates_polarisation_profiles(scalar_spectra, tensor_spec
     # E points: exact only if BB = EB = 0 (then E' = E cos 2α has the same critical points).
     no_b = Spectra(ell=scalar_spectra.ell, tt=scalar_spectra.tt, ee=scalar_spectra.ee,
                    bb=np.zeros_like(scalar_spectra.bb), te=scalar_spectra.te)
-    kw = dict(kind="saddle", field="E", fwhm=10 * ARCMIN, flat=flat, fields=("Qr", "Ur"))
+    kw = dict(kind="saddle", point_field="E", fwhm=10 * ARCMIN, flat=flat, fields=("Qr", "Ur"))
     ref = saddle_profile(no_b, r, psi, **kw)
     new = saddle_profile(no_b.rotated(alpha), r, psi, **kw)
     want = (ref["Qr"] + 1j * ref["Ur"]) * np.exp(2j * alpha)
@@ -286,16 +285,11 @@ def test_birefringence_rotates_polarisation_profiles(scalar_spectra, tensor_spec
     assert np.abs(new["Qr"] + 1j * new["Ur"] - want).max() < 1e-12 * np.abs(want).max()
 
 
-# -- 5. speed (printed, never asserted) --------------------------------------------------------
-def test_model_stack_shapes_and_timing(scalar_spectra):
+# -- 5. shapes and axes (timings: benchmarks/bench_profiles.py) -------------------------------
+def test_model_stack_shapes_and_axes(scalar_spectra):
     x = np.linspace(-2, 2, 80) * DEG
     y = np.linspace(-1.5, 1.5, 80) * DEG
-    t0 = time.perf_counter()
     stack = model_stack(scalar_spectra, x, y, fwhm=10 * ARCMIN)
-    t1 = time.perf_counter()
-    model_stack(scalar_spectra, x, y, fwhm=10 * ARCMIN)
-    t2 = time.perf_counter()
-    print(f"\n80x80 model stack: {t1 - t0:.3f} s first call, {t2 - t1:.3f} s cached")
     assert set(stack) == {"T", "Q", "U", "Qr", "Ur"}
     assert all(v.shape == (80, 80) for v in stack.values())
     # x along axis 1, y along axis 0: the mean T rises from the saddle along the λ+ axis (x)
