@@ -10,7 +10,7 @@ from .io import read_planck, read_planck_halfdiff, read_sky, write_sky
 from .sims import simulate_sky
 from .conventions import POLARIZATION_CONVENTION, RADIAL_SIGN, radial_stokes
 from .sky import Sky
-from . import fourier_bessel, theory
+from . import ensemble, fourier_bessel, theory
 from .critical import CriticalPoints, find_critical_points
 from .derivatives import Derivatives, derivatives
 from .spectra import FIDUCIAL_PARAMS, Spectra, camb_spectra
@@ -43,4 +43,5 @@ __all__ = [
     "RADIAL_SIGN",
     "theory",
     "fourier_bessel",
+    "ensemble",
 ]
