@@ -124,6 +124,32 @@ def _parser() -> argparse.ArgumentParser:
                           "Newton-refined critical points; its saddle stack sits ~9%% below theory")
     run.add_argument("--size-deg", type=float, default=None, help="patch side [deg] (default 4; 20 for tensors)")
     run.add_argument("--npix", type=int, default=80, help="stack bins per side")
+
+    ens = command("ensemble", help="an ensemble of simulated skies: mean stacks, covariance (serial, processes or Dask)")
+    ens.add_argument("--nsims", type=int, default=200, help="simulations (indices 0..nsims-1)")
+    ens.add_argument("--seed", type=int, default=0, help="root seed: simulation i uses SeedSequence(seed).spawn(nsims)[i]")
+    ens.add_argument("--mode", default="scalar", choices=["scalar", "vector", "tensor"])
+    ens.add_argument("--nside", type=int, default=1024)
+    ens.add_argument("--fwhm-arcmin", type=float, default=10.0, help="Gaussian beam FWHM [arcmin]")
+    ens.add_argument("--lmax", type=int, default=None,
+                     help="band limit (default: first ℓ where the beam's b_ℓ² < 1e-6, at most 3 nside - 1)")
+    ens.add_argument("--alpha-deg", type=float, default=0.0, help="birefringence angle [deg]")
+    ens.add_argument("--pol-noise", type=float, default=0.0, help="white Q/U noise [µK arcmin]")
+    ens.add_argument("--kinds", default="saddle,max,min", help="comma-separated, from saddle,max,min")
+    ens.add_argument("--fields", default="T,Q,U,Qr,Ur", help="comma-separated, from T,Q,U,Qr,Ur")
+    ens.add_argument("--size-deg", type=float, default=4.0, help="patch side [deg]")
+    ens.add_argument("--npix", type=int, default=80, help="stack bins per side")
+    ens.add_argument("--nbins", type=int, default=15, help="radial bins of the compressed profiles")
+    ens.add_argument("--grid", action="store_true", help="the paper's grid catalogue instead of exact critical points")
+    ens.add_argument("--restart", action="store_true", help="recompute every simulation (default: resume)")
+    where = ens.add_mutually_exclusive_group()
+    where.add_argument("--local-workers", type=int, default=None,
+                       help="start a Dask LocalCluster of N worker processes (memory limit from a measured simulation)")
+    where.add_argument("--scheduler", default=None, help="join a running Dask scheduler, e.g. tcp://HOST:8786")
+    where.add_argument("--serial", action="store_true", help="in this process")
+    where.add_argument("--processes", type=int, default=None,
+                       help="a process pool of N processes (the default, N = all cores; no Dask needed)")
+    ens.add_argument("--out", required=True, help="output folder (per-simulation files and the products)")
     return p
 
 
@@ -294,6 +320,154 @@ def _run(args) -> int:
     return 0
 
 
+def _ensemble(args) -> int:
+    import json
+    import os
+    from pathlib import Path
+
+    from . import ensemble
+    from ._atomic import atomic_path
+    from .pipeline import check_patch, check_simulation
+
+    if args.nsims < 2:
+        raise InputError(f"--nsims {args.nsims}: an ensemble needs at least 2 simulations")
+    if args.seed < 0:
+        raise InputError(f"--seed {args.seed}: the root seed must be non-negative")
+    for name in ("local_workers", "processes"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise InputError(f"--{name.replace('_', '-')} {value}: must be at least 1")
+    fwhm, alpha, size = args.fwhm_arcmin / ARCMIN, args.alpha_deg / DEG, args.size_deg / DEG
+    nside = _checked(check_simulation, nside=args.nside, fwhm=fwhm, alpha=alpha, pol_noise=args.pol_noise,
+                     lmax=args.lmax)
+    _checked(check_patch, size=size, npix=args.npix, nside=nside)
+    kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
+    fields = tuple(f.strip() for f in args.fields.split(",") if f.strip())
+    reductions = ("profiles",)
+    if args.alpha_deg != 0.0:
+        try:
+            from . import birefringence  # noqa: F401
+            reductions += ("alpha",)
+        except ImportError:
+            log.warning("--alpha-deg: α fits need saddlestack.birefringence, absent here; stacks and "
+                        "profiles only")
+    try:
+        task = ensemble.StackTask(mode=args.mode, nside=nside, fwhm=fwhm, alpha=alpha, pol_noise=args.pol_noise,
+                                  lmax=args.lmax, kinds=kinds, fields=fields, size=size, npix=args.npix,
+                                  refine=not args.grid, nbins=args.nbins, reductions=reductions)
+    except InputError as exc:
+        raise InputError(f"--kinds/--fields/--nbins: {exc}") from None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {args.out}: exists and is not a folder")
+    seeds = ensemble.spawn_seeds(args.seed, args.nsims)
+    sims = out / "sims"
+    if not args.verbose:  # one line per stack of every simulation would bury the progress bar
+        for name in ("refine", "critical", "stack", "sims"):
+            logging.getLogger(f"saddlestack.{name}").setLevel(logging.WARNING)
+    client = cluster = None
+    memory = None
+    try:
+        if args.serial:
+            executor, where = None, "serial"
+        elif args.scheduler:
+            from dask.distributed import Client
+
+            client = Client(args.scheduler)
+            executor, where = client, f"Dask scheduler {args.scheduler}"
+        elif args.local_workers:
+            from dask.distributed import Client, LocalCluster
+
+            # measure one simulation's peak memory in a fresh process (its file is kept), then
+            # give each worker that peak with 50% (at least 512 MB) headroom
+            first = ensemble.run(task, seeds[:1], executor=1, out_dir=sims, resume=not args.restart,
+                                 progress=False)
+            peak = first.meta["peak_rss_mb_max"]
+            memory = int(max(1.5 * peak, peak + 512) * 2**20)
+            os.environ.setdefault("SADDLESTACK_THREADS", str(max(1, (os.cpu_count() or 1) // args.local_workers)))
+            cluster = LocalCluster(n_workers=args.local_workers, threads_per_worker=1, processes=True,
+                                   memory_limit=memory)
+            client = Client(cluster)
+            executor = client
+            where = (f"Dask LocalCluster, {args.local_workers} workers x {memory / 2**30:.2f} GB "
+                     f"(measured peak {peak:.0f} MB per simulation); dashboard {client.dashboard_link}")
+        else:
+            n = args.processes or os.cpu_count() or 1
+            executor, where = n, f"process pool of {n}"
+        if not args.quiet:
+            print(f"saddlestack ensemble: {args.nsims} simulations on {where} -> {out}/", file=sys.stderr)
+        result = ensemble.run(task, seeds, executor=executor, out_dir=sims, resume=not args.restart,
+                              progress=_progress(args))
+    finally:
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+    summary = result.summary()
+    summary["theory"] = _ensemble_theory(result, task)
+    summary["executor"] = where
+    if memory is not None:
+        summary["worker_memory_limit_bytes"] = memory
+    outputs = []
+    for kind in task.kinds:
+        path = out / f"stack-mean-{kind}.fits"
+        result.mean_stack(kind).save(path)
+        outputs.append(path.name)
+    outputs.append(ensemble.write_covariance(result, out / "covariance.fits").name)
+    from .plots import plot_correlation
+
+    labels = []
+    for k, key in enumerate(result.vector_keys):
+        labels.append((key.split("/", 1)[1], slice(k * task.nbins, (k + 1) * task.nbins)))
+    outputs.append(plot_correlation(result.correlation, out / "correlation.png", labels=labels,
+                                    title=f"correlation of the profiles, {result.n_sims} simulations").name)
+    summary["outputs"] = outputs + ["ensemble.json", "sims/"]
+    with atomic_path(out / "ensemble.json") as tmp:
+        tmp.write_text(json.dumps(summary, indent=2, default=str, allow_nan=False) + "\n")
+
+    dvec = summary["data_vector"]
+    print(f"saddlestack ensemble -> {out}/: {result.n_sims} simulations "
+          f"({len(result.meta['computed'])} computed now, {len(result.meta['reused'])} reused)")
+    for kind, res in summary["theory"].items():
+        fits = ", ".join(f"{f} χ² {r['chi2']:.1f}/{r['dof']}" for f, r in res.items())
+        print(f"  mean stack on {kind} ({summary['n_points_per_sim'][kind]:.0f} points per sky) vs theory: {fits}")
+    cond = dvec["condition_number"]
+    cond = f"condition number {cond:.3g}" if cond is not None else "singular"
+    print(f"  data vector: {dvec['length']} entries ({len(result.vector_keys)} profiles x {task.nbins} bins); "
+          f"covariance {cond}, Hartlap factor {dvec['hartlap']:.3f}"
+          f"{' (too few simulations to invert it)' if dvec['hartlap'] <= 0 else ''}")
+    for kind, a in summary["alpha"].items():
+        print(f"  α̂ on {kind}: {math.degrees(a['mean']):.3f}° ± {math.degrees(a['error_of_mean']):.3f}° "
+              f"(scatter {math.degrees(a['std']):.3f}°, 68% coverage {a['coverage_68']:.0%})")
+    print(f"  peak memory per worker {result.meta['peak_rss_mb_max']:.0f} MB, "
+          f"{result.meta['seconds_per_sim_mean']:.1f} s per simulation")
+    print("  (χ² of the mean stacks uses their per-bin standard errors from the ensemble: diagonal, indicative)")
+    return 0
+
+
+def _ensemble_theory(result, task) -> dict:
+    """χ² of each mean stack against the theory, with the ensemble's per-bin variance of the mean."""
+    from .theory import compare, model_stack
+
+    spec = task.spectra()
+    spec = spec.rotated(task.alpha) if task.alpha else spec
+    out = {}
+    for kind in task.kinds:
+        st = result.mean_stack(kind)
+        model = model_stack(spec, st.x, st.y, kind=kind, oriented=kind == "saddle", fields=st.fields,
+                            fwhm=task.fwhm, flat=task.size <= math.radians(5.0), lmax=min(task.lmax, spec.lmax),
+                            bin_average=5)
+        var = {f: v ** 2 for f, v in result.stderr(kind).items()}
+        fields = [f for f in st.fields if np.all(var[f] > 0)]
+        if not fields:
+            continue
+        comp = compare(st, model, covariance={"fields": var, "n_sims": result.n_sims, "full": False}, fields=fields)
+        finite = lambda v: float(v) if math.isfinite(v) else None  # noqa: E731 (amplitude of a zero model)
+        out[kind] = {f: {"chi2": comp.chi2[f], "dof": comp.dof[f], "amplitude": finite(comp.amplitude[f]),
+                         "amplitude_error": finite(comp.amplitude_error[f])} for f in fields}
+    return out
+
+
 def _terminate(signum, frame):
     raise Terminated(f"terminated by {signal.Signals(signum).name}")
 
@@ -312,7 +486,7 @@ def main(argv=None) -> int:
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", force=True)
     handlers = {"simulate": _simulate, "info": _info, "run": _run, "points": _points,
-                "stack": _stack}
+                "stack": _stack, "ensemble": _ensemble}
     previous = signal.signal(signal.SIGTERM, _terminate) if _main_thread() else None
     try:
         return handlers[args.command](args)

@@ -12,7 +12,7 @@ import numpy as np
 
 from ._atomic import atomic_path
 
-__all__ = ["plot_stack", "plot_stack_comparison", "plot_profiles", "plot_fb_power"]
+__all__ = ["plot_stack", "plot_stack_comparison", "plot_profiles", "plot_fb_power", "plot_correlation"]
 
 _LABELS = {"T": "T", "Q": "Q", "U": "U", "Qr": r"$Q_\mathrm{r}$", "Ur": r"$U_\mathrm{r}$", "E": "E", "B": "B"}
 
@@ -108,4 +108,27 @@ def plot_fb_power(spectra: dict, path, *, axis="m") -> Path:
     ax.set_xlabel(axis)
     ax.set_ylabel(r"$\langle|P_{nm}|^2\rangle_%s$" % ("n" if axis == "m" else "m"))
     ax.legend()
+    return _save(fig, path)
+
+
+# -- ensembles -----------------------------------------------------------------------------------
+def plot_correlation(correlation, path, *, labels=None, title=None) -> Path:
+    """Correlation matrix of an ensemble's data vector (−1..1), with lines between the blocks
+    of ``labels`` (a sequence of (name, slice) of the vector, e.g. one per profile)."""
+    plt = _pyplot()
+    corr = np.asarray(correlation, float)
+    fig, ax = plt.subplots(figsize=(6.4, 5.6), layout="constrained")
+    im = ax.imshow(corr, origin="upper", cmap="RdBu_r", vmin=-1, vmax=1, interpolation="nearest")
+    if labels:
+        ticks = []
+        for name, sl in labels:
+            if sl.start:
+                ax.axhline(sl.start - 0.5, color="k", lw=0.4)
+                ax.axvline(sl.start - 0.5, color="k", lw=0.4)
+            ticks.append((0.5 * (sl.start + sl.stop - 1), name))
+        ax.set_xticks([t for t, _ in ticks], [n for _, n in ticks], rotation=90, fontsize=6)
+        ax.set_yticks([t for t, _ in ticks], [n for _, n in ticks], fontsize=6)
+    fig.colorbar(im, ax=ax, shrink=0.85).set_label("correlation")
+    if title:
+        ax.set_title(title)
     return _save(fig, path)
