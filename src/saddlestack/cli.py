@@ -416,9 +416,7 @@ def _ensemble(args) -> int:
     outputs.append(ensemble.write_covariance(result, out / "covariance.fits").name)
     from .plots import plot_correlation
 
-    labels = []
-    for k, key in enumerate(result.vector_keys):
-        labels.append((key.split("/", 1)[1], slice(k * task.nbins, (k + 1) * task.nbins)))
+    labels = [(key.split("/", 1)[1], sl) for key, sl in result.slices().items()]
     outputs.append(plot_correlation(result.correlation, out / "correlation.png", labels=labels,
                                     title=f"correlation of the profiles, {result.n_sims} simulations").name)
     summary["outputs"] = outputs + ["ensemble.json", "sims/"]

@@ -316,7 +316,7 @@ def _write_sim(path: Path, header: dict, arrays: dict) -> None:
 def _read_sim(path: Path) -> tuple[dict, dict]:
     """(header, arrays) of a per-simulation file; :class:`_Corrupt` if it is not a complete one."""
     try:
-        with np.load(path, allow_pickle=False) as npz:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as npz:
             header = json.loads(str(npz["__header__"]))
             arrays = {k: npz[k] for k in npz.files if k != "__header__"}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
@@ -592,6 +592,8 @@ class EnsembleResult:
         Points stacked, summed over simulations.
     vector_keys : tuple of str
         The ``profile/`` keys, in the order they fill the data vector.
+    vector_sizes : tuple of int
+        Their lengths (``nbins`` for the built-in profiles).
     vector_mean : ndarray (D,)
     covariance : ndarray (D, D)
         Sample covariance (ddof = 1) of the data vector over simulations.
@@ -606,6 +608,7 @@ class EnsembleResult:
     hits: dict
     n_points: dict
     vector_keys: tuple
+    vector_sizes: tuple
     vector_mean: np.ndarray
     covariance: np.ndarray
     meta: dict = field(default_factory=dict)
@@ -639,12 +642,18 @@ class EnsembleResult:
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(np.outer(sd, sd) > 0, self.covariance / np.outer(sd, sd), 0.0)
 
+    def slices(self) -> dict:
+        """key -> slice of the data vector holding that profile."""
+        stops = np.cumsum(self.vector_sizes)
+        return {key: slice(int(stop - size), int(stop))
+                for key, size, stop in zip(self.vector_keys, self.vector_sizes, stops)}
+
     def block(self, kind: str) -> slice:
-        """The slice of the data vector that belongs to ``kind``."""
-        idx = [k for k, key in enumerate(self.vector_keys) if key.split("/")[1] == kind]
-        if not idx:
+        """The slice of the data vector that belongs to ``kind`` (its profiles are contiguous)."""
+        parts = [sl for key, sl in self.slices().items() if key.split("/")[1] == kind]
+        if not parts:
             raise InputError(f"kind {kind!r} has no profiles in this ensemble; it has {', '.join(self.kinds)}")
-        return slice(idx[0], idx[-1] + 1)
+        return slice(parts[0].start, parts[-1].stop)
 
     def cross_covariance(self, kind_a: str, kind_b: str) -> np.ndarray:
         """Covariance between the profiles of two kinds (a block of :attr:`covariance`)."""
@@ -719,7 +728,7 @@ def aggregate(out_dir, *, task=None, seeds=None, n: int | None = None) -> Ensemb
         raise InputError(f"out_dir {out} holds no simulations")
     stats: dict[str, _Welford] = {}
     vector = _Welford(full=True)
-    vector_keys = None
+    vector_keys, vector_sizes = None, ()
     hits, n_points, peaks, seconds, versions = {}, {}, [], [], set()
     alpha_hits: dict[str, int] = {}
     kinds = params["kinds"]
@@ -739,6 +748,7 @@ def aggregate(out_dir, *, task=None, seeds=None, n: int | None = None) -> Ensemb
         keys = [k for k in arrays if k.startswith("profile/")]
         if vector_keys is None:
             vector_keys = tuple(keys)
+            vector_sizes = tuple(int(arrays[k].size) for k in keys)
         elif tuple(keys) != vector_keys:
             raise InputError(f"{path} has other profiles than {FILE_PATTERN.format(index=0)}")
         if vector_keys:
@@ -766,7 +776,7 @@ def aggregate(out_dir, *, task=None, seeds=None, n: int | None = None) -> Ensemb
             "alpha_coverage": {k: v / n for k, v in alpha_hits.items()}}
     return EnsembleResult(params=params, n_sims=n, mean={k: s.mean for k, s in stats.items()},
                           variance={k: s.variance() for k, s in stats.items()}, hits=hits, n_points=n_points,
-                          vector_keys=vector_keys or (), vector_mean=vector.mean if d else np.zeros(0),
+                          vector_keys=vector_keys or (), vector_sizes=vector_sizes, vector_mean=vector.mean if d else np.zeros(0),
                           covariance=vector.variance() if d else np.zeros((0, 0)), meta=meta)
 
 
@@ -782,11 +792,10 @@ def write_covariance(result: EnsembleResult, path) -> Path:
     hdu.header["NSIMS"] = (result.n_sims, "simulations")
     hdu.header["HARTLAP"] = (result.hartlap, "(N - D - 2)/(N - 1) for the inverse")
     hdu.header["NBINS"] = (result.params["nbins"], "radial bins per profile")
-    nb = result.params["nbins"]
-    keys = [k for k in result.vector_keys for _ in range(nb)]
-    table = Table({"key": keys, "kind": [k.split("/")[1] for k in keys],
-                   "r_deg": np.tile(np.degrees(result.r), len(result.vector_keys)),
-                   "mean_uK": result.vector_mean})
+    keys = [k for k, size in zip(result.vector_keys, result.vector_sizes) for _ in range(size)]
+    r = [np.degrees(result.r[j]) if size == result.params["nbins"] else np.nan
+         for size in result.vector_sizes for j in range(size)]
+    table = Table({"key": keys, "kind": [k.split("/")[1] for k in keys], "r_deg": r, "mean_uK": result.vector_mean})
     vec = fits.table_to_hdu(table)
     vec.name = "VECTOR"
     with atomic_path(path, suffix=".fits") as tmp:
