@@ -328,14 +328,26 @@ def _read_sim(path: Path) -> tuple[dict, dict]:
     return header, arrays
 
 
+def _same(a, b) -> bool:
+    """Equal parameters; floats to 1e-12 relative, so 10′ typed in arcmin or in radians agree."""
+    if isinstance(a, float) and isinstance(b, float):
+        return math.isclose(a, b, rel_tol=1e-12, abs_tol=0.0)
+    return a == b
+
+
+def _same_params(found, wanted) -> bool:
+    return isinstance(found, dict) and found.keys() == wanted.keys() and all(
+        _same(found[k], wanted[k]) for k in wanted)
+
+
 def _mismatch(found: dict, wanted: dict) -> str:
     keys = sorted(set(found) | set(wanted))
     return "; ".join(f"{k}: {found.get(k)!r} there, {wanted.get(k)!r} here" for k in keys
-                     if found.get(k) != wanted.get(k))
+                     if not _same(found.get(k), wanted.get(k)))
 
 
 def _check_header(path: Path, header: dict, params: dict, seed, index: int) -> None:
-    if header.get("params") != params:
+    if not _same_params(header.get("params"), params):
         raise InputError(f"out_dir {path.parent} holds simulations made with other parameters ({path.name}: "
                          f"{_mismatch(header.get('params') or {}, params)}); use another folder")
     if header.get("seed") != _seed_json(seed) or header.get("index") != index:
@@ -352,7 +364,7 @@ def _scan(out: Path, task: StackTask, seeds, resume: bool) -> tuple[set, list]:
             old = json.loads(manifest.read_text())["params"]
         except (OSError, ValueError, KeyError):
             old = None
-        if old is not None and old != params:
+        if old is not None and not _same_params(old, params):
             raise InputError(f"out_dir {out} was made with other parameters ({_mismatch(old, params)}); "
                              "use another folder")
     for tmp in out.glob(".sim-*"):  # left by a driver killed in the middle of a write
@@ -742,7 +754,7 @@ def aggregate(out_dir, *, task=None, seeds=None, n: int | None = None) -> Ensemb
             raise InputError(f"{path}: {exc}; run the ensemble again to recompute it") from None
         if seeds is not None:
             _check_header(path, header, params, seeds[i], i)
-        elif header.get("params") != params:
+        elif not _same_params(header.get("params"), params):
             raise InputError(f"{path} was made with other parameters: {_mismatch(header['params'], params)}")
         versions.add(header.get("version"))
         keys = [k for k in arrays if k.startswith("profile/")]
