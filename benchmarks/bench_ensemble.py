@@ -62,6 +62,8 @@ def main():
             dt, res = timed(task, ensemble.spawn_seeds(root + 2, args.nsims), pool, f"{tmp}/pool")
             pool.shutdown()
             results["2-process pool"] = (dt, start, res)
+            print(f"nside {nside}: serial {results['serial'][0]:.1f} s, 2-process pool {dt:.1f} s "
+                  f"for {args.nsims} simulations", flush=True)
             if not args.no_dask:
                 from dask.distributed import Client, LocalCluster
 
