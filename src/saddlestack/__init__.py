@@ -15,6 +15,7 @@ from .critical import CriticalPoints, find_critical_points
 from .derivatives import Derivatives, derivatives
 from .spectra import FIDUCIAL_PARAMS, Spectra, camb_spectra
 from .stack import Stack, stack
+from . import birefringence
 
 try:
     __version__ = _metadata.version("saddlestack")
@@ -43,4 +44,5 @@ __all__ = [
     "RADIAL_SIGN",
     "theory",
     "fourier_bessel",
+    "birefringence",
 ]
