@@ -788,5 +788,5 @@ def simulated_covariance(spectra: Spectra, *, n_sims: int, nside: int, fwhm: flo
     vectors = np.array(list(results))
     layout = tuple((_SIM_KINDS[k][0], _SIM_KINDS[k][1] == "hessian") for k in kinds)
     meta = {k: v for k, v in base.items() if k != "spectra"}
-    meta.update(seed=None if seed is None else int(seed), n_sims=int(n_sims))
+    meta.update(seed=seed if seed is None or isinstance(seed, int) else repr(seed), n_sims=int(n_sims))
     return SimulatedCovariance(vectors=vectors, layout=layout, n_bins=int(n_bins), r_max=r_max, meta=meta)

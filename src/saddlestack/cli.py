@@ -124,6 +124,20 @@ def _parser() -> argparse.ArgumentParser:
                           "Newton-refined critical points; its saddle stack sits ~9%% below theory")
     run.add_argument("--size-deg", type=float, default=None, help="patch side [deg] (default 4; 20 for tensors)")
     run.add_argument("--npix", type=int, default=80, help="stack bins per side")
+    bir = command("birefringence", help="fit a uniform birefringence angle on saddle and extremum stacks")
+    bir.add_argument("--alpha-deg", type=float, required=True,
+                     help="birefringence angle of the simulated sky [deg] (with --sky: the value to compare with)")
+    bir.add_argument("--pol-noise", type=float, required=True, help="white Q/U noise [µK arcmin], > 0")
+    bir.add_argument("--nside", type=int, default=None, help="default 1024 (simulations only)")
+    bir.add_argument("--fwhm-arcmin", type=float, default=10.0, help="Gaussian beam FWHM [arcmin], default 10")
+    bir.add_argument("--seed", type=int, default=None, help="sky seed, default 42 (simulations only)")
+    bir.add_argument("--nsims", type=int, default=0,
+                     help="simulations for the joint covariance (0: no joint fit with cross-covariance)")
+    bir.add_argument("--sky", default=None, help="use this sky FITS instead of simulating")
+    bir.add_argument("--size-deg", type=float, default=4.0, help="patch side [deg]")
+    bir.add_argument("--npix", type=int, default=40, help="stack bins per side")
+    bir.add_argument("--n-bins", type=int, default=8, help="radial bins per profile of the compressed vector")
+    bir.add_argument("--out", required=True, help="output directory (made once the arguments are checked)")
     return p
 
 
@@ -294,6 +308,133 @@ def _run(args) -> int:
     return 0
 
 
+def _birefringence(args) -> int:
+    import json
+    import time
+    from pathlib import Path
+
+    from . import birefringence as bf
+    from ._atomic import atomic_path
+    from .critical import find_critical_points
+    from .pipeline import check_patch, check_simulation
+    from .sims import simulate_sky
+    from .spectra import camb_spectra, default_lmax
+    from .stack import stack
+
+    if args.sky is not None and (args.nside is not None or args.seed is not None):
+        raise InputError(f"--sky {args.sky}: --nside and --seed describe a simulation and cannot be used with a sky file")
+    if not math.isfinite(args.pol_noise) or args.pol_noise <= 0:
+        raise InputError(f"--pol-noise {args.pol_noise}: the white Q/U noise must be > 0 µK·arcmin "
+                         "(it sets the diagonal covariance)")
+    if not math.isfinite(args.alpha_deg) or abs(args.alpha_deg) >= 45:
+        raise InputError(f"--alpha-deg {args.alpha_deg}: must be inside the prior (-45, 45) deg")
+    if args.nsims < 0 or args.nsims == 1:
+        raise InputError(f"--nsims {args.nsims}: give 0 (no simulated covariance) or at least 2 simulations")
+    nside = 1024 if args.nside is None else args.nside
+    seed = 42 if args.seed is None else args.seed
+    fwhm, alpha, size = args.fwhm_arcmin / ARCMIN, args.alpha_deg / DEG, args.size_deg / DEG
+    if args.sky is None:
+        _checked(check_simulation, nside=nside, fwhm=fwhm, alpha=alpha, pol_noise=args.pol_noise, seed=seed)
+    else:
+        from .io import inspect_sky_file
+
+        info = inspect_sky_file(args.sky)
+        nside = info.nside
+    _checked(check_patch, size=size, npix=args.npix, nside=nside)
+    if not 2 <= args.n_bins <= min(100, args.npix // 2):
+        raise InputError(f"--n-bins {args.n_bins}: must be in 2..{min(100, args.npix // 2)} for --npix {args.npix}")
+    n_dim = 8 * args.n_bins
+    if args.nsims and args.nsims <= n_dim + 2:
+        raise InputError(f"--nsims {args.nsims}: the joint covariance has dimension {n_dim} (--n-bins {args.n_bins}) "
+                         f"and needs more than {n_dim + 2} simulations (several times {n_dim} for a stable result)")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings = {}
+    t0 = time.perf_counter()
+    if args.sky is None:
+        lmax = default_lmax(fwhm, nside)[0]
+        spec = camb_spectra("scalar", lmax=lmax)
+        sky = simulate_sky(spec, nside, fwhm=fwhm, rng=seed, lmax=lmax, alpha=alpha, pol_noise=args.pol_noise)
+    else:
+        from .io import read_sky
+
+        sky = read_sky(args.sky)
+        fwhm = float(sky.fwhm)
+        lmax = sky.lmax if sky.lmax is not None else 3 * nside - 1
+        spec = camb_spectra("scalar", lmax=max(lmax, 2))
+    timings["sky"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    points = find_critical_points(sky, refine=True)
+    neighbour = find_critical_points(sky, method="neighbour")
+    timings["points"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    common = dict(size=size, npix=args.npix, fields=("Qr", "Ur"))
+
+    def unoriented(pts):
+        return stack(sky, pts, oriented=False, orientation="random", rng=rng, **common)
+
+    saddles = points.select("saddle")
+    stacks = {"saddle": stack(sky, saddles, **common), "max": unoriented(points.select("max")),
+              "min": unoriented(points.select("min")),
+              "nb_max": unoriented(neighbour.select("max")), "nb_min": unoriented(neighbour.select("min"))}
+    stacks["weighted"] = bf.weighted_stack(sky, saddles, bf.matched_weights(saddles), rng=rng, **common)
+    timings["stacks"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    noise = args.pol_noise
+    fits = {"saddles, uniform": bf.fit_alpha(stacks["saddle"], spec, noise=noise),
+            "saddles, weighted (λ+ − λ−)": bf.fit_alpha(stacks["weighted"], spec, noise=noise),
+            "hot spots": bf.fit_alpha(stacks["max"], spec, noise=noise),
+            "cold spots": bf.fit_alpha(stacks["min"], spec, noise=noise),
+            "hot + cold": bf.fit_alpha_joint([stacks["max"], stacks["min"]], spec, covariance="diagonal", noise=noise),
+            "neighbour-method extrema": bf.fit_alpha_joint([stacks["nb_max"], stacks["nb_min"]], spec,
+                                                           covariance="diagonal", noise=noise)}
+    joint = [stacks["saddle"], stacks["max"], stacks["min"]]
+    if args.nsims:
+        cov = bf.simulated_covariance(spec, n_sims=args.nsims, nside=nside, fwhm=fwhm, pol_noise=noise,
+                                      seed=[seed, 1], lmax=lmax, size=size, npix=args.npix, n_bins=args.n_bins,
+                                      progress=_progress(args))
+        fits["saddles (simulated covariance)"] = bf.fit_alpha_joint([stacks["saddle"]], spec,
+                                                                    covariance=cov.subset([0]))
+        fits["hot + cold (simulated covariance)"] = bf.fit_alpha_joint(joint[1:], spec, covariance=cov.subset([1, 2]))
+        fits["joint (simulated covariance)"] = bf.fit_alpha_joint(joint, spec, covariance=cov)
+    else:
+        fits["joint (diagonal, as if independent)"] = bf.fit_alpha_joint(joint, spec, covariance="diagonal",
+                                                                         noise=noise)
+    timings["fits"] = time.perf_counter() - t0
+    fisher = {}
+    for label, eb in (("Fisher TB", False), ("Fisher TB+EB", True)):
+        sn = bf.cl_signal_to_noise(spec, alpha, pol_noise=noise, fwhm=fwhm, lmax=min(lmax, spec.lmax),
+                                   include_eb=eb) if alpha != 0 else math.nan
+        unit = bf.cl_signal_to_noise(spec, 1e-3, pol_noise=noise, fwhm=fwhm, lmax=min(lmax, spec.lmax), include_eb=eb)
+        fisher[label] = {"snr": sn, "sigma_deg": math.degrees(1e-3 / unit)}
+
+    print(f"saddlestack birefringence -> {out}/  (true α = {args.alpha_deg:g}°, noise {noise:g} µK·arcmin, "
+          f"nside {nside}, lmax {lmax})")
+    print(f"  {'method':<38}{'N points':>10}{'α̂ [deg]':>11}{'σ(α) [deg]':>12}{'S/N':>7}{'χ²/dof':>8}")
+    for label, post in fits.items():
+        print(f"  {label:<38}{post.n_points:>10}{math.degrees(post.mean):>11.4f}{math.degrees(post.std):>12.4f}"
+              f"{post.snr:>7.1f}{post.chi2_min / max(post.dof, 1):>8.2f}")
+    for label, f in fisher.items():
+        print(f"  {label:<38}{'':>10}{args.alpha_deg:>11.4f}{f['sigma_deg']:>12.4f}{f['snr']:>7.1f}")
+    print("  (diagonal covariance = white noise per pixel / hits, the paper's: it ignores the CMB's own scatter "
+          "in the stack, see χ²/dof)")
+    summary = {"alpha_true_deg": args.alpha_deg, "pol_noise_uK_arcmin": noise, "nside": nside, "lmax": lmax,
+               "fwhm_arcmin": args.fwhm_arcmin if args.sky is None else fwhm * ARCMIN, "seed": seed,
+               "sky": args.sky, "size_deg": args.size_deg, "npix": args.npix, "n_bins": args.n_bins,
+               "nsims": args.nsims, "fits": {k: v.as_dict() for k, v in fits.items()}, "fisher": fisher,
+               "timings_s": timings}
+    with atomic_path(out / "birefringence.json") as tmp:
+        tmp.write_text(json.dumps(summary, indent=2, default=float))
+    from .plots import plot_alpha_posteriors
+
+    gauss = {label: (alpha, math.radians(f["sigma_deg"])) for label, f in fisher.items()}
+    png = plot_alpha_posteriors(fits, out / "birefringence.png", true_alpha=alpha, gaussians=gauss)
+    print(f"  outputs: {out / 'birefringence.json'}, {png}")
+    print("  timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
+    return 0
+
+
 def _terminate(signum, frame):
     raise Terminated(f"terminated by {signal.Signals(signum).name}")
 
@@ -312,7 +453,7 @@ def main(argv=None) -> int:
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", force=True)
     handlers = {"simulate": _simulate, "info": _info, "run": _run, "points": _points,
-                "stack": _stack}
+                "stack": _stack, "birefringence": _birefringence}
     previous = signal.signal(signal.SIGTERM, _terminate) if _main_thread() else None
     try:
         return handlers[args.command](args)

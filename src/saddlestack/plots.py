@@ -12,7 +12,7 @@ import numpy as np
 
 from ._atomic import atomic_path
 
-__all__ = ["plot_stack", "plot_stack_comparison", "plot_profiles", "plot_fb_power"]
+__all__ = ["plot_stack", "plot_stack_comparison", "plot_profiles", "plot_fb_power", "plot_alpha_posteriors"]
 
 _LABELS = {"T": "T", "Q": "Q", "U": "U", "Qr": r"$Q_\mathrm{r}$", "Ur": r"$U_\mathrm{r}$", "E": "E", "B": "B"}
 
@@ -108,4 +108,40 @@ def plot_fb_power(spectra: dict, path, *, axis="m") -> Path:
     ax.set_xlabel(axis)
     ax.set_ylabel(r"$\langle|P_{nm}|^2\rangle_%s$" % ("n" if axis == "m" else "m"))
     ax.legend()
+    return _save(fig, path)
+
+
+def plot_alpha_posteriors(posteriors: dict, path, *, true_alpha=None, gaussians: dict | None = None,
+                          title=None) -> Path:
+    """Posteriors of the birefringence angle (radians in, degrees on the axis), one panel.
+
+    ``posteriors`` maps label -> :class:`~saddlestack.birefringence.AlphaPosterior`;
+    ``gaussians`` maps label -> (mean, σ) in radians (e.g. the Fisher bounds, drawn dotted);
+    ``true_alpha`` (radians) is marked by a vertical line. Densities are per degree.
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 4.2), layout="constrained")
+    centres, widths = [], []
+    for label, post in posteriors.items():
+        if post is None:
+            continue
+        ax.plot(np.degrees(post.grid), post.density() * np.pi / 180, label=label)
+        centres.append(post.mean)
+        widths.append(post.std)
+    for label, (mean, sigma) in (gaussians or {}).items():
+        grid = np.linspace(mean - 5 * sigma, mean + 5 * sigma, 400)
+        dens = np.exp(-0.5 * ((grid - mean) / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi))
+        ax.plot(np.degrees(grid), dens * np.pi / 180, ":", label=label)
+        centres.append(mean)
+        widths.append(sigma)
+    if true_alpha is not None:
+        ax.axvline(np.degrees(true_alpha), color="k", lw=1.2, label=f"true α = {np.degrees(true_alpha):.3g}°")
+        centres.append(true_alpha)
+    if widths:
+        span = 5 * max(widths)
+        ax.set_xlim(np.degrees(min(centres) - span), np.degrees(max(centres) + span))
+    ax.set_xlabel("α [deg]")
+    ax.set_ylabel("posterior density [1/deg]")
+    ax.set_title(title or "birefringence angle")
+    ax.legend(fontsize=8)
     return _save(fig, path)
