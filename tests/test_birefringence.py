@@ -251,7 +251,7 @@ def test_recovery_and_sign_nside256(scalar_spectra, sky_points):
     # The same CMB and noise realisation at α = 0, 0.2°, 0.5°, −0.5° (T and its points do not
     # change): α̂(α) − α̂(0) − α is the rotation's own error only, far below σ; we allow 0.25 σ.
     # The α = 0 estimate itself is one draw: within 4 σ_true, σ_true < 2 σ_diag (the diagonal
-    # covariance ignores the CMB scatter; 1.6x measured in the Nside-256 ensemble, README).
+    # covariance ignores the CMB scatter; 1.15-1.35x measured in a 30-sky Nside-256 ensemble, README).
     sky, points = sky_points
     base = _saddle_alpha(scalar_spectra, points, 0.0)[2]
     assert abs(base.mean) < 4 * 2 * base.std
@@ -329,5 +329,6 @@ def test_recovery_ensemble_nside1024(scalar_spectra):
                       fields=("Qr", "Ur"))
         post = bf.fit_alpha(st, spec, noise=noise)
         pulls.append((post.mean - 0.2 * DEG) / post.std)
-    # σ_true ≈ 1.6 σ_diag (README); pulls in units of σ_diag: mean within 4·1.6/√n of 0
-    assert abs(np.mean(pulls)) < 4 * 1.6 / math.sqrt(n)
+    # σ_true ≈ 1.15 σ_diag for saddles (Nside-256 ensemble, README); pulls in units of σ_diag:
+    # their mean within 4·1.4/√n of 0 (1.4 leaves room for a larger ratio at Nside 1024)
+    assert abs(np.mean(pulls)) < 4 * 1.4 / math.sqrt(n)
