@@ -152,6 +152,23 @@ def test_alpha_reduction_plugs_in(tmp_path):
     assert res.params["reductions"][1].endswith("test_ensemble:fake_alpha")
 
 
+def test_real_alpha_fits_are_the_direct_fits(tmp_path):
+    """The "alpha" reduction is birefringence.fit_alpha on the simulation's own stacks."""
+    from saddlestack import birefringence
+
+    task = replace(TASK, alpha=np.radians(5.0), pol_noise=20.0, kinds=("saddle",), fields=("Qr", "Ur"),
+                   reductions=("alpha",))
+    seeds = ensemble.spawn_seeds(11, 2)
+    res = ensemble.run(task, seeds, out_dir=tmp_path, progress=False)
+    direct = []
+    for seed in seeds:
+        sky, stacks = task.simulate_and_stack(seed)
+        direct.append(birefringence.fit_alpha(stacks["saddle"], task.spectra(), noise=task.pol_noise).mean)
+    # same skies, same stacks, same fit: only the float reduction order of the mean differs
+    assert res.alpha["saddle"]["mean"] == pytest.approx(np.mean(direct), rel=1e-12)
+    assert np.all(np.isfinite(direct))
+
+
 # -- resume, corruption, refusal -----------------------------------------------------------------
 def test_interrupted_cli_run_resumed_equals_uninterrupted(serial, tmp_path):
     """A real `saddlestack ensemble` process is stopped with SIGTERM after 2 simulations;

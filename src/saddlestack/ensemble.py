@@ -234,15 +234,12 @@ class StackTask:
             _SPECTRA_CACHE[key] = camb_spectra(self.mode, lmax=key[1])
         return _SPECTRA_CACHE[key]
 
-    def __call__(self, seed) -> dict[str, np.ndarray]:
-        """Run one simulation; ``seed`` is a SeedSequence (or an int root). Returns plain arrays:
-        ``<kind>/<field>`` mean images (npix, npix) µK, ``<kind>/hits``, ``<kind>/n_points``,
-        the reductions' keys, and ``_peak_rss_mb``, ``_seconds`` (not averaged)."""
+    def simulate_and_stack(self, seed) -> tuple:
+        """The sky of ``seed`` (a SeedSequence, or an int root) and its stacks, kind -> Stack."""
         from .critical import find_critical_points
         from .sims import simulate_sky
         from .stack import stack
 
-        t0 = time.perf_counter()
         seed = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
         sky_seed, orient_seed = (_child(seed, k) for k in range(2))
         sky = simulate_sky(self.spectra(), self.nside, fwhm=self.fwhm, rng=np.random.default_rng(sky_seed),
@@ -256,6 +253,14 @@ class StackTask:
                 if "oriented" in inspect.signature(stack).parameters:  # before the orientation= rename
                     kw["oriented"] = False
             stacks[kind] = stack(sky, points.select(kind), size=self.size, npix=self.npix, fields=self.fields, **kw)
+        return sky, stacks
+
+    def __call__(self, seed) -> dict[str, np.ndarray]:
+        """Run one simulation; ``seed`` is a SeedSequence (or an int root). Returns plain arrays:
+        ``<kind>/<field>`` mean images (npix, npix) µK, ``<kind>/hits``, ``<kind>/n_points``,
+        the reductions' keys, and ``_peak_rss_mb``, ``_seconds`` (not averaged)."""
+        t0 = time.perf_counter()
+        sky, stacks = self.simulate_and_stack(seed)
         out: dict[str, Any] = {}
         for kind, st in stacks.items():
             for f in self.fields:
@@ -268,7 +273,7 @@ class StackTask:
                 if key in out:
                     raise InputError(f"reduction {red!r} returned the key {key!r}, which is already taken")
                 out[key] = np.asarray(value, dtype=np.float64)
-        del sky, points, stacks
+        del sky, stacks
         out["_peak_rss_mb"] = np.array(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
         out["_seconds"] = np.array(time.perf_counter() - t0)
         return {k: np.asarray(v) for k, v in out.items()}
