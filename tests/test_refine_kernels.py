@@ -7,7 +7,7 @@ import pytest
 
 from saddlestack import refine
 from saddlestack._refine_kernels import ACTIVE, CONVERGED, DROPPED, LOST, classify_seeds, newton_update
-from saddlestack.hessian import classify_hessian, evaluate, hessian_frame
+from saddlestack.hessian import classify_hessian, derivatives, evaluate, hessian_frame
 
 
 def _random_points(rng, n):
@@ -200,3 +200,56 @@ def test_classify_seeds_against_lapack():
     np.testing.assert_allclose(np.stack([a, b], -1)[pair], stiff[pair], rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.abs(np.einsum("ni,ni->n", np.stack([c, d], -1)[pair], u_s[pair])), 1.0,
                                rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("nside", [1, 2, 4, 16])
+def test_dual_cells_close_into_a_sphere(nside):
+    # Independent of the construction: count cells and edges, and check that every edge
+    # (a pair of pixels) is walked exactly once in each direction, so the complex is a closed,
+    # consistently oriented surface with V − E + F = npix − 2 npix + (npix + 2) = 2.
+    cells = refine.poincare_hopf(derivatives(_quadratic_field(None)[0], nside))
+    rows = [r[r >= 0] for r in cells.corners]
+    rows = [r for r in rows if r.size]
+    npix = 12 * nside * nside
+    assert len(rows) == npix + 2
+    assert sum(r.size == 3 for r in rows) == 8 and all(r.size in (3, 4) for r in rows)
+    edges = [(int(r[m]), int(r[(m + 1) % r.size])) for r in rows for m in range(r.size)]
+    assert len(edges) == len(set(edges)) == 2 * 2 * npix
+    assert set(edges) == {(j, i) for i, j in edges}
+    # Each edge joins pixels that share a pixel edge (healpy: the neighbours W, N, E, S of
+    # get_all_neighbours are corner neighbours, SW, NW, NE, SE edge neighbours).
+    nb = hp.get_all_neighbours(nside, np.arange(npix))[[0, 2, 4, 6]].T
+    assert all(j in nb[i] for i, j in edges)
+
+
+@pytest.mark.parametrize("nside, lmax, seed", [(16, 30, 1), (64, 150, 2), (128, 383, 3)])
+def test_poincare_hopf_indices_sum_to_two(nside, lmax, seed):
+    # Random fields down to 1.5 pixels per wavelength: exactly 2, whatever the sampling.
+    rng = np.random.default_rng(seed)
+    alm = _random_alm(rng, lmax)
+    cells = refine.poincare_hopf(derivatives(alm, nside))
+    assert int(cells.index.sum(dtype=np.int64)) == 2
+    assert set(np.unique(cells.index)) <= {-1, 0, 1}
+
+
+def _random_alm(rng, lmax):
+    alm = (rng.normal(size=hp.Alm.getsize(lmax)) + 1j * rng.normal(size=hp.Alm.getsize(lmax))) / np.sqrt(2)
+    alm[:lmax + 1] = alm[:lmax + 1].real * np.sqrt(2)
+    ell = hp.Alm.getlm(lmax)[0]
+    return alm / (1.0 + ell)
+
+
+@pytest.mark.parametrize("rotation", [None, (40.0, 25.0, 70.0)], ids=["poles-and-seam", "rotated"])
+def test_poincare_hopf_cells_hold_the_known_critical_points(rotation):
+    # The ℓ = 2 field has its six critical points at ±R e_i; with R = 1 they sit on the poles
+    # and on the φ = 0 seam. Exactly the cells containing them (located by geometry, not
+    # by the index) have a non-zero index, of the right sign.
+    alm, R = _quadratic_field(rotation)
+    cells = refine.poincare_hopf(derivatives(alm, 32))
+    roots = np.concatenate([R.T, -R.T])
+    charge = np.array([1, -1, 1, 1, -1, 1])  # max, saddle, min, and the antipodes
+    rows = refine.locate(cells, *hp.vec2ang(roots))
+    assert np.all(rows >= 0)
+    expected = np.zeros(cells.index.size, int)
+    np.add.at(expected, rows, charge)
+    np.testing.assert_array_equal(cells.index, expected)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit, prange
 
 from .hessian import hessian_eigenvalues
@@ -136,3 +137,123 @@ def classify_seeds(g, h, claim, soft_ratio, soft_reach, kind, a, b, c, d):
             kind[i] = 2
             a[i], b[i] = stiff_step * ust0, stiff_step * ust1
             c[i], d[i] = us0, us1
+
+
+# -- Poincaré–Hopf cells -----------------------------------------------------------------------
+@njit(cache=True, parallel=True)
+def tangent_gradients(theta, phi, g, vec, gvec):
+    """Unit vectors ``vec`` (n, 3) of the points and their gradients ``gvec`` (n, 3) as 3-d
+    tangent vectors g_θ e_θ + g_φ e_φ, from (θ, φ) and g (2, n)."""
+    for i in prange(theta.size):
+        st, ct = math.sin(theta[i]), math.cos(theta[i])
+        sp, cp = math.sin(phi[i]), math.cos(phi[i])
+        vec[i, 0], vec[i, 1], vec[i, 2] = st * cp, st * sp, ct
+        gt, gp = g[0, i], g[1, i]
+        gvec[i, 0] = gt * ct * cp - gp * sp
+        gvec[i, 1] = gt * ct * sp + gp * cp
+        gvec[i, 2] = -gt * st
+
+
+@njit(cache=True, inline="always")
+def _turn(vec, gvec, i, j):
+    """Angle, in (−π, π], from the parallel transport of the tangent vector gvec[i] along the
+    great circle from vec[i] to vec[j], to gvec[j] (positive anticlockwise about vec[j])."""
+    ax = vec[i, 1] * vec[j, 2] - vec[i, 2] * vec[j, 1]
+    ay = vec[i, 2] * vec[j, 0] - vec[i, 0] * vec[j, 2]
+    az = vec[i, 0] * vec[j, 1] - vec[i, 1] * vec[j, 0]
+    s = math.sqrt(ax * ax + ay * ay + az * az)
+    c = vec[i, 0] * vec[j, 0] + vec[i, 1] * vec[j, 1] + vec[i, 2] * vec[j, 2]
+    vx, vy, vz = gvec[i, 0], gvec[i, 1], gvec[i, 2]
+    if s > 0.0:
+        ax, ay, az = ax / s, ay / s, az / s
+        ad = ax * vx + ay * vy + az * vz
+        # Rodrigues rotation about a by the angle between the points (a ⊥ both).
+        wx = vx * c + (ay * vz - az * vy) * s + ax * ad * (1.0 - c)
+        wy = vy * c + (az * vx - ax * vz) * s + ay * ad * (1.0 - c)
+        wz = vz * c + (ax * vy - ay * vx) * s + az * ad * (1.0 - c)
+        vx, vy, vz = wx, wy, wz
+    ux, uy, uz = gvec[j, 0], gvec[j, 1], gvec[j, 2]
+    cx = vy * uz - vz * uy
+    cy = vz * ux - vx * uz
+    cz = vx * uy - vy * ux
+    return math.atan2(vec[j, 0] * cx + vec[j, 1] * cy + vec[j, 2] * cz, vx * ux + vy * uy + vz * uz)
+
+
+@njit(cache=True, inline="always")
+def _triangle_area(vec, i, j, k):
+    """Signed area of the geodesic triangle (i, j, k) (positive anticlockwise seen from outside)."""
+    triple = (vec[i, 0] * (vec[j, 1] * vec[k, 2] - vec[j, 2] * vec[k, 1])
+              + vec[i, 1] * (vec[j, 2] * vec[k, 0] - vec[j, 0] * vec[k, 2])
+              + vec[i, 2] * (vec[j, 0] * vec[k, 1] - vec[j, 1] * vec[k, 0]))
+    dots = 1.0
+    for a, b in ((i, j), (j, k), (k, i)):
+        dots += vec[a, 0] * vec[b, 0] + vec[a, 1] * vec[b, 1] + vec[a, 2] * vec[b, 2]
+    return 2.0 * math.atan2(triple, dots)
+
+
+@njit(cache=True, parallel=True)
+def cell_indices(corners, vec, gvec, index):
+    """Poincaré–Hopf index of ∇f around each cell of pixel centres.
+
+    ``corners`` (n, 4): the pixel indices of each cell in cyclic order, −1 for a missing
+    corner (a triangle). The index is (Σ turn + signed area) / 2π around the cell, taken
+    anticlockwise: the turns of the gradient between neighbouring corners, each measured
+    against the parallel transport along the edge, plus the holonomy of that transport
+    (the geodesic polygon's area, by Gauss–Bonnet). Each edge's turn is computed from its
+    lower-numbered end, so the two cells sharing an edge see exactly opposite turns and the
+    indices of a closed complex sum to its Euler characteristic. Writes ``index`` (n,) int8.
+    """
+    two_pi = 2.0 * math.pi
+    for c in prange(corners.shape[0]):
+        k = 0
+        loop = np.empty(4, np.int64)
+        for m in range(4):
+            if corners[c, m] >= 0:
+                loop[k] = corners[c, m]
+                k += 1
+        total = 0.0
+        for m in range(k):
+            i, j = loop[m], loop[(m + 1) % k]
+            if i < j:
+                total += _turn(vec, gvec, i, j)
+            else:
+                total -= _turn(vec, gvec, j, i)
+        area = 0.0
+        for m in range(1, k - 1):
+            area += _triangle_area(vec, loop[0], loop[m], loop[m + 1])
+        w = round((total + area) / two_pi)
+        index[c] = -w if area < 0.0 else w
+
+
+@njit(cache=True, parallel=True)
+def locate_in_cells(points, candidates, corners, vec, out):
+    """For each point (n, 3 unit vectors), the first of its candidate cells (n, m; −1 = none)
+    whose geodesic polygon (``corners`` rows, −1 for a missing corner) contains it; −1 if none."""
+    for r in prange(points.shape[0]):
+        out[r] = -1
+        px, py, pz = points[r, 0], points[r, 1], points[r, 2]
+        for q in range(candidates.shape[1]):
+            c = candidates[r, q]
+            if c < 0:
+                continue
+            k = 0
+            loop = np.empty(4, np.int64)
+            for m in range(4):
+                if corners[c, m] >= 0:
+                    loop[k] = corners[c, m]
+                    k += 1
+            pos = 0
+            neg = 0
+            for m in range(k):
+                i, j = loop[m], loop[(m + 1) % k]
+                cx = vec[i, 1] * vec[j, 2] - vec[i, 2] * vec[j, 1]
+                cy = vec[i, 2] * vec[j, 0] - vec[i, 0] * vec[j, 2]
+                cz = vec[i, 0] * vec[j, 1] - vec[i, 1] * vec[j, 0]
+                side = px * cx + py * cy + pz * cz
+                if side >= 0.0:
+                    pos += 1
+                if side <= 0.0:
+                    neg += 1
+            if k >= 3 and (pos == k or neg == k):
+                out[r] = c
+                break

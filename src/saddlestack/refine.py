@@ -10,7 +10,11 @@ single minimum of |∇f|²). Refinement therefore does not start from those mini
 2. *Pair seeds*: where the Hessian is nearly degenerate (|λ_soft| < ``soft_ratio`` |λ_stiff|),
    a close saddle–extremum pair may sit along the soft direction: seeds go to the valley
    floor (the stiff-direction Newton step), ±0.4 pixel along the soft direction.
-3. Seeds are de-duplicated on a fine sub-pixel grid, then Newton-iterated on the sphere,
+3. *Cell seeds* (Poincaré–Hopf): the index of ∇f around every cell of the dual HEALPix
+   complex (:func:`poincare_hopf`; the indices sum to 2 exactly) is +1 for a cell holding an
+   extremum and −1 for a saddle; every cell of non-zero index seeds its centroid and the
+   one-step estimates of its corner pixels, so no isolated critical point goes unseeded.
+4. Seeds are de-duplicated on a fine sub-pixel grid, then Newton-iterated on the sphere,
    with δ evaluated exactly from the a_ℓm at arbitrary points
    (:class:`saddlestack.hessian.PointEvaluator`, ``ducc0.sht.synthesis_general``). Points that
    do not converge within ``max_travel`` pixels of their seed are dropped, and roots reached
@@ -30,10 +34,11 @@ from typing import NamedTuple
 import healpy as hp
 import numpy as np
 
-from ._refine_kernels import ACTIVE, CONVERGED, LOST, classify_seeds, move_points, newton_update
+from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_indices, classify_seeds, locate_in_cells, move_points,
+                              newton_update, tangent_gradients)
 from .hessian import Derivatives, PointEvaluator
 
-__all__ = ["Roots", "refine_points", "newton", "move"]
+__all__ = ["Roots", "Cells", "refine_points", "newton", "move", "poincare_hopf"]
 
 log = logging.getLogger(__name__)
 
@@ -155,6 +160,106 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
     return theta[converged], phi[converged], grad[:, converged], hess[:, converged], stats
 
 
+class Cells(NamedTuple):
+    """The dual cell complex of a HEALPix grid and the Poincaré–Hopf index of ∇f on each cell
+    (:func:`poincare_hopf`)."""
+
+    corners: np.ndarray
+    """(npix + 4 nside + 1, 4) RING pixels of each cell in cyclic order, −1 for a missing
+    corner (all −1: no cell). Row p < npix is the cell about the north vertex of pixel p,
+    row npix + k the cell about the south vertex of pixel ``south[k]``."""
+    index: np.ndarray
+    """(ncells,) int8: +1 (extremum), −1 (saddle), 0, or another integer."""
+    vec: np.ndarray
+    """(npix, 3) unit vectors of the pixel centres."""
+    south: np.ndarray
+    """(4 nside + 1,) the pixels whose south-vertex cells follow the npix north-vertex rows."""
+
+
+def _dual_corners(nside: int, chunk: int = 1 << 20):
+    """Corner pixels (RING) of the cells of pixel centres about each vertex of the pixel grid.
+
+    In a base face's own coordinates a pixel (x, y) has its north vertex at (x+1, y+1), so
+    the north vertices of its pixels are all the face's vertices but those on its two
+    southern edges. Across the sphere that counts the vertices of the seams between the
+    northern faces twice (both faces' northern edges) and those between the southern faces
+    never, with the three-pixel vertices at z = −2/3 (the equatorial faces' south corners)
+    and the south pole. So: the cells about north vertices, less those of the northern
+    faces' y = nside−1 pixels (kept once for the north pole), plus the cells about the south
+    vertices of the southern faces' y = 0 pixels (the seams, and the pole once) and of the
+    equatorial faces' south-corner pixels.
+
+    Returns ``corners`` (npix + 4 nside + 1, 4): rows 0..npix−1 the north-vertex cell of
+    pixel p (all −1 where dropped), then the south-vertex cells of the pixels ``south``.
+    """
+    import ducc0
+
+    base = ducc0.healpix.Healpix_Base(nside, "RING")
+    npix = 12 * nside * nside
+    # get_all_neighbours order: SW, W, NW, N, NE, E, SE, S. About the north vertex of p the
+    # pixels are p (south of it), NW, N (missing where three pixels meet), NE; about its
+    # south vertex: p, SE, S, SW. Both run the same way round.
+    north = np.arange(nside)
+    seam = hp.xyf2pix(nside, np.repeat(north, 4), nside - 1, np.tile(np.arange(4), nside))
+    south = np.concatenate([hp.xyf2pix(nside, np.repeat(np.arange(1, nside), 4), 0,
+                                       np.tile(np.arange(8, 12), nside - 1)),
+                            hp.xyf2pix(nside, [0] * 5, 0, [8, 4, 5, 6, 7])]).astype(np.int64)
+    corners = np.empty((npix + south.size, 4), np.int64)
+    for lo in range(0, npix, chunk):
+        pix = np.arange(lo, min(lo + chunk, npix))
+        nb = base.neighbors(pix)
+        corners[lo:lo + pix.size] = np.stack([pix, nb[:, 2], nb[:, 3], nb[:, 4]], axis=1)
+    corners[seam[seam != 0]] = -1
+    nb = base.neighbors(south)
+    corners[npix:] = np.stack([south, nb[:, 6], nb[:, 7], nb[:, 0]], axis=1)
+    return corners, south
+
+
+def poincare_hopf(derivs: Derivatives) -> Cells:
+    """Poincaré–Hopf index of the grid gradient on every cell of the dual HEALPix complex.
+
+    The complex's cells are the polygons of pixel centres about each vertex of the pixel
+    grid (4 pixels, 3 at the 8 vertices where base pixels meet in threes, the 4 polar pixels
+    at each pole); its edges join pixels that share an edge. It has npix vertices, 2 npix
+    edges and npix + 2 cells, so it closes into a sphere, and the indices sum to 2 exactly
+    (each edge's turn enters its two cells with opposite signs; the areas sum to 4π). A cell
+    with index +1 holds an extremum and −1 a saddle, unless several critical points share it
+    or one sits on an edge where ∇f turns by more than π between two pixels.
+    """
+    nside = derivs.nside
+    npix = 12 * nside * nside
+    corners, south = _dual_corners(nside)
+    theta, phi = hp.pix2ang(nside, np.arange(npix))
+    vec = np.empty((npix, 3))
+    gvec = np.empty((npix, 3))
+    tangent_gradients(theta, phi, np.ascontiguousarray(derivs.grad), vec, gvec)
+    del theta, phi
+    index = np.empty(corners.shape[0], np.int8)
+    cell_indices(corners, vec, gvec, index)
+    return Cells(corners=corners, index=index, vec=vec, south=south)
+
+
+def locate(cells: Cells, theta, phi) -> np.ndarray:
+    """Row of ``cells`` whose polygon contains each point (−1 if none was found): a point in
+    pixel P lies in the cell of one of P's four vertices, which is a north- or south-vertex
+    cell of P or of one of its neighbours."""
+    import ducc0
+
+    npix = cells.vec.shape[0]
+    nside = hp.npix2nside(npix)
+    theta = np.asarray(theta, np.float64)
+    pix = hp.ang2pix(nside, theta, phi)
+    nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(pix)
+    near = np.concatenate([pix[:, None], nb], axis=1)
+    order = np.argsort(cells.south)
+    k = np.clip(np.searchsorted(cells.south, near, sorter=order), 0, cells.south.size - 1)
+    south_row = np.where(cells.south[order[k]] == near, npix + order[k], -1)
+    cand = np.concatenate([near, south_row], axis=1)
+    out = np.empty(pix.size, np.int64)
+    locate_in_cells(_vec(theta, phi), np.ascontiguousarray(cand), cells.corners, cells.vec, out)
+    return out
+
+
 def _merge(theta, phi, radius):
     """Indices of unique points: one per cluster of points closer than ``radius`` (chord)."""
     from scipy.sparse import coo_matrix
@@ -218,6 +323,38 @@ def _seeds(derivs: Derivatives, pixsize: float, *, claim: float, soft_ratio: flo
     return theta[first], phi[first]
 
 
+def _cell_seeds(cells: Cells, derivs: Derivatives, pixsize: float, rows=None):
+    """Seeds in the cells of non-zero index (or in ``rows``): each cell's centroid, and the
+    one-step Newton estimate from each corner pixel that lands within a pixel of it."""
+    rows = np.flatnonzero(cells.index) if rows is None else np.asarray(rows)
+    corners = cells.corners[rows]
+    have = corners >= 0
+    safe = np.where(have, corners, 0)
+    centre = (cells.vec[safe] * have[..., None]).sum(1)
+    centre /= np.linalg.norm(centre, axis=1)[:, None]
+    out_t, out_p = list(hp.vec2ang(centre))[:1], list(hp.vec2ang(centre))[1:]
+    nside = derivs.nside
+    pix = np.unique(corners[have])
+    g, h = derivs.grad[:, pix], derivs.hessian[:, pix]
+    det = h[0] * h[1] - h[2] ** 2
+    ok = np.abs(det) > 0
+    det = np.where(ok, det, 1.0)
+    d_t = -(h[1] * g[0] - h[2] * g[1]) / det
+    d_p = -(-h[2] * g[0] + h[0] * g[1]) / det
+    ok &= np.hypot(d_t, d_p) < 1.5 * pixsize
+    theta, phi = hp.pix2ang(nside, pix[ok])
+    theta, phi = move(theta, phi, d_t[ok], d_p[ok])
+    out_t.append(theta)
+    out_p.append(phi)
+    return np.concatenate(out_t), np.concatenate(out_p)
+
+
+def _dedupe_seeds(theta, phi, nside):
+    """Seeds in the same 1/8-pixel cell head for the same root: keep one."""
+    _, first = np.unique(hp.ang2pix(8 * nside, theta, phi), return_index=True)
+    return theta[first], phi[first]
+
+
 def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6, claim: float = 0.8,
                   soft_ratio: float = 0.2, soft_reach: float = 2.0, tol: float = 1e-9,
                   exhaustive: bool = False) -> Roots:
@@ -226,8 +363,12 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
 
     ``exhaustive=True`` seeds Newton from every pixel centre and four points around it
     (trust region 0.3 pixel, up to 30 iterations): slow, but on the tested skies it finds
-    every critical point (N_max + N_min − N_saddle = 2 exactly). The default seeding costs
-    a fraction of that and misses a small fraction of points.
+    every critical point (N_max + N_min − N_saddle = 2 exactly). The default seeding (Taylor,
+    pair and Poincaré–Hopf cell seeds) costs a fraction of that. Guarantee: every cell of
+    non-zero index is seeded; not that its seed converges to the root inside it (a seed
+    between a close saddle–extremum pair can reach the partner, which the merge then
+    drops), so the default still misses a small fraction of points (about 1% at Nside 256,
+    30′, against the exhaustive search; docs/theory.md).
 
     The default's last iteration only confirms convergence and reuses the previous Hessian
     (saving a spin-0 and a spin-2 transform): the ~8% of points that converge in it report
@@ -247,6 +388,9 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
                                          tol=tol, max_iter=30, dedupe_nside=fine)
     else:
         seed_t, seed_p = _seeds(derivs, pixsize, claim=claim, soft_ratio=soft_ratio, soft_reach=soft_reach)
+        cells = poincare_hopf(derivs)
+        cell_t, cell_p = _cell_seeds(cells, derivs, pixsize)
+        seed_t, seed_p = _dedupe_seeds(np.concatenate([seed_t, cell_t]), np.concatenate([seed_p, cell_p]), nside)
         # The last iteration only confirms convergence (the steps left are ~1e-5 pixel or
         # less): it reuses the previous Hessian and evaluates only the gradient.
         theta, phi, g, h, stats = newton(ev, seed_t, seed_p, max_step=0.5 * pixsize,
