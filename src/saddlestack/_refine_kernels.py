@@ -191,6 +191,25 @@ def _triangle_area(vec, i, j, k):
     return 2.0 * math.atan2(triple, dots)
 
 
+@njit(cache=True, inline="always")
+def _count(corners, c):
+    """Number of corners of cell ``c`` (−1 marks a missing one)."""
+    k = 0
+    for m in range(4):
+        if corners[c, m] >= 0:
+            k += 1
+    return k
+
+
+@njit(cache=True, inline="always")
+def _present(corners, c):
+    """The corners of cell ``c`` in order, missing ones skipped (a tuple, no allocation)."""
+    a, b, d, e = corners[c, 0], corners[c, 1], corners[c, 2], corners[c, 3]
+    if d < 0:
+        return (a, b, e, e)
+    return (a, b, d, e)
+
+
 @njit(cache=True, parallel=True)
 def cell_indices(corners, vec, gvec, index):
     """Poincaré–Hopf index of ∇f around each cell of pixel centres.
@@ -205,12 +224,8 @@ def cell_indices(corners, vec, gvec, index):
     """
     two_pi = 2.0 * math.pi
     for c in prange(corners.shape[0]):
-        k = 0
-        loop = np.empty(4, np.int64)
-        for m in range(4):
-            if corners[c, m] >= 0:
-                loop[k] = corners[c, m]
-                k += 1
+        loop = _present(corners, c)
+        k = _count(corners, c)
         total = 0.0
         for m in range(k):
             i, j = loop[m], loop[(m + 1) % k]
@@ -236,12 +251,8 @@ def locate_in_cells(points, candidates, corners, vec, out):
             c = candidates[r, q]
             if c < 0:
                 continue
-            k = 0
-            loop = np.empty(4, np.int64)
-            for m in range(4):
-                if corners[c, m] >= 0:
-                    loop[k] = corners[c, m]
-                    k += 1
+            loop = _present(corners, c)
+            k = _count(corners, c)
             pos = 0
             neg = 0
             for m in range(k):
