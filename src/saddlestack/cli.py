@@ -150,6 +150,13 @@ def _parser() -> argparse.ArgumentParser:
     where.add_argument("--processes", type=int, default=None,
                        help="a process pool of N processes (the default, N = all cores; no Dask needed)")
     ens.add_argument("--out", required=True, help="output folder (per-simulation files and the products)")
+    rep = command("reproduce", help="regenerate the paper's figures and numbers into DIR/report.html")
+    rep.add_argument("--quick", action="store_true",
+                     help="Nside 256, 30' beam, 40x40 bins: a few minutes (CI); default the paper's Nside 1024, 10'")
+    rep.add_argument("--planck", default=None, metavar="FILE",
+                     help="also stack on this Planck PR3 (or healpy IQU) map: Figures 6, 7 on data")
+    rep.add_argument("--seed", type=int, default=42, help="seed of the simulations")
+    rep.add_argument("--out", required=True, metavar="DIR", help="output folder (made once the arguments are checked)")
     bir = command("birefringence", help="fit a uniform birefringence angle on saddle and extremum stacks")
     bir.add_argument("--alpha-deg", type=float, required=True,
                      help="birefringence angle of the simulated sky [deg] (with --sky: the value to compare with)")
@@ -607,6 +614,37 @@ def _birefringence(args) -> int:
     return 0
 
 
+def _reproduce(args) -> int:
+    from pathlib import Path
+
+    from .report import VERDICTS, verdict_class
+    from .reproduce import reproduce
+
+    if args.planck is not None:
+        from .io import inspect_sky_file
+
+        if not Path(args.planck).is_file():
+            raise InputError(f"--planck {args.planck}: no such file")
+        inspect_sky_file(args.planck)  # refuses a file that is not a HEALPix map before any work
+    if args.seed < 0:
+        raise InputError(f"--seed {args.seed}: the seed must be non-negative")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {args.out}: exists and is not a folder")
+    res = reproduce(out, quick=args.quick, planck=args.planck, seed=args.seed, progress=_progress(args))
+    names = {cls: name for name, cls in VERDICTS.items()}
+    verdicts = [names.get(verdict_class(r["verdict"]), "other") for r in res["numbers"]]
+    tally = {v: verdicts.count(v) for v in dict.fromkeys(verdicts)}
+    settings = res["settings"]
+    print(f"saddlestack reproduce -> {out}/report.html  (Nside {settings['nside']}, "
+          f"{math.degrees(settings['fwhm']) * 60:.0f} arcmin, lmax {settings['lmax']}"
+          f"{', map ' + args.planck if args.planck else ''})")
+    print(f"  {len(verdicts)} numbers of the paper: " + ", ".join(f"{n} {v}" for v, n in tally.items()))
+    print("  timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in res["timings_s"].items()))
+    print("  outputs: " + ", ".join(res["outputs"]))
+    return 0
+
+
 def _terminate(signum, frame):
     raise Terminated(f"terminated by {signal.Signals(signum).name}")
 
@@ -625,7 +663,8 @@ def main(argv=None) -> int:
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", force=True)
     handlers = {"simulate": _simulate, "info": _info, "run": _run, "points": _points,
-                "stack": _stack, "ensemble": _ensemble, "birefringence": _birefringence}
+                "stack": _stack, "ensemble": _ensemble, "birefringence": _birefringence,
+                "reproduce": _reproduce}
     previous = signal.signal(signal.SIGTERM, _terminate) if _main_thread() else None
     try:
         return handlers[args.command](args)

@@ -136,16 +136,25 @@ def _panel(ax, image, x, y, title, vmax=None, *, colorbar=True, unit="µK", xlab
     return im
 
 
-def _row_scales(images: dict) -> dict:
+def _off_centre(image, name, x, y, bins=2.0):
+    """``image`` with the bins within ``bins`` bin widths of the centre blanked for Qr, Ur
+    (undefined at r = 0, their centre bins are noise), for choosing a colour scale."""
+    if name not in ("Qr", "Ur") or x is None:
+        return image
+    r = np.hypot(np.asarray(x)[None, :], np.asarray(y)[:, None])
+    return np.where(r > bins * abs(x[1] - x[0]), image, 0.0)
+
+
+def _row_scales(images: dict, x=None, y=None) -> dict:
     """One colour scale for the polarisation fields of a row, one for each other field."""
-    pol = [im for name, im in images.items() if name in POL_FIELDS]
+    pol = [_off_centre(im, name, x, y) for name, im in images.items() if name in POL_FIELDS]
     vpol = _vmax(*pol) if pol else None
     return {name: (vpol if name in POL_FIELDS else _vmax(im)) for name, im in images.items()}
 
 
 def _stack_row(axes, st, fields, *, row_label=None, rods=True, xlabel=True):
     images = {f: st.images[f] for f in fields}
-    scales = _row_scales(images)
+    scales = _row_scales(images, st.x, st.y)
     for j, (a, name) in enumerate(zip(axes, fields)):
         _panel(a, images[name], st.x, st.y, _LABELS.get(name, name), scales[name], xlabel=xlabel,
                ylabel=j == 0)
@@ -201,10 +210,10 @@ def plot_stack_comparison(stack, model, path=None, *, fields=("T", "Qr", "Ur"), 
     """Data, model and residual for each field (the paper's Figure 8). Data and model share a
     colour scale; the residual has its own (it is much fainter). Returns ``path`` or the Axes."""
     fields = list(fields)
-    axes = _axes(ax, (len(fields), 3), figsize=(11.0, 3.2 * len(fields) + 0.4))
+    axes = _axes(ax, (len(fields), 3), figsize=(9.6, 2.8 * len(fields) + 0.4))
     for row, name in zip(axes, fields):
         data, theory = stack.images[name], model[name]
-        vmax = _vmax(data, theory)
+        vmax = _vmax(_off_centre(data, name, stack.x, stack.y), _off_centre(theory, name, stack.x, stack.y))
         label = _LABELS.get(name, name)
         _panel(row[0], data, stack.x, stack.y, f"{label} stack", vmax, ylabel=True)
         _panel(row[1], theory, stack.x, stack.y, f"{label} model", vmax)
@@ -286,10 +295,11 @@ def plot_m4_rotation(q_m4, u, u_rotated, x, y, path=None, *, angle_deg=22.5, n_p
     vmax = _vmax(q_m4, u, u_rotated)
     _panel(axes[0][0], q_m4, x, y, r"$Q$, $m=0$ removed", vmax, ylabel=True)
     _panel(axes[0][1], u, x, y, r"$U$", vmax)
-    _panel(axes[0][2], u_rotated, x, y, rf"$U$ rotated by {angle_deg:g}°", vmax)
-    _panel(axes[0][3], q_m4 - u_rotated, x, y, r"$Q_{m\neq0}$ − rotated $U$ (same scale)", vmax)
+    turn = f"{abs(angle_deg):g}° {'clockwise' if angle_deg < 0 else 'anticlockwise'}"
+    _panel(axes[0][2], u_rotated, x, y, f"U turned {turn}", vmax)
+    _panel(axes[0][3], q_m4 - u_rotated, x, y, "difference (same scale)", vmax)
     how_many = f" ({n_points:,} saddles)" if n_points is not None else ""
-    _figure_of(axes).suptitle(title or f"Q without its monopole against U rotated by {angle_deg:g}°{how_many}")
+    _figure_of(axes).suptitle(title or f"Q without its monopole against U turned {turn}{how_many}")
     return _finish(axes, path)
 
 

@@ -45,6 +45,7 @@ th { background: #f1f1f1; } td.num { text-align: right; font-variant-numeric: ta
 td.ok { background: #e7f6e7; } td.bad { background: #fdecea; } td.wrong { background: #fff4d6; }
 td.na { background: #f1f1f1; }
 caption { caption-side: top; text-align: left; font-weight: 600; padding-bottom: 0.3em; }
+small.note { color: #666; }
 code { background: #f4f4f4; padding: 0 0.2em; }
 """
 
@@ -63,8 +64,8 @@ class Figure:
 @dataclass(frozen=True)
 class Table:
     """A table: ``header`` (column names) and ``rows`` (sequences of cells). A cell is a
-    string, a number, or a dict ``{"text": ..., "class": ...}`` (class ``num`` right-aligns;
-    a verdict class colours it)."""
+    string, a number, or a dict ``{"text": ..., "class": ..., "note": ...}`` (class ``num``
+    right-aligns; a verdict class colours it; a note is set small below the text)."""
 
     header: tuple
     rows: list
@@ -104,7 +105,8 @@ def verdict_class(verdict: str) -> str:
 def _cell(cell, tag="td") -> str:
     if isinstance(cell, dict):
         cls = cell.get("class", "")
-        return f'<{tag}{f" class={chr(34)}{cls}{chr(34)}" if cls else ""}>{_esc(cell["text"])}</{tag}>'
+        note = f'<br><small class="note">{_esc(cell["note"])}</small>' if cell.get("note") else ""
+        return f'<{tag}{f" class={chr(34)}{cls}{chr(34)}" if cls else ""}>{_esc(cell["text"])}{note}</{tag}>'
     if isinstance(cell, (int, float)) and not isinstance(cell, bool):
         return f'<{tag} class="num">{_esc(fmt(cell))}</{tag}>'
     return f"<{tag}>{_esc(cell)}</{tag}>"
