@@ -764,7 +764,7 @@ def _sections(cfg, res, out, Figure, Section, Table, fmt) -> list:
                       "Birefringence angle from stacks"),),
         figures=(Figure("Posteriors of α", png("fig-birefringence.png"),
                         "Saddle stacks constrain α better than extrema and nearly as well as the power spectra.",
-                        "Posteriors of the stacks beside the TB Fisher bound (dashed)."),))
+                        "Posteriors of the stacks beside the TB Fisher bound (dashed).", wide=True),))
     timing_rows = [[k, {"text": f"{v:.1f}", "class": "num"}] for k, v in res["timings_s"].items()]
     return [numbers,
             Section("Figures", anchor="figures", tables=(counts,), figures=tuple(figs)),
