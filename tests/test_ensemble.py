@@ -292,4 +292,7 @@ def test_profile_covariance_matches_an_independent_ensemble(client, tmp_path):
     rho = lambda c: np.diag(c, 1) / np.sqrt(np.diag(c)[:-1] * np.diag(c)[1:])  # noqa: E731
     zr = (np.arctanh(rho(cov_a)) - np.arctanh(rho(cov_b))) / np.sqrt(1 / (n - 3) + 1 / (m - 2))
     assert np.all(np.abs(zr) < 4), zr
-    assert np.all(rho(cov_a) > 0.5)  # neighbouring bins of a 4° beam at 1° spacing are strongly correlated
+    # Not a degenerate comparison: neighbouring bins of a 4° beam at 1° spacing are strongly
+    # correlated. One ρ̂ from 40 sims scatters by ~(1 − ρ²)/√40 ≈ 0.1, so the guard is on the
+    # mean of the 5 neighbouring pairs (0.73 on this ensemble), not on each pair.
+    assert rho(cov_a).mean() > 0.5
