@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 
 import saddlestack as ss
 from saddlestack.derivatives import derivatives
-from saddlestack.stack import Stack, stack
+from saddlestack.stacking import Stack, stack
 from saddlestack.theory.profiles import model_stack
 
 FIELDS = ("T", "Qr", "Ur")

@@ -1,4 +1,4 @@
-"""Correctness tests of the stacker (saddlestack.stack; paper §3.1-3.3, App. A).
+"""Correctness tests of the stacker (saddlestack.stacking; paper §3.1-3.3, App. A).
 
 Every reference here is independent of the stacker's geometry code:
 
@@ -30,7 +30,7 @@ from saddlestack.sky import sky_fingerprint
 from saddlestack.errors import InputError
 from saddlestack.sims import synthesize
 from saddlestack.conventions import CENTRE_EPS, RADIAL_SIGN, radial_stokes
-from saddlestack.stack import Stack, stack
+from saddlestack.stacking import Stack, stack
 
 FIELDS = ("T", "Q", "U", "Qr", "Ur")
 DEG = math.pi / 180
@@ -921,7 +921,7 @@ def test_ring_trimming_changes_nothing(sky, size_deg):
     # both poles, the phi = 0 seam and all orientations.
     import importlib
 
-    stack_mod = importlib.import_module("saddlestack.stack")
+    stack_mod = importlib.import_module("saddlestack.stacking")
     from saddlestack._stack_kernels import asin_ratio_coefficients, pixel_stack
 
     rng = np.random.default_rng(11)

@@ -25,7 +25,7 @@ import pytest
 
 import saddlestack as ss
 from saddlestack.sky import sky_fingerprint
-from saddlestack.stack import stack
+from saddlestack.stacking import stack
 from saddlestack.theory.profiles import model_stack
 
 ARCMIN = math.pi / 180 / 60

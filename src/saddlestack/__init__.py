@@ -14,7 +14,7 @@ from . import fourier_bessel, theory
 from .critical import CriticalPoints, find_critical_points
 from .derivatives import Derivatives, derivatives
 from .spectra import FIDUCIAL_PARAMS, Spectra, camb_spectra
-from .stack import Stack, stack
+from .stacking import Stack, stack
 
 try:
     __version__ = _metadata.version("saddlestack")

@@ -1,4 +1,4 @@
-"""Numba kernel of the pixel-binning stacker (:mod:`saddlestack.stack`); sees only clean arrays.
+"""Numba kernel of the pixel-binning stacker (:mod:`saddlestack.stacking`); sees only clean arrays.
 
 For every point the kernel walks the HEALPix RING rings that meet the patch's bounding disc
 (radius = half diagonal of the square patch) and, on each ring, the contiguous run of pixels
@@ -10,7 +10,7 @@ the point's azimuthal-equidistant frame and its bin,
     X = n·x̂,  Y = n·ŷ,  Z = n·p₀,  ϖ = atan2(√(X²+Y²), Z),  (x, y) = ϖ (X, Y) / sin ϖ,
 
 and (polarised stacks) rotates its Stokes parameters into the patch frame with the
-parallel-transport angle β (see :func:`saddlestack.stack.stack`),
+parallel-transport angle β (see :func:`saddlestack.stacking.stack`),
 
     (Q + iU)_patch = (Q + iU) e^{−2iβ},  e^{−2iβ} = [(A − iB)(X + iY)]² / ((A² + B²)(X² + Y²)),
     Q_r + iU_r     = sign (Q + iU) (A − iB)² / (A² + B²),

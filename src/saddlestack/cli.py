@@ -138,7 +138,7 @@ def _points(args) -> int:
 def _stack(args) -> int:
     from .critical import CriticalPoints
     from .io import read_mask, read_sky
-    from .stack import stack
+    from .stacking import stack
 
     sky = read_sky(args.sky)
     points = CriticalPoints.load(args.points)

@@ -196,7 +196,7 @@ def run_pipeline(config: RunConfig) -> dict:
     from .critical import find_critical_points
     from .derivatives import derivatives
     from .plots import plot_stack
-    from .stack import stack
+    from .stacking import stack
 
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
