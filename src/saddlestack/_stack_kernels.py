@@ -3,63 +3,83 @@
 For every point the kernel walks the HEALPix RING rings that meet the patch's bounding disc
 (radius = half diagonal of the square patch) and, on each ring, the contiguous run of pixels
 whose centres can lie in the patch: the disc's run (from the ring's θ, φ₀ and nphi), cut down
-to the slabs |n·x̂|, |n·ŷ| <= half that hold the square (:func:`_slab_hull`, ~64% of the disc's
-run). Each run gets one branch-free, SIMD-vectorisable pass that maps every pixel centre n to
-the point's azimuthal-equidistant frame and its bin,
+to the slabs |n·x̂|, |n·ŷ| <= half that hold the square (:func:`_ring_run`, :func:`_slab_hull`).
+Each run gets one branch-free, SIMD-vectorisable pass that maps every pixel centre n to the
+point's azimuthal-equidistant frame and its bin,
 
     X = n·x̂,  Y = n·ŷ,  Z = n·p₀,  ϖ = atan2(√(X²+Y²), Z),  (x, y) = ϖ (X, Y) / sin ϖ,
 
 and (polarised stacks) rotates its Stokes parameters into the patch frame with the
-parallel-transport angle β (see :func:`saddlestack.stacking.stack`),
+parallel-transport angle β (see :func:`saddlestack.stacking.stack`) and into radial Stokes
+parameters with :func:`saddlestack.conventions.radial_rotation` itself,
 
-    (Q + iU)_patch = (Q + iU) e^{−2iβ},  e^{−2iβ} = [(A − iB)(X + iY)]² / ((A² + B²)(X² + Y²)),
-    Q_r + iU_r     = sign (Q + iU) (A − iB)² / (A² + B²),
+    (Q + iU)_patch = (Q + iU) e^{−2iβ},  e^{−2iβ} = e^{−2iγ} (X + iY)² / (X² + Y²),
+    Q_r + iU_r     = sign (Q + iU) e^{−2iγ},  e^{−2iγ} = (A − iB)² / (A² + B²),
 
 with A + iB the direction (from e_θ(n) towards e_φ(n)) of the geodesic leaving p₀ through n:
-A = −p₀·e_θ(n), B = −p₀·e_φ(n), and A² + B² = X² + Y² = sin²ϖ. A scalar pass then adds the
-pixels that fell in the patch to the accumulators (without per-field branches for the default
-fields T, Q, U, Qr, Ur). No trigonometric call is made per pixel: ϖ/sin ϖ = asin(s)/s is a
-Taylor polynomial in s² = X² + Y² (ϖ <= 14.2° for the largest, 20° patch, where 14 terms
-reach 1e-17).
+A = −p₀·e_θ(n), B = −p₀·e_φ(n), and A² + B² = X² + Y² = sin²ϖ. A scalar pass
+(:func:`_accumulate_run`) then adds the pixels that fell in the patch to the accumulators
+(without per-field branches for the default fields T, Q, U, Qr, Ur). No trigonometric call is
+made per pixel: ϖ/sin ϖ = asin(s)/s is a Taylor polynomial in s² = X² + Y² (ϖ <= 14.2° for
+the largest, 20° patch, where 14 terms reach 1e-17).
 
 cos and sin of Δφ = φ_j − φ_point come from a table of cos, sin(2πj/nphi) per distinct ring
-length (:func:`ring_tables`, 2·Nside² entries) rotated by the ring's phase: exact to rounding,
-and without the loop-carried dependency of a rotation recurrence.
-
-Measured at Nside 1024, 4° at 80 × 80, one thread: ~14 µs per point of per-ring set-up
-(~100 rings), ~3 ns per pixel for the projection and rotation pass, ~5 ns per pixel for the
-accumulation (~4,900 pixels per patch).
+length (:func:`ring_layout`, 2·Nside² entries) rotated by the ring's phase: exact to rounding,
+and without the loop-carried dependency of a rotation recurrence. ``benchmarks/bench_stack.py``
+measures the speed.
 """
 from __future__ import annotations
 
+import functools
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
 
 # Below CENTRE_EPS (radians) a pixel counts as the patch centre: ψ is undefined there, β = angle,
 # and Q_r = U_r = 0 (the limit of their azimuthal average).
-from .conventions import CENTRE_EPS
+from .conventions import CENTRE_EPS, radial_rotation
 
 #: Fields of the ``slots`` argument, in order: accumulator index of each (>= 1) or −1.
 SLOT_ORDER = ("T", "Q", "U", "Qr", "Ur", "E", "B")
 
-
-
 #: Floating-point flags: IEEE semantics (no reassociation, NaN/inf honoured), but fused
-#: multiply-adds allowed — they only round less, and make the SIMD passes ~30% faster.
+#: multiply-adds allowed — they only round less, and let the SIMD passes run faster.
 _FASTMATH = {"contract"}
 
+#: The one radial-Stokes formula (:mod:`saddlestack.conventions`), compiled into the kernel.
+_radial_rotation = njit(inline="always")(radial_rotation)
 
-def ring_tables(nphi: np.ndarray):
-    """Offsets (per ring) into tables of cos(2πj/n) and sin(2πj/n), j < n, for each distinct n in ``nphi``."""
-    nphi = np.asarray(nphi, np.int64)
+
+class RingLayout(NamedTuple):
+    """HEALPix RING layout of one Nside, rings sorted by θ, and the kernel's trigonometric tables."""
+
+    theta: np.ndarray   #: float64 (nring,): colatitude of each ring, radians
+    phi0: np.ndarray    #: float64 (nring,): longitude of each ring's first pixel, radians
+    nphi: np.ndarray    #: int64 (nring,): pixels in each ring
+    start: np.ndarray   #: int64 (nring,): RING index of each ring's first pixel
+    trig: np.ndarray    #: int64 (nring,): offset of each ring's rows in ``cos``, ``sin``
+    cos: np.ndarray     #: float64 (ntab,): cos(2πj/nphi), j < nphi, for every distinct nphi
+    sin: np.ndarray     #: float64 (ntab,): sin(2πj/nphi), likewise
+
+
+@functools.lru_cache(maxsize=2)
+def ring_layout(nside: int) -> RingLayout:
+    """The :class:`RingLayout` of ``nside`` (from ducc0's ``sht_info``)."""
+    import ducc0
+
+    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
+    nphi = np.ascontiguousarray(info["nphi"], np.int64)
     distinct = np.unique(nphi)
     offsets = np.concatenate([[0], np.cumsum(distinct)[:-1]])
-    ring_offset = offsets[np.searchsorted(distinct, nphi)]
     j = np.arange(int(distinct.sum())) - np.repeat(offsets, distinct)
     ang = 2.0 * np.pi * j / np.repeat(distinct, distinct)
-    return ring_offset.astype(np.int64), np.cos(ang), np.sin(ang)
+    return RingLayout(theta=np.ascontiguousarray(info["theta"], np.float64),
+                      phi0=np.ascontiguousarray(info["phi0"], np.float64), nphi=nphi,
+                      start=np.ascontiguousarray(info["ringstart"], np.int64),
+                      trig=offsets[np.searchsorted(distinct, nphi)].astype(np.int64),
+                      cos=np.cos(ang), sin=np.sin(ang))
 
 
 def asin_ratio_coefficients(s2_max: float, tol: float = 1e-17) -> tuple:
@@ -80,32 +100,24 @@ def asin_ratio_coefficients(s2_max: float, tol: float = 1e-17) -> tuple:
     return tuple(coef[::-1])
 
 
-@njit(cache=True, inline="always")
-def _deposit(acc, c, b, s_t, s_q, s_u, s_qr, s_ur, s_e, s_b, vt, vq, vu, vqr, vur, ve, vb):
-    acc[c, b, 0] += 1.0
-    if s_t >= 0:
-        acc[c, b, s_t] += vt
-    if s_q >= 0:
-        acc[c, b, s_q] += vq
-    if s_u >= 0:
-        acc[c, b, s_u] += vu
-    if s_qr >= 0:
-        acc[c, b, s_qr] += vqr
-    if s_ur >= 0:
-        acc[c, b, s_ur] += vur
-    if s_e >= 0:
-        acc[c, b, s_e] += ve
-    if s_b >= 0:
-        acc[c, b, s_b] += vb
+# -- projection of one ring run -------------------------------------------------------------------
+@njit(cache=True, fastmath=_FASTMATH, error_model="numpy", inline="always")
+def _frame(rings, t, geom):
+    """cos Δφ, sin Δφ of table row t and the pixel's X = n·x̂, Y = n·ŷ (``geom``: see :func:`pixel_stack`)."""
+    cph, sph, a1, a2, st, _, ca, sa = geom
+    cj = rings.cos[t]
+    sj = rings.sin[t]
+    cd = cj * cph - sj * sph     # cos Δφ
+    sd = sj * cph + cj * sph     # sin Δφ
+    ne_t = a1 * cd - a2          # n·e_θ(p₀)
+    ne_p = st * sd               # n·e_φ(p₀)
+    return cd, sd, ca * ne_t + sa * ne_p, ca * ne_p - sa * ne_t
 
 
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy", inline="always")
-def _bin(cd, sd, a1, a2, st, ca, sa, half, inv_dx, nbin, eps2, rcoef):
-    """Flat bin of the pixel at (cos Δφ, sin Δφ) on a ring: −1 outside the patch, −2 at its centre."""
-    ne_t = a1 * cd - a2
-    ne_p = st * sd
-    xx = ca * ne_t + sa * ne_p   # X = n·x̂
-    yy = ca * ne_p - sa * ne_t   # Y = n·ŷ
+def _bin(xx, yy, grid, rcoef):
+    """Flat bin of the pixel at X, Y: −1 outside the patch, −2 at its centre."""
+    half, inv_dx, nbin, eps2 = grid
     s2 = xx * xx + yy * yy       # sin²ϖ
     # ϖ / sin ϖ = asin(s)/s (ϖ < 15° < 90°), Horner in s² (unrolled: rcoef is a tuple)
     ratio = 0.0
@@ -123,53 +135,42 @@ def _bin(cd, sd, a1, a2, st, ca, sa, half, inv_dx, nbin, eps2, rcoef):
 
 
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
-def _project(tc, ts, t0, k0, n, cph, sph, a1, a2, st, ca, sa, half, inv_dx, nbin, eps2, rcoef, bidx):
+def _project(rings, t0, k0, n, geom, grid, rcoef, bidx):
     """Branch-free (SIMD) pass over ``n`` pixels of one ring (table rows t0.., outputs k0..): bins."""
     for k in range(n):
-        cj = tc[t0 + k]
-        sj = ts[t0 + k]
-        cd = cj * cph - sj * sph     # cos Δφ
-        sd = sj * cph + cj * sph     # sin Δφ
-        bidx[k0 + k] = _bin(cd, sd, a1, a2, st, ca, sa, half, inv_dx, nbin, eps2, rcoef)
+        _, _, xx, yy = _frame(rings, t0 + k, geom)
+        bidx[k0 + k] = _bin(xx, yy, grid, rcoef)
 
 
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
-def _project_stokes(tc, ts, t0, k0, n, cph, sph, a1, a2, st, st0, ca, sa, half, inv_dx, nbin, eps2, rcoef, bidx,
-                    qrow, urow, p0, sign, w0, w1, w2, w3):
+def _project_stokes(rings, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, sign, w0, w1, w2, w3):
     """:func:`_project` plus the rotated Stokes parameters, in one pass (polarised stacks).
 
     For ``n`` contiguous pixels of one ring (table rows t0.., map pixels p0.., outputs k0..):
-    bins, and w0, w1 = (Q, U) in the patch frame, w2, w3 = sign·(Q_r, U_r), from
-    (Q + iU) e^{−2iβ} and sign (Q + iU) e^{−2iγ} with e^{−2iγ} = (A − iB)² / sin²ϖ and
-    e^{−2iβ} = e^{−2iγ} e^{2iψ}. Not finite at the patch centre (bin −2), where the caller
-    uses its own limit. Four 1-D outputs (not one 2-D array) let LLVM vectorise the loop."""
+    bins, w0, w1 = (Q, U) in the patch frame and w2, w3 = (Q_r, U_r) with ``sign``.
+    Not finite at the patch centre (bin −2), where the caller uses its own limit. Four 1-D
+    outputs (not one 2-D array) let LLVM vectorise the loop."""
+    a1, a2, st0 = geom[2], geom[3], geom[5]
     for k in range(n):
-        cj = tc[t0 + k]
-        sj = ts[t0 + k]
-        cd = cj * cph - sj * sph
-        sd = sj * cph + cj * sph
-        bidx[k0 + k] = _bin(cd, sd, a1, a2, st, ca, sa, half, inv_dx, nbin, eps2, rcoef)
-        ne_t = a1 * cd - a2
-        ne_p = st * sd
-        xx = ca * ne_t + sa * ne_p
-        yy = ca * ne_p - sa * ne_t
-        aa = a1 - a2 * cd
-        bb = st0 * sd
+        cd, sd, xx, yy = _frame(rings, t0 + k, geom)
+        bidx[k0 + k] = _bin(xx, yy, grid, rcoef)
+        aa = a1 - a2 * cd            # A = −p₀·e_θ(n)
+        bb = st0 * sd                # B = −p₀·e_φ(n)
         inv = 1.0 / (xx * xx + yy * yy)
-        w_r = (aa * aa - bb * bb) * inv
-        w_i = -2.0 * aa * bb * inv
-        p_r = (xx * xx - yy * yy) * inv
+        c2g = (aa * aa - bb * bb) * inv    # e^{−2iγ} = cos 2γ − i sin 2γ
+        s2g = 2.0 * aa * bb * inv
+        p_r = (xx * xx - yy * yy) * inv    # e^{2iψ}
         p_i = 2.0 * xx * yy * inv
-        er = w_r * p_r - w_i * p_i
-        ei = w_r * p_i + w_i * p_r
+        er = c2g * p_r + s2g * p_i         # e^{−2iβ} = e^{−2iγ} e^{2iψ}
+        ei = c2g * p_i - s2g * p_r
         q = qrow[p0 + k]
         u = urow[p0 + k]
         w0[k0 + k] = q * er - u * ei
         w1[k0 + k] = q * ei + u * er
-        w2[k0 + k] = sign * (q * w_r - u * w_i)
-        w3[k0 + k] = sign * (q * w_i + u * w_r)
+        w2[k0 + k], w3[k0 + k] = _radial_rotation(q, u, c2g, s2g, sign)
 
 
+# -- the run of one ring, and its accumulation ----------------------------------------------------
 @njit(cache=True, inline="always")
 def _slab_hull(pc, qc, rc, h, delta):
     """Hull [u0, u1] of the Δφ in [−δ, δ] where |P cos Δφ + Q sin Δφ + R| <= h (empty: u0 > u1).
@@ -208,10 +209,129 @@ def _slab_hull(pc, qc, rc, h, delta):
     return u0, u1
 
 
+@njit(cache=True, inline="always")
+def _ring_run(rings, r, phi, geom, ct0, cos_r, half):
+    """First pixel (index along ring r) and length of the run that can hold patch pixels; length 0: none.
+
+    The bounding disc (cos ϖ >= ``cos_r``) meets the ring in |Δφ| <= δ; the slabs
+    |n·x̂|, |n·ŷ| <= half cut that down (:func:`_slab_hull`). One pixel of margin each side
+    against rounding: the exact test is per pixel.
+    """
+    _, _, a1, a2, st, st0, ca, sa = geom
+    nphi = rings.nphi[r]
+    denom = st0 * st
+    full = False
+    delta = 0.0
+    if denom < 1e-300:
+        full = True
+    else:
+        cmin = (cos_r - ct0 * math.cos(rings.theta[r])) / denom
+        if cmin <= -1.0:
+            full = True
+        elif cmin < 1.0:
+            delta = math.acos(cmin)
+    u_max = math.pi if full else delta
+    # X = n·x̂ = ca a1 cos Δφ + sa st sin Δφ − ca a2; Y = n·ŷ likewise
+    x0, x1 = _slab_hull(ca * a1, sa * st, -ca * a2, half, u_max)
+    y0, y1 = _slab_hull(-sa * a1, ca * st, sa * a2, half, u_max)
+    u_lo = max(x0, y0)
+    u_hi = min(x1, y1)
+    if u_lo > u_hi:
+        return 0, 0
+    if full and u_lo <= -math.pi and u_hi >= math.pi:
+        return 0, nphi
+    dphi = 2.0 * math.pi / nphi
+    j_lo = int(math.floor((phi + u_lo - dphi - rings.phi0[r]) / dphi))
+    j_hi = int(math.ceil((phi + u_hi + dphi - rings.phi0[r]) / dphi))
+    count = j_hi - j_lo + 1
+    if count >= nphi:
+        return 0, nphi
+    return j_lo % nphi, count
+
+
+@njit(cache=True, inline="always")
+def _deposit(row, slots, values):
+    """One sample into one bin's accumulator row: its hit, and each stacked field into its slot."""
+    row[0] += 1.0
+    for f in range(len(values)):
+        if slots[f] >= 0:
+            row[slots[f]] += values[f]
+
+
+@njit(cache=True, inline="always")
+def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot, centre_bins):
+    """Add the pixels of one projected run that fell in the patch to ``acc`` (nbin², nslot).
+
+    ``run`` = (first pixel along the ring, length, nphi, RING index of the ring's first pixel);
+    ``mode`` = (has_mask, accumulate, need_pol, dense); ``centre_rot`` = (cos, sin) of 2·angle,
+    the patch rotation at the centre; ``centre_bins`` = (lowest, highest) central bin per axis,
+    and nbin. Returns the pixels inside the patch and the usable ones among them.
+    """
+    jj0, count, nphi, start = run
+    has_mask, accumulate, need_pol, dense = mode
+    w0, w1, w2, w3 = w
+    c_lo, c_hi, nbin = centre_bins
+    cnt_in = 0
+    cnt_use = 0
+    # the square cuts the ring's run in one interval: find it, then work only there
+    k_lo = 0
+    while k_lo < count and bidx[k_lo] == -1:
+        k_lo += 1
+    k_hi = count - 1
+    while k_hi >= k_lo and bidx[k_hi] == -1:
+        k_hi -= 1
+    for k in range(k_lo, k_hi + 1):
+        b = bidx[k]
+        if b == -1:
+            continue
+        jj = jj0 + k
+        if jj >= nphi:
+            jj -= nphi
+        pix = start + jj
+        cnt_in += 1
+        if has_mask and not usable[pix]:
+            continue
+        cnt_use += 1
+        if not accumulate:
+            continue
+        if dense and b >= 0:
+            # the default fields T, Q, U, Qr, Ur in slots 1..5: no per-field branches
+            row = acc[b]
+            row[0] += 1.0
+            row[1] += maps[0, pix]
+            row[2] += w0[k]
+            row[3] += w1[k]
+            row[4] += w2[k]
+            row[5] += w3[k]
+            continue
+        vq = 0.0
+        vu = 0.0
+        vqr = 0.0
+        vur = 0.0
+        if need_pol and b >= 0:
+            vq, vu, vqr, vur = w0[k], w1[k], w2[k], w3[k]
+        elif need_pol:
+            # at the centre ψ is undefined: (Q + iU)_patch = (Q + iU) e^{-2i angle}, Q_r = U_r = 0
+            q = maps[1, pix]
+            u = maps[2, pix]
+            vq = q * centre_rot[0] + u * centre_rot[1]
+            vu = u * centre_rot[0] - q * centre_rot[1]
+        values = (maps[0, pix] if slots[0] >= 0 else 0.0, vq, vu, vqr, vur,
+                  eb[0, pix] if slots[5] >= 0 else 0.0, eb[1, pix] if slots[6] >= 0 else 0.0)
+        if b >= 0:
+            _deposit(acc[b], slots, values)
+        else:
+            # a pixel centre at the patch centre sits on the corner of the four
+            # central bins (even nbin): it goes into all of them, keeping the symmetry
+            for by in range(c_lo, c_hi + 1):
+                for bx in range(c_lo, c_hi + 1):
+                    _deposit(acc[by * nbin + bx], slots, values)
+    return cnt_in, cnt_use
+
+
 @njit(parallel=True, cache=True, fastmath=_FASTMATH, error_model="numpy")
-def pixel_stack(theta0, phi0, angle, keep, ring_theta, ring_phi0, ring_nphi, ring_start, ring_trig, tc, ts,
-                maps, eb, usable, slots, half, nbin, sign, rcoef, nchunk, count_only, acc, n_in, n_use,
-                trim=True):
+def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half, nbin, sign, rcoef,
+                count_only, acc, n_in, n_use):
     """Accumulate field sums and pixel counts of every point into per-chunk accumulators.
 
     Parameters
@@ -220,11 +340,8 @@ def pixel_stack(theta0, phi0, angle, keep, ring_theta, ring_phi0, ring_nphi, rin
         Point positions and patch orientations (radians).
     keep : bool (npts,)
         Points to accumulate (all points are counted in ``n_in``/``n_use``).
-    ring_* : arrays (nring,)
-        HEALPix RING layout (ducc0 ``sht_info``), rings sorted by θ; ``ring_trig`` is the
-        offset of each ring's rows in ``tc``, ``ts`` (:func:`ring_tables`).
-    tc, ts : float64 (ntab,)
-        cos, sin of 2πj/nphi, j = 0..nphi−1, for every distinct nphi.
+    rings : RingLayout
+        HEALPix RING layout of the maps' Nside (:func:`ring_layout`).
     maps : float64 (3, npix)
         T, Q, U in µK.
     eb : float64 (2, npix) or (0, 0)
@@ -242,44 +359,32 @@ def pixel_stack(theta0, phi0, angle, keep, ring_theta, ring_phi0, ring_nphi, rin
     rcoef : tuple of float
         Taylor coefficients of asin(s)/s, highest order first (:func:`asin_ratio_coefficients`);
         a tuple so that each length compiles to an unrolled polynomial.
-    nchunk : int
-        Number of point chunks (one accumulator each).
     count_only : bool
         Only fill ``n_in``/``n_use`` (coverage pass).
     acc : float64 (nchunk, nbin*nbin, nslot)
-        Accumulators, added to: [..., 0] pixel counts, [..., slot] field sums.
+        Accumulators, one per chunk of points (run in parallel), added to: [..., 0] pixel
+        counts, [..., slot] field sums. With ``count_only``, shape (nchunk, 1, 1).
     n_in, n_use : int64 (npts,)
         Pixels inside each patch, and usable ones among them (overwritten).
-    trim : bool
-        Cut each ring's run of the bounding disc down to the slabs |n·x̂|, |n·ŷ| <= half,
-        which hold the square patch (~40% fewer pixels to project at the same result;
-        False is kept for the test that checks the results are identical).
     """
     npts = theta0.size
-    nring = ring_theta.size
+    nchunk = acc.shape[0]
     radius = math.sqrt(2.0) * half
     cos_r = math.cos(radius)
-    inv_dx = nbin / (2.0 * half)
-    has_mask = usable.size > 0
-    s_t, s_q, s_u, s_qr, s_ur, s_e, s_b = slots[0], slots[1], slots[2], slots[3], slots[4], slots[5], slots[6]
+    grid = (half, nbin / (2.0 * half), nbin, CENTRE_EPS * CENTRE_EPS)
+    s_q, s_u, s_qr, s_ur = slots[1], slots[2], slots[3], slots[4]
     need_pol = (s_q >= 0 or s_u >= 0 or s_qr >= 0 or s_ur >= 0) and not count_only
-    dense = s_t == 1 and s_q == 2 and s_u == 3 and s_qr == 4 and s_ur == 5 and s_e < 0 and s_b < 0 and need_pol
-    eps2 = CENTRE_EPS * CENTRE_EPS
-    twopi = 2.0 * math.pi
+    dense = (slots[0] == 1 and s_q == 2 and s_u == 3 and s_qr == 4 and s_ur == 5 and slots[5] < 0
+             and slots[6] < 0 and need_pol)
     c_hi = nbin // 2
-    c_lo = c_hi - 1 if nbin % 2 == 0 else c_hi
+    centre_bins = (c_hi - 1 if nbin % 2 == 0 else c_hi, c_hi, nbin)
     qrow = maps[1]
     urow = maps[2]
-    maxn = 0
-    for r in range(nring):
-        maxn = max(maxn, ring_nphi[r])
+    maxn = rings.nphi.max()
     for c in prange(nchunk):
         # scratch for one ring run; rows padded off multiples of 4 KiB (avoids 4K aliasing stalls)
         bidx = np.empty(maxn + 40, np.int64)
-        w0 = np.empty(maxn + 24)
-        w1 = np.empty(maxn + 56)
-        w2 = np.empty(maxn + 88)
-        w3 = np.empty(maxn + 120)
+        w = (np.empty(maxn + 24), np.empty(maxn + 56), np.empty(maxn + 88), np.empty(maxn + 120))
         lo = (npts * c) // nchunk
         hi = (npts * (c + 1)) // nchunk
         for i in range(lo, hi):
@@ -288,137 +393,41 @@ def pixel_stack(theta0, phi0, angle, keep, ring_theta, ring_phi0, ring_nphi, rin
             ct0 = math.cos(th0)
             ca = math.cos(angle[i])
             sa = math.sin(angle[i])
-            # at the centre ψ is undefined: (Q + iU)_patch = (Q + iU) e^{-2i angle}, Q_r = U_r = 0
-            c2a = ca * ca - sa * sa
-            s2a = 2.0 * ca * sa
-            accumulate = keep[i] and not count_only
+            centre_rot = (ca * ca - sa * sa, 2.0 * ca * sa)
+            mode = (usable.size > 0, keep[i] and not count_only, need_pol, dense)
             cnt_in = 0
             cnt_use = 0
-            r0 = np.searchsorted(ring_theta, th0 - radius - 1e-12)
-            r1 = np.searchsorted(ring_theta, th0 + radius + 1e-12, side="right")
-            for r in range(r0, min(r1, nring)):
-                th = ring_theta[r]
-                st = math.sin(th)
-                ct = math.cos(th)
-                nphi = ring_nphi[r]
-                dphi = twopi / nphi
-                denom = st0 * st
-                full = False
-                delta = 0.0
-                if denom < 1e-300:
-                    full = True
-                else:
-                    cmin = (cos_r - ct0 * ct) / denom
-                    if cmin <= -1.0:
-                        full = True
-                    elif cmin < 1.0:
-                        delta = math.acos(cmin)
+            r0 = np.searchsorted(rings.theta, th0 - radius - 1e-12)
+            r1 = np.searchsorted(rings.theta, th0 + radius + 1e-12, side="right")
+            for r in range(r0, min(r1, rings.theta.size)):
+                st = math.sin(rings.theta[r])
+                ct = math.cos(rings.theta[r])
+                # Δφ = φ_j − φ_point = 2πj/nphi + phase: table rows rotated by the phase
+                phase = rings.phi0[r] - phi0[i]
                 # n·e_θ(p₀) = a1 cos Δφ − a2, A = −p₀·e_θ(n) = a1 − a2 cos Δφ,
                 # n·e_φ(p₀) = st sin Δφ, B = −p₀·e_φ(n) = st0 sin Δφ
-                a1 = st * ct0
-                a2 = ct * st0
-                u_lo = -math.pi if full else -delta
-                u_hi = -u_lo
-                if trim:
-                    # X = n·x̂ = ca a1 cos Δφ + sa st sin Δφ − ca a2; Y = n·ŷ likewise
-                    x0, x1 = _slab_hull(ca * a1, sa * st, -ca * a2, half, u_hi)
-                    y0, y1 = _slab_hull(-sa * a1, ca * st, sa * a2, half, u_hi)
-                    u_lo = max(x0, y0)
-                    u_hi = min(x1, y1)
-                    if u_lo > u_hi:
-                        continue
-                    full = full and u_lo <= -math.pi and u_hi >= math.pi
-                if full:
-                    j_lo = 0
-                    count = nphi
-                else:
-                    # one pixel of margin against rounding; the exact test is per pixel
-                    j_lo = int(math.floor((phi0[i] + u_lo - dphi - ring_phi0[r]) / dphi))
-                    j_hi = int(math.ceil((phi0[i] + u_hi + dphi - ring_phi0[r]) / dphi))
-                    count = j_hi - j_lo + 1
-                    if count >= nphi:
-                        j_lo = 0
-                        count = nphi
-                jj0 = j_lo % nphi
-                # Δφ = φ_j − φ_point = 2πj/nphi + phase: table rows rotated by the phase
-                phase = ring_phi0[r] - phi0[i]
-                cph = math.cos(phase)
-                sph = math.sin(phase)
-                tab = ring_trig[r]
+                geom = (math.cos(phase), math.sin(phase), st * ct0, ct * st0, st, st0, ca, sa)
+                jj0, count = _ring_run(rings, r, phi0[i], geom, ct0, cos_r, half)
+                if count == 0:
+                    continue
+                nphi = rings.nphi[r]
                 first = min(count, nphi - jj0)
-                start = ring_start[r]
+                start = rings.start[r]
                 for seg in range(2):  # the run may wrap past the ring's last pixel
                     j_seg = jj0 if seg == 0 else 0
                     k_seg = 0 if seg == 0 else first
                     n_seg = first if seg == 0 else count - first
                     if n_seg <= 0:
                         continue
+                    t_seg = rings.trig[r] + j_seg
                     if need_pol:
-                        _project_stokes(tc, ts, tab + j_seg, k_seg, n_seg, cph, sph, a1, a2, st, st0, ca, sa, half,
-                                        inv_dx, nbin, eps2, rcoef, bidx, qrow, urow, start + j_seg, sign,
-                                        w0, w1, w2, w3)
+                        _project_stokes(rings, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx, qrow, urow,
+                                        start + j_seg, sign, w[0], w[1], w[2], w[3])
                     else:
-                        _project(tc, ts, tab + j_seg, k_seg, n_seg, cph, sph, a1, a2, st, ca, sa, half, inv_dx, nbin,
-                                 eps2, rcoef, bidx)
-                # the square cuts the ring's run in one interval: find it, then work only there
-                k_lo = 0
-                while k_lo < count and bidx[k_lo] == -1:
-                    k_lo += 1
-                k_hi = count - 1
-                while k_hi >= k_lo and bidx[k_hi] == -1:
-                    k_hi -= 1
-                if k_lo > k_hi:
-                    continue
-                for k in range(k_lo, k_hi + 1):
-                    b = bidx[k]
-                    if b == -1:
-                        continue
-                    jj = jj0 + k
-                    if jj >= nphi:
-                        jj -= nphi
-                    pix = start + jj
-                    cnt_in += 1
-                    if has_mask and not usable[pix]:
-                        continue
-                    cnt_use += 1
-                    if not accumulate:
-                        continue
-                    if dense and b >= 0:
-                        # the default fields T, Q, U, Qr, Ur in slots 1..5: no per-field branches
-                        row = acc[c, b]
-                        row[0] += 1.0
-                        row[1] += maps[0, pix]
-                        row[2] += w0[k]
-                        row[3] += w1[k]
-                        row[4] += w2[k]
-                        row[5] += w3[k]
-                        continue
-                    vt = maps[0, pix] if s_t >= 0 else 0.0
-                    ve = eb[0, pix] if s_e >= 0 else 0.0
-                    vb = eb[1, pix] if s_b >= 0 else 0.0
-                    vq = 0.0
-                    vu = 0.0
-                    vqr = 0.0
-                    vur = 0.0
-                    if need_pol:
-                        if b >= 0:
-                            vq = w0[k]
-                            vu = w1[k]
-                            vqr = w2[k]
-                            vur = w3[k]
-                        else:
-                            q = qrow[pix]
-                            u = urow[pix]
-                            vq = q * c2a + u * s2a
-                            vu = u * c2a - q * s2a
-                    if b >= 0:
-                        _deposit(acc, c, b, s_t, s_q, s_u, s_qr, s_ur, s_e, s_b, vt, vq, vu, vqr, vur, ve, vb)
-                    else:
-                        # a pixel centre at the patch centre sits on the corner of the four
-                        # central bins (even nbin): it goes into all of them, keeping the symmetry
-                        for by in range(c_lo, c_hi + 1):
-                            for bx in range(c_lo, c_hi + 1):
-                                _deposit(acc, c, by * nbin + bx, s_t, s_q, s_u, s_qr, s_ur, s_e, s_b,
-                                         vt, vq, vu, vqr, vur, ve, vb)
+                        _project(rings, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx)
+                n_r, u_r = _accumulate_run(acc[c], (jj0, count, nphi, start), bidx, w, maps, eb, usable, slots,
+                                           mode, centre_rot, centre_bins)
+                cnt_in += n_r
+                cnt_use += u_r
             n_in[i] = cnt_in
             n_use[i] = cnt_use

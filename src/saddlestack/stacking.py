@@ -42,7 +42,6 @@ Empty selections return an all-zero :class:`Stack` with ``n_points == 0`` and em
 """
 from __future__ import annotations
 
-import functools
 import json
 import logging
 import math
@@ -461,26 +460,12 @@ def _slots(fields) -> np.ndarray:
     return np.array([fields.index(f) + 1 if f in fields else -1 for f in SLOT_ORDER], np.int64)
 
 
-@functools.lru_cache(maxsize=2)
-def _ring_layout(nside: int):
-    """HEALPix RING layout and the per-ring-length trigonometric tables of the kernel."""
-    import ducc0
-
-    from ._stack_kernels import ring_tables
-
-    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
-    nphi = np.ascontiguousarray(info["nphi"], np.int64)
-    offsets, tc, ts = ring_tables(nphi)
-    return (np.ascontiguousarray(info["theta"], np.float64), np.ascontiguousarray(info["phi0"], np.float64),
-            nphi, np.ascontiguousarray(info["ringstart"], np.int64), offsets, tc, ts)
-
-
 def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_coverage, progress, nth):
     import numba
 
-    from ._stack_kernels import asin_ratio_coefficients, pixel_stack
+    from ._stack_kernels import asin_ratio_coefficients, pixel_stack, ring_layout
 
-    rings = _ring_layout(sky.nside)
+    rings = ring_layout(sky.nside)
     eb = _eb_maps(sky, fields, nth)
     mask = np.zeros(0, bool) if usable is None else np.ascontiguousarray(usable)
     slots = _slots(fields)
@@ -506,8 +491,8 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_covera
     def run(sl, count_only, acc):
         cnt_in = np.zeros(sl.stop - sl.start, np.int64)
         cnt_use = np.zeros_like(cnt_in)
-        pixel_stack(theta0[sl], phi0[sl], angle[sl], keep[sl], *rings, sky.maps, eb, mask, slots,
-                    0.5 * size, npix, float(sign), rcoef, acc.shape[0], count_only, acc, cnt_in, cnt_use, True)
+        pixel_stack(theta0[sl], phi0[sl], angle[sl], keep[sl], rings, sky.maps, eb, mask, slots,
+                    0.5 * size, npix, float(sign), rcoef, count_only, acc, cnt_in, cnt_use)
         n_in[sl] = cnt_in
         n_use[sl] = cnt_use
 
