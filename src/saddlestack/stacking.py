@@ -23,11 +23,12 @@ Polarisation
 Radial Stokes
     Q_r + iU_r = (Q + iU)_patch e^{−2iψ} = (Q + iU)(n) e^{−2iγ(n)}, times ``radial_sign``
     (:data:`RADIAL_SIGN` = +1: Q_r > 0 radial, Q_r < 0 tangential, as in the paper; −1 gives
-    the tangential-positive convention of WMAP 2011 and some Planck figures). See
-    :func:`radial_stokes`, the one place the convention is defined. ψ is undefined at
-    ϖ = 0; a sample closer than 1e-9 rad to the centre contributes Q_r = U_r = 0 (the
-    limit of their azimuthal average), so the central bins are averages of the other
-    samples and never NaN.
+    the tangential-positive convention of WMAP 2011 and some Planck figures). Both samplers
+    compute it with :func:`saddlestack.conventions.radial_rotation`, the one definition
+    (:func:`radial_stokes` is its public form). ψ is undefined at ϖ = 0; a sample closer
+    than :data:`~saddlestack.conventions.CENTRE_EPS` to the centre contributes
+    Q_r = U_r = 0 (the limit of their azimuthal average), so the central bins are averages
+    of the other samples and never NaN.
 
 Samplers
     ``"pixel"`` (default, fast): every map pixel whose centre falls in the patch is added to
@@ -52,7 +53,7 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_path
-from .conventions import CENTRE_EPS, RADIAL_SIGN, check_radial_sign, radial_stokes
+from .conventions import CENTRE_EPS, RADIAL_SIGN, check_radial_sign, radial_rotation, radial_stokes
 from .critical import CriticalPoints
 from .errors import InputError, check_choice
 from .sky import Sky, sky_fingerprint
@@ -66,7 +67,7 @@ log = logging.getLogger(__name__)
 #: Fields that can be stacked. E and B are the scalar (spin-0) E/B maps.
 FIELDS = ("T", "Q", "U", "Qr", "Ur", "E", "B")
 POL_FIELDS = ("Q", "U", "Qr", "Ur", "E", "B")
-ORIENTATIONS = ("hessian", "none", "random")
+ORIENTATIONS = ("hessian", "random", "natural")
 METHODS = ("auto", "pixel", "exact")
 
 MIN_SIZE = math.radians(0.1)
@@ -93,8 +94,9 @@ class Stack:
     n_points : int
         Number of points stacked.
     meta : dict
-        kind, oriented, orientation, size (rad), npix, method, fwhm (rad), radial_sign,
-        fields, sky fingerprint and nside, masking settings.
+        kind, orientation (and ``oriented``, True for "hessian"), size (rad), npix, method,
+        fwhm (rad), radial_sign, fields, sky fingerprint and nside, masking settings
+        (masked, min_patch_usable, n_input, n_dropped).
     """
 
     images: dict
@@ -115,12 +117,9 @@ class Stack:
                 raise InputError(f"Stack image {name!r} has shape {img.shape}, expected {shape}")
         if hits.shape != shape:
             raise InputError(f"Stack hits has shape {hits.shape}, expected {shape}")
-        object.__setattr__(self, "images", images)
-        object.__setattr__(self, "x", x)
-        object.__setattr__(self, "y", y)
-        object.__setattr__(self, "hits", hits)
-        object.__setattr__(self, "n_points", int(self.n_points))
-        object.__setattr__(self, "meta", dict(self.meta))
+        normalised = dict(images=images, x=x, y=y, hits=hits, n_points=int(self.n_points), meta=dict(self.meta))
+        for name, value in normalised.items():
+            object.__setattr__(self, name, value)
 
     def __getitem__(self, name: str) -> np.ndarray:
         try:
@@ -236,10 +235,10 @@ def _bin_centres(size: float, npix: int) -> np.ndarray:
 
 # -- public entry point --------------------------------------------------------------------------
 def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), npix: int = 80,
-          oriented: bool = True, orientation: str | None = None,
-          fields=("T", "Q", "U", "Qr", "Ur"), mask=None, method: str = "auto", oversample: int = 1,
-          rng=None, radial_sign: int = RADIAL_SIGN, min_coverage: float | None = None,
-          progress: bool = False, nthreads: int | None = None) -> Stack:
+          orientation: str | None = None, fields=("T", "Q", "U", "Qr", "Ur"), mask=None,
+          method: str = "auto", oversample: int = 1, rng=None, radial_sign: int = RADIAL_SIGN,
+          min_patch_usable: float | None = None, progress: bool = False, nthreads: int | None = None,
+          oriented: bool | None = None, min_coverage: float | None = None) -> Stack:
     """Stack sky patches (µK) around critical points, oriented or not (paper §3.1, App. A).
 
     Parameters
@@ -253,12 +252,10 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
         Full side of the square patch, radians, 0.1°..20° (default 4°).
     npix : int
         Bins per side (>= 8).
-    oriented : bool
-        Rotate each patch into the frame of its Hessian (x along λ₊, paper §3.1).
-    orientation : {"hessian", "none", "random"}, optional
-        Patch orientation: the points' ``angle`` (default when ``oriented``), the natural
-        (e_θ, e_φ) frame (default when not), or uniform random angles in [0, 2π) drawn
-        from ``rng`` (App. A).
+    orientation : {"hessian", "random", "natural"}, optional
+        Patch orientation: the frame of each point's Hessian, x along λ₊ (its ``angle``;
+        the default, paper §3.1), uniform random angles in [0, 2π) drawn from ``rng``
+        (App. A), or the natural (e_θ, e_φ) frame.
     fields : sequence of {"T", "Q", "U", "Qr", "Ur", "E", "B"}
         Fields to stack; Q, U in the patch frame, Qr, Ur radial Stokes, E, B scalar maps.
     mask : ndarray of bool (npix_map,), optional
@@ -271,12 +268,18 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
         For ``orientation="random"``.
     radial_sign : {+1, −1}
         Sign convention of Qr, Ur (:func:`radial_stokes`).
-    min_coverage : float in [0, 1], optional
-        Drop points whose patch has a smaller usable fraction (of pixels or samples).
+    min_patch_usable : float in [0, 1], optional
+        Drop points whose patch has a smaller usable fraction (of the pixels whose centres
+        fall in it, or of the samples).
     progress : bool
-        tqdm bar over chunks of points (silently off if tqdm is missing).
+        tqdm bar over chunks of points.
     nthreads : int, optional
         Threads (numba kernel and ducc0), default all cores or ``$SADDLESTACK_THREADS``.
+    oriented : bool, optional
+        Deprecated alias (one release): True is ``orientation="hessian"``, False
+        ``"natural"``. Passing it with ``orientation`` is an error.
+    min_coverage : float, optional
+        Deprecated alias (one release) of ``min_patch_usable``.
 
     Returns
     -------
@@ -297,21 +300,26 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
         raise InputError(f"oversample must be an integer in 1..16, got {oversample!r}")
     oversample = int(oversample)
     radial_sign = check_radial_sign(radial_sign)
-    orientation = _check_orientation(oriented, orientation)
-    if min_coverage is not None:
-        min_coverage = float(min_coverage)
-        if not 0.0 <= min_coverage <= 1.0:
-            raise InputError(f"min_coverage must be in [0, 1], got {min_coverage!r}")
+    if oriented is not None:
+        oriented = "hessian" if oriented else "natural"
+    orientation = _renamed(orientation, "orientation", oriented, "oriented")
+    orientation = check_choice("hessian" if orientation is None else orientation, ORIENTATIONS, "orientation")
+    min_patch_usable = _renamed(min_patch_usable, "min_patch_usable", min_coverage, "min_coverage")
+    if min_patch_usable is not None:
+        min_patch_usable = float(min_patch_usable)
+        if not 0.0 <= min_patch_usable <= 1.0:
+            raise InputError(f"min_patch_usable must be in [0, 1], got {min_patch_usable!r}")
     fingerprint = sky_fingerprint(sky)
     _check_catalogue(points, sky, fingerprint)
     usable = sky.usable(mask)
 
+    # "orientation" is the record; "oriented" (a bool) stays while plots and pipeline read it
     meta = {"kind": points.meta.get("selection"), "catalogue_field": points.meta.get("field"),
-            "oriented": orientation == "hessian", "orientation": orientation, "size": size,
+            "orientation": orientation, "oriented": orientation == "hessian", "size": size,
             "npix": npix, "method": method, "oversample": oversample if method == "exact" else 1,
             "fwhm": float(sky.fwhm), "radial_sign": radial_sign, "fields": list(fields),
             "sky": fingerprint, "nside": sky.nside, "masked": usable is not None,
-            "min_coverage": min_coverage, "n_input": len(points),
+            "min_patch_usable": min_patch_usable, "n_input": len(points),
             "radial_centre": f"samples within {CENTRE_EPS:g} rad of the centre add Qr = Ur = 0"}
     centres = _bin_centres(size, npix)
     if len(points) == 0:
@@ -323,13 +331,13 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
     nth = n_threads(nthreads)
     if method == "pixel":
         sums, hits, n_used, dropped = _pixel_sums(sky, points, angle, fields, usable, size, npix,
-                                                  radial_sign, min_coverage, progress, nth)
+                                                  radial_sign, min_patch_usable, progress, nth)
     else:
         sums, hits, n_used, dropped = _exact_sums(sky, points, angle, fields, usable, size, npix,
-                                                  oversample, radial_sign, min_coverage, progress, nth)
+                                                  oversample, radial_sign, min_patch_usable, progress, nth)
     meta["n_dropped"] = dropped
     if n_used == 0:
-        warnings.warn(f"stack: all {len(points)} points fall below min_coverage={min_coverage}; "
+        warnings.warn(f"stack: all {len(points)} points fall below min_patch_usable={min_patch_usable}; "
                       "returning an all-zero stack with n_points=0", RuntimeWarning, stacklevel=2)
         return _empty(fields, centres, meta)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -358,13 +366,10 @@ def _check_grid(size, npix):
 
 
 def _check_fields(fields, sky: Sky) -> tuple[str, ...]:
-    if isinstance(fields, str):
-        fields = (fields,)
-    fields = tuple(fields)
-    if not fields:
-        raise InputError("fields is empty; choose from " + ", ".join(FIELDS))
-    for f in fields:
-        check_choice(f, FIELDS, "field")
+    fields = (fields,) if isinstance(fields, str) else tuple(fields)
+    unknown = [f for f in fields if f not in FIELDS]
+    if unknown or not fields:
+        raise InputError(f"fields must name one or more of {', '.join(FIELDS)}; got {fields!r}")
     if len(set(fields)) != len(fields):
         raise InputError(f"fields has duplicates: {fields}")
     pol = [f for f in fields if f in POL_FIELDS]
@@ -373,15 +378,15 @@ def _check_fields(fields, sky: Sky) -> tuple[str, ...]:
     return fields
 
 
-def _check_orientation(oriented, orientation):
-    if orientation is None:
-        return "hessian" if oriented else "none"
-    check_choice(orientation, ORIENTATIONS, "orientation")
-    if oriented and orientation != "hessian":
-        raise InputError(f"orientation={orientation!r} contradicts oriented=True; pass oriented=False")
-    if not oriented and orientation == "hessian":
-        raise InputError("orientation='hessian' contradicts oriented=False")
-    return orientation
+def _renamed(value, name, old_value, old_name):
+    """``value`` of keyword ``name``, or of its deprecated alias ``old_name`` (DeprecationWarning)."""
+    if old_value is None:
+        return value
+    if value is not None:
+        raise InputError(f"pass {name}= alone: {old_name}= is its deprecated alias, not a second setting")
+    warnings.warn(f"stack({old_name}=...) is deprecated and goes in the next release; "
+                  f"pass {name}={old_value!r}", DeprecationWarning, stacklevel=3)
+    return old_value
 
 
 def _check_catalogue(points: CriticalPoints, sky: Sky, fingerprint: str) -> None:
@@ -398,7 +403,7 @@ def _check_catalogue(points: CriticalPoints, sky: Sky, fingerprint: str) -> None
 def _angles(points: CriticalPoints, orientation: str, rng) -> np.ndarray:
     if orientation == "hessian":
         return np.asarray(points.angle, np.float64)
-    if orientation == "none":
+    if orientation == "natural":
         return np.zeros(len(points))
     return np.random.default_rng(rng).uniform(0.0, 2.0 * math.pi, len(points))
 
@@ -411,22 +416,9 @@ def _empty(fields, centres, meta) -> Stack:
 
 
 def _progress(total: int, enabled: bool):
-    if enabled:
-        try:
-            from tqdm.auto import tqdm
+    from tqdm.auto import tqdm
 
-            return tqdm(total=total, unit="pt", desc="stack")
-        except ImportError:
-            pass
-    return _NoBar()
-
-
-class _NoBar:
-    def update(self, n=1):
-        pass
-
-    def close(self):
-        pass
+    return tqdm(total=total, unit="pt", desc="stack", disable=not enabled)
 
 
 def _eb_maps(sky: Sky, fields, nthreads: int) -> np.ndarray:
@@ -460,7 +452,7 @@ def _slots(fields) -> np.ndarray:
     return np.array([fields.index(f) + 1 if f in fields else -1 for f in SLOT_ORDER], np.int64)
 
 
-def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_coverage, progress, nth):
+def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable, progress, nth):
     import numba
 
     from ._stack_kernels import asin_ratio_coefficients, pixel_stack, ring_layout
@@ -471,7 +463,7 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_covera
     slots = _slots(fields)
     rcoef = asin_ratio_coefficients(math.sin(math.sqrt(0.5) * size) ** 2)
     # Points in NESTED (z-order) sequence: consecutive patches overlap, so the map pixels a
-    # thread reads stay in its cache (~10% faster than the catalogue's ring order at Nside 1024).
+    # thread reads stay in its cache (faster than the catalogue's ring order).
     import healpy as hp
 
     order = np.argsort(hp.ang2pix(sky.nside, points.theta, points.phi, nest=True), kind="stable")
@@ -499,11 +491,11 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_covera
     old_threads = numba.get_num_threads()
     numba.set_num_threads(max(1, min(nth, numba.config.NUMBA_NUM_THREADS)))
     try:
-        if min_coverage is not None:
+        if min_usable is not None:
             dummy = np.zeros((nchunk, 1, 1))
             for lo in range(0, npts, batch):
                 run(slice(lo, min(lo + batch, npts)), True, dummy)
-            keep = (n_use >= min_coverage * n_in) & (n_in > 0)
+            keep = (n_use >= min_usable * n_in) & (n_in > 0)
         acc = np.zeros((nchunk, nbin2, nslot))
         bar = _progress(npts, progress)
         try:
@@ -535,8 +527,9 @@ def _sample_offsets(size: float, npix: int, oversample: int):
 def _sample_geometry(theta0, phi0, angle, xs, ys):
     """Sky positions of patch samples and their spin-2 rotation factors.
 
-    Returns theta, phi (npts, ns), e^{-2iβ} and e^{-2iγ} (complex, npts × ns) and a
-    flag for samples at the centre.
+    Returns theta, phi (npts, ns), e^{-2iβ} (complex, npts × ns: sky to patch frame) and
+    cos 2γ, sin 2γ (npts × ns: the radial angle of each sample in its own (e_θ, e_φ)
+    frame; both 0 at the centre, where Q_r = U_r = 0).
     """
     st0, ct0 = np.sin(theta0)[:, None], np.cos(theta0)[:, None]
     sp0, cp0 = np.sin(phi0)[:, None], np.cos(phi0)[:, None]
@@ -564,15 +557,15 @@ def _sample_geometry(theta0, phi0, angle, xs, ys):
     bb = -(-p0[..., 0] * sp + p0[..., 1] * cp)
     centre = (w < CENTRE_EPS)[None, :] | (aa * aa + bb * bb < CENTRE_EPS**2)
     ab = np.where(centre, 1.0, aa - 1j * bb)
-    rot_g = ab * ab / np.abs(ab) ** 2                     # e^{-2iγ}
+    rot_g = ab * ab / np.abs(ab) ** 2                     # e^{-2iγ} = cos 2γ − i sin 2γ
     e2psi = np.where(w > 0, (xs + 1j * ys) / np.where(w > 0, w, 1.0), 1.0) ** 2  # e^{2iψ}
     rot_b = rot_g * e2psi[None, :]                         # e^{-2iβ} = e^{-2iγ} e^{2iψ}
     rot_b = np.where(centre, np.exp(-2j * angle)[:, None], rot_b)
     rot_g = np.where(centre, 0.0, rot_g)
-    return theta, phi, rot_b, rot_g
+    return theta, phi, rot_b, rot_g.real, -rot_g.imag
 
 
-def _exact_sums(sky, points, angle, fields, usable, size, npix, oversample, sign, min_coverage, progress, nth):
+def _exact_sums(sky, points, angle, fields, usable, size, npix, oversample, sign, min_usable, progress, nth):
     import ducc0
 
     xs, ys, bins = _sample_offsets(size, npix, oversample)
@@ -591,7 +584,7 @@ def _exact_sums(sky, points, angle, fields, usable, size, npix, oversample, sign
     try:
         for lo in range(0, npts, per_call):
             sl = slice(lo, min(lo + per_call, npts))
-            theta, phi, rot_b, rot_g = _sample_geometry(points.theta[sl], points.phi[sl], angle[sl], xs, ys)
+            theta, phi, rot_b, c2g, s2g = _sample_geometry(points.theta[sl], points.phi[sl], angle[sl], xs, ys)
             m = theta.shape[0]
             loc = np.stack([theta.ravel(), phi.ravel()], -1)
             if base is not None:
@@ -599,8 +592,8 @@ def _exact_sums(sky, points, angle, fields, usable, size, npix, oversample, sign
             else:
                 good = np.ones((m, ns), bool)
             keep = np.ones(m, bool)
-            if min_coverage is not None:
-                keep = good.mean(axis=1) >= min_coverage
+            if min_usable is not None:
+                keep = good.mean(axis=1) >= min_usable
             good &= keep[:, None]
             n_used += int(keep.sum())
             values = {}
@@ -612,10 +605,10 @@ def _exact_sums(sky, points, angle, fields, usable, size, npix, oversample, sign
             if need_pol:
                 qu = ducc0.sht.synthesis_general(alm=np.ascontiguousarray(sky.alm[1:3]), spin=2, lmax=lmax,
                                                  loc=loc, epsilon=_EXACT_EPSILON, nthreads=nth)
-                p = (qu[0] + 1j * qu[1]).reshape(m, ns)
-                patch = p * rot_b
-                radial = sign * p * rot_g
-                values.update(Q=patch.real, U=patch.imag, Qr=radial.real, Ur=radial.imag)
+                q, u = qu.reshape(2, m, ns)
+                patch = (q + 1j * u) * rot_b
+                qr, ur = radial_rotation(q, u, c2g, s2g, sign)
+                values.update(Q=patch.real, U=patch.imag, Qr=qr, Ur=ur)
             gflat = good.ravel()
             bidx = np.broadcast_to(bins, (m, ns)).ravel()[gflat]
             hits += np.bincount(bidx, minlength=nbin2)
