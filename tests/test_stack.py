@@ -1,17 +1,21 @@
 """Correctness tests of the stacker (saddlestack.stacking; paper §3.1-3.3, App. A).
 
-Every reference here is independent of the stacker's geometry code:
+Every reference here is independent of the stacker's geometry code (no test compares the
+kernel with itself through one of its own options):
 
 * a brute-force stacker written out below with explicit 3-vectors: sample directions
   n = cos ϖ p₀ + sin ϖ (cos ψ x̂ + sin ψ ŷ) built point by point, x̂ parallel-transported to n
-  by a Rodrigues rotation about p₀ × n (not the stacker's closed-form γ − ψ), field values
-  from ``ducc0.sht.synthesis_general`` at a tighter accuracy (exact sampler) or the map
-  pixels of ``healpy.query_disc`` (pixel sampler);
+  by a Rodrigues rotation about p₀ × n (not the stacker's closed-form γ − ψ), radial Stokes
+  parameters from the convention's public definition, ``conventions.radial_stokes`` at the
+  sample's ψ (not the stackers' γ in the sample's own frame), field values from
+  ``ducc0.sht.synthesis_general`` at a tighter accuracy (exact sampler) or the map pixels of
+  ``healpy.query_disc`` (pixel sampler), at 1° to 20°, on the poles and across the seam;
 * symmetries the stack must have whatever the implementation: invariance under a rotation
   of the whole sky and its catalogue, mirror parity (E even, B odd), the m content of
   saddle stacks (theory/profiles.py), the radial profile of an axisymmetric E or B spot
   (closed form with scipy's associated Legendre functions);
-* E and B stacked as their own fields versus the same coefficients stacked as a T map.
+* E and B stacked as their own fields versus the brute force of the scalar maps
+  synthesised from their coefficients.
 
 Tolerances are stated next to each assertion with the reason for their size.
 """
@@ -29,6 +33,7 @@ from saddlestack.critical import CriticalPoints
 from saddlestack.sky import sky_fingerprint
 from saddlestack.errors import InputError
 from saddlestack.sims import synthesize
+from saddlestack import conventions
 from saddlestack.conventions import CENTRE_EPS, RADIAL_SIGN, radial_stokes
 from saddlestack.stacking import Stack, stack
 
@@ -95,9 +100,9 @@ def patch_fields(p0, xh, n, theta, phi, x, y, t, p, sign):
     sky's T and P = Q + iU in the (e_θ, e_φ) frame of (θ, φ)."""
     beta = angle_in_frame(transported_xhat(p0, xh, n), theta, phi)
     pp = p * np.exp(-2j * beta)
-    pr = sign * pp * np.exp(-2j * np.arctan2(y, x))
-    pr = np.where(np.hypot(x, y) < CENTRE_EPS, 0.0, pr)  # documented: Qr = Ur = 0 at the centre
-    return {"T": t, "Q": pp.real, "U": pp.imag, "Qr": pr.real, "Ur": pr.imag}
+    qr, ur = radial_stokes(pp.real, pp.imag, np.arctan2(y, x), sign)
+    centre = np.hypot(x, y) < CENTRE_EPS  # documented: Qr = Ur = 0 at the centre
+    return {"T": t, "Q": pp.real, "U": pp.imag, "Qr": np.where(centre, 0.0, qr), "Ur": np.where(centre, 0.0, ur)}
 
 
 def bin_centres(size, npix):
@@ -330,13 +335,12 @@ def test_exact_sampler_matches_brute_force(sky, saddles):
     assert_stack_close(got, ref, field_rms(sky), 1e-8, what="exact vs brute force")
 
 
-@pytest.mark.parametrize("orientation", ["hessian", "none"])
+@pytest.mark.parametrize("orientation", ["hessian", "natural"])
 def test_pixel_sampler_matches_brute_force(sky, saddles, orientation):
     size, npix = 8 * DEG, 16
     angles = saddles.angle if orientation == "hessian" else np.zeros(len(saddles))
     ref, ref_hits, n_in, n_edge = brute_pixel(sky, saddles, angles, size, npix)
-    got = stack(sky, saddles, size=size, npix=npix, oriented=orientation == "hessian",
-                orientation=orientation, fields=FIELDS)
+    got = stack(sky, saddles, size=size, npix=npix, orientation=orientation, fields=FIELDS)
     if orientation == "hessian":
         # generic angles: no pixel centre on a bin edge, so exactly the same pixels per bin
         assert n_edge == 0
@@ -350,7 +354,7 @@ def assert_pixel_match(got, ref, ref_hits, n_edge, scale, what, fields=FIELDS):
     """Same pixels in the same bins, except pixel centres lying on a bin edge to rounding
     (the stacker gets x, y from an asin series, the reference from atan2), which may land
     on either side: each such pixel moves one hit between two neighbouring bins. (With
-    orientation "none", a point on a pixel centre or at φ = 0 has the pixels of its
+    orientation "natural", a point on a pixel centre or at φ = 0 has the pixels of its
     meridian on the y = 0 edge.) In the bins not touching a changed bin the means agree to
     rounding: sums of ~50 terms with phases computed two ways, ~1e-14 of the field rms;
     1e-11 is a safe bound that any wrong pixel, bin or phase exceeds by orders of magnitude."""
@@ -442,8 +446,9 @@ def test_spot_profile_matches_healpy_convention():
 @pytest.mark.parametrize("where", ["north pole", "rotated"])
 @pytest.mark.parametrize("kind", ["E", "B"])
 def test_axisymmetric_spot(kind, where):
-    """A pure E (B) spot centred on the pole or, rotated, anywhere: U_r = 0 (Q_r = 0) and the
-    other depends on ϖ only, equal to the closed form; ``radial_sign=-1`` flips both."""
+    """A pure E (B) spot centred on the pole or, rotated, anywhere, against its closed form:
+    Q_r = sign·profile(ϖ), U_r = 0 (E) or U_r = sign·profile(ϖ), Q_r = 0 (B), and in the patch
+    frame Q + iU = (Q_r + iU_r)|_{sign=+1} e^{2iψ}, for both ``radial_sign`` values."""
     if where == "north pole":
         sky = spot_sky(kind)
         theta0, phi0 = 0.0, 0.8  # e_θ, e_φ at the pole are those of the meridian φ₀
@@ -451,38 +456,43 @@ def test_axisymmetric_spot(kind, where):
         rot = (0.4, 1.1, 2.3)
         sky = spot_sky(kind, rot)
         theta0, phi0 = (float(v[0]) for v in vec2ang(euler_zyz(*rot) @ np.array([0.0, 0.0, 1.0])))
-    on, off = ("Qr", "Ur") if kind == "E" else ("Ur", "Qr")
+    phase = 1.0 if kind == "E" else 1j   # Q_r + iU_r = phase × profile (sign +1)
     amp = np.abs(spot_profile(np.linspace(0, 8 * DEG, 50))).max()
     size, npix = 10 * DEG, 20
-    for orientation, angle in (("hessian", 0.4), ("none", 0.0)):
+
+    def expected(rad, psi, sign):
+        radial = phase * spot_profile(rad)
+        patch = radial * np.exp(2j * psi)
+        return {"T": np.zeros_like(rad), "Q": patch.real, "U": patch.imag,
+                "Qr": sign * radial.real, "Ur": sign * radial.imag}
+
+    for orientation, angle in (("hessian", 0.4), ("natural", 0.0)):
         pts = make_points([theta0], [phi0], [angle])
-        kw = dict(size=size, npix=npix, oriented=orientation == "hessian", orientation=orientation)
-        # Exact sampler, one sample per bin at its centre: Q_r(x, y) = profile(ϖ). Error:
-        # ducc0's epsilon 1e-10 of the alm norm (~ the amplitude), so 1e-8 × amplitude.
-        ex = stack(sky, pts, method="exact", **kw)
-        rad = ex.radius()
-        np.testing.assert_allclose(ex[on], spot_profile(rad), atol=1e-8 * amp)
-        np.testing.assert_allclose(ex[off], 0, atol=1e-8 * amp)
-        if kind == "E":
-            assert np.all(ex["Qr"][rad < SPOT_SIGMA] < 0), "a positive E spot is ringed tangentially"
-        # Pixel sampler: every pixel's Q_r, U_r is exact (maps synthesised at the pixel
-        # centres), so U_r = 0 to rounding (1e-11: maps from a transform of amplitude ~1,
-        # ~1e-13 error) and Q_r per bin is the mean of the profile over the bin's pixels.
-        px = stack(sky, pts, **kw)
         g = pixel_patch_coords(SPOT_NSIDE, theta0, phi0, angle, size, npix)
-        b, prof = g["bin"][g["inside"]], spot_profile(g["rad"][g["inside"]])
+        b = g["bin"][g["inside"]]
         hits = np.bincount(b, minlength=npix * npix)
-        np.testing.assert_array_equal(px.hits.ravel(), hits)
-        mean = np.bincount(b, prof, minlength=npix * npix) / np.maximum(hits, 1)
-        np.testing.assert_allclose(px[on].ravel(), mean, atol=1e-11 * amp)
-        np.testing.assert_allclose(px[off], 0, atol=1e-11 * amp)
-        # the sign convention flips Q_r and U_r exactly, and nothing else
-        for method in ("pixel", "exact"):
-            plus = ex if method == "exact" else px
-            minus = stack(sky, pts, method=method, radial_sign=-1, **kw)
-            assert minus.meta["radial_sign"] == -1 and plus.meta["radial_sign"] == RADIAL_SIGN == 1
+        for sign in (1, -1):
+            kw = dict(size=size, npix=npix, orientation=orientation, radial_sign=sign)
+            # Exact sampler, one sample per bin at its centre: the closed form there. Error:
+            # ducc0's epsilon 1e-10 of the alm norm (~ the amplitude), so 1e-8 × amplitude.
+            ex = stack(sky, pts, method="exact", **kw)
+            assert ex.meta["radial_sign"] == sign
+            ref = expected(ex.radius(), ex.azimuth(), sign)
             for f in FIELDS:
-                np.testing.assert_array_equal(minus[f], -plus[f] if f in ("Qr", "Ur") else plus[f])
+                np.testing.assert_allclose(ex[f], ref[f], atol=1e-8 * amp, err_msg=f"exact {f}, sign {sign}")
+            if kind == "E":
+                assert np.all(sign * ex["Qr"][ex.radius() < SPOT_SIGMA] < 0), "a positive E spot is ringed tangentially"
+            # Pixel sampler: every pixel's values are the closed form at its centre (maps
+            # synthesised at the pixel centres, ~1e-13 of the amplitude), so each bin is the
+            # mean of the closed form over its pixels, to rounding: 1e-11 × amplitude.
+            px = stack(sky, pts, **kw)
+            assert px.meta["radial_sign"] == sign
+            np.testing.assert_array_equal(px.hits.ravel(), hits)
+            ref = expected(g["rad"][g["inside"]], np.arctan2(g["y"], g["x"])[g["inside"]], sign)
+            for f in FIELDS:
+                mean = np.bincount(b, ref[f], minlength=npix * npix) / np.maximum(hits, 1)
+                np.testing.assert_allclose(px[f].ravel(), mean, atol=1e-11 * amp, err_msg=f"pixel {f}, sign {sign}")
+    assert RADIAL_SIGN == 1
 
 
 def test_radial_stokes_function():
@@ -614,7 +624,7 @@ SPECIAL_POINTS = {  # (θ, φ): the poles, within a pixel of them, and on / acro
 
 
 @pytest.mark.parametrize("npix", [12, 9])
-@pytest.mark.parametrize("orientation", ["hessian", "none"])
+@pytest.mark.parametrize("orientation", ["hessian", "natural"])
 def test_poles_and_seam(sky, orientation, npix):
     """Each special point alone, both samplers, against the brute force. npix = 9 puts a
     sample (exact) at the patch centre, the pole itself for the polar points."""
@@ -623,7 +633,7 @@ def test_poles_and_seam(sky, orientation, npix):
     for name, (th, ph) in SPECIAL_POINTS.items():
         pts = make_points([th], [ph], [0.9])
         angles = pts.angle if orientation == "hessian" else np.zeros(1)
-        kw = dict(size=size, npix=npix, oriented=orientation == "hessian", orientation=orientation, fields=FIELDS)
+        kw = dict(size=size, npix=npix, orientation=orientation, fields=FIELDS)
         # Tolerances as in the brute-force tests above (one point: ducc0's epsilon
         # 1e-10 is not averaged down, still 100× below 1e-8).
         ref, ref_hits = brute_exact(sky, pts, angles, size, npix)
@@ -716,12 +726,13 @@ def test_mask_pixel_sampler(sky, masked_case):
     assert coverage[30] == 0 and 0.2 < coverage[31] < 0.8 and 0.2 < coverage[32] < 0.8
     for min_cov in (0.5, 0.85):
         keep = coverage >= min_cov
-        got = stack(sky, pts, size=size, npix=npix, mask=usable, min_coverage=min_cov)
+        got = stack(sky, pts, size=size, npix=npix, mask=usable, min_patch_usable=min_cov)
+        assert got.meta["min_patch_usable"] == min_cov
         assert got.n_points == keep.sum() and got.meta["n_dropped"] == (~keep).sum() >= 1
         kept = make_points(pts.theta[keep], pts.phi[keep], pts.angle[keep])
         ref_k, hits_k, _, _ = brute_pixel(sky, kept, kept.angle, size, npix, usable=usable)
         np.testing.assert_array_equal(got.hits, hits_k)
-        assert_stack_close(got, ref_k, field_rms(sky), 1e-11, what=f"min_coverage={min_cov}")
+        assert_stack_close(got, ref_k, field_rms(sky), 1e-11, what=f"min_patch_usable={min_cov}")
 
 
 def _coverage(sky, pts, size, npix, usable):
@@ -738,14 +749,14 @@ def test_mask_exact_sampler(sky, masked_case):
     got = stack(sky, pts, size=size, npix=npix, method="exact", oversample=2, mask=usable)
     np.testing.assert_array_equal(got.hits, ref_hits)
     assert_stack_close(got, ref, field_rms(sky), 1e-8, what="masked exact stack")
-    # the fully masked patch has coverage 0: dropped by any min_coverage > 0
-    got = stack(sky, pts, size=size, npix=npix, method="exact", oversample=2, mask=usable, min_coverage=0.01)
+    # the fully masked patch has coverage 0: dropped by any min_patch_usable > 0
+    got = stack(sky, pts, size=size, npix=npix, method="exact", oversample=2, mask=usable, min_patch_usable=0.01)
     assert got.meta["n_dropped"] >= 1 and got.n_points == len(pts) - got.meta["n_dropped"]
     # all points dropped: a warning and an empty stack, not an error
     hole = make_points([1.0], [2.0], [0.0])
     for method in ("pixel", "exact"):
-        with pytest.warns(RuntimeWarning, match="min_coverage"):
-            empty = stack(sky, hole, size=size, npix=npix, method=method, mask=usable, min_coverage=0.5)
+        with pytest.warns(RuntimeWarning, match="min_patch_usable"):
+            empty = stack(sky, hole, size=size, npix=npix, method=method, mask=usable, min_patch_usable=0.5)
         assert empty.n_points == 0 and empty.meta["n_dropped"] == 1 and not empty.hits.any()
 
 
@@ -775,15 +786,19 @@ BAD_INPUT = {
     "Q on a T-only sky": (lambda s, p, t: stack(t, _strip(p), fields=("T", "Q")), "polarisation"),
     "E on a T-only sky": (lambda s, p, t: stack(t, _strip(p), fields=("E",)), "polarisation"),
     "mask of wrong size": (lambda s, p, t: stack(s, p, mask=np.ones(12 * 64**2, bool)), "mask"),
-    "oriented with random": (lambda s, p, t: stack(s, p, oriented=True, orientation="random"), "contradicts"),
-    "not oriented with hessian": (lambda s, p, t: stack(s, p, oriented=False, orientation="hessian"),
-                                  "contradicts"),
-    "unknown orientation": (lambda s, p, t: stack(s, p, oriented=False, orientation="north"), "orientation"),
+    "oriented with orientation": (lambda s, p, t: stack(s, p, oriented=False, orientation="random"),
+                                  "orientation=.*oriented="),
+    "oriented with the same orientation": (lambda s, p, t: stack(s, p, oriented=True, orientation="hessian"),
+                                           "orientation=.*oriented="),
+    "unknown orientation": (lambda s, p, t: stack(s, p, orientation="north"), "orientation"),
+    "the old name none": (lambda s, p, t: stack(s, p, orientation="none"), "orientation"),
     "exact without alm": (lambda s, p, t: stack(dataclasses.replace(s, alm=None), p, method="exact"), "alm"),
     "unknown method": (lambda s, p, t: stack(s, p, method="nearest"), "method"),
     "oversample 0": (lambda s, p, t: stack(s, p, method="exact", oversample=0), "oversample"),
     "radial_sign 0": (lambda s, p, t: stack(s, p, radial_sign=0), "radial_sign"),
-    "min_coverage > 1": (lambda s, p, t: stack(s, p, min_coverage=1.5), "min_coverage"),
+    "min_patch_usable > 1": (lambda s, p, t: stack(s, p, min_patch_usable=1.5), "min_patch_usable"),
+    "min_coverage with min_patch_usable": (lambda s, p, t: stack(s, p, min_coverage=0.5, min_patch_usable=0.5),
+                                           "min_patch_usable=.*min_coverage="),
     "maps instead of a Sky": (lambda s, p, t: stack(s.maps, p), "Sky"),
     "array instead of points": (lambda s, p, t: stack(s, p.theta), "CriticalPoints"),
 }
@@ -817,7 +832,7 @@ def test_empty_selection_warns_and_returns_zeros(sky, saddles, method):
 
 # -- 9. the Stack object: I/O, indexing, grid, random orientations ---------------------------------
 def test_save_load_round_trip(sky, saddles, tmp_path):
-    st = stack(sky, saddles[:20], size=6 * DEG, npix=12, fields=FIELDS + ("E", "B"), min_coverage=0.5)
+    st = stack(sky, saddles[:20], size=6 * DEG, npix=12, fields=FIELDS + ("E", "B"), min_patch_usable=0.5)
     path = tmp_path / "stack.fits"
     st.save(path)
     back = Stack.load(path)
@@ -847,23 +862,53 @@ def test_stack_indexing_and_grid(sky, saddles):
         assert c[0] == pytest.approx(-2.25 * DEG) and c[-1] == pytest.approx(2.25 * DEG)
     np.testing.assert_allclose(st.radius(), np.hypot(st.x[None, :], st.y[:, None]))
     assert st.azimuth()[5, 9] == pytest.approx(np.arctan2(st.y[5], st.x[9]))
-    assert st.meta["kind"] == "saddle" and st.meta["oriented"] and st.meta["orientation"] == "hessian"
+    assert st.meta["kind"] == "saddle" and st.meta["orientation"] == "hessian"
 
 
-def test_orientation_defaults(sky, saddles):
-    """oriented=True (default) means the Hessian angles, oriented=False the (e_θ, e_φ) frame."""
+def test_orientations(sky, saddles):
+    """orientation="hessian" (the default) uses the points' angles, "natural" the (e_θ, e_φ)
+    frame; the deprecated oriented=True/False means the same, with a DeprecationWarning."""
     pts = saddles[:30]
     kw = dict(size=6 * DEG, npix=12)
-    for oriented, name, angles in ((True, "hessian", pts.angle), (False, "none", np.zeros(len(pts)))):
-        got = stack(sky, pts, oriented=oriented, **kw)
-        assert got.meta["orientation"] == name and got.meta["oriented"] == oriented
+    for orientation, angles in (("hessian", pts.angle), ("natural", np.zeros(len(pts)))):
+        given = {} if orientation == "hessian" else dict(orientation=orientation)
+        got = stack(sky, pts, **given, **kw)
+        assert got.meta["orientation"] == orientation
+        assert got.meta["oriented"] == (orientation == "hessian")  # read by plots and pipeline
         ref, ref_hits, _, n_edge = brute_pixel(sky, pts, angles, 6 * DEG, 12)
-        assert_pixel_match(got, ref, ref_hits, n_edge, field_rms(sky), f"oriented={oriented}")
+        assert_pixel_match(got, ref, ref_hits, n_edge, field_rms(sky), f"orientation={orientation}")
+        with pytest.deprecated_call(match="orientation="):
+            old = stack(sky, pts, oriented=orientation == "hessian", **kw)
+        assert old.meta["orientation"] == orientation
+        assert_pixel_match(old, ref, ref_hits, n_edge, field_rms(sky), f"oriented={orientation == 'hessian'}")
+
+
+@pytest.mark.parametrize("method", ["pixel", "exact"])
+def test_progress_bar(sky, saddles, capsys, method):
+    """progress=True draws a tqdm bar (on stderr) and the stack is unchanged in kind: the
+    brute force still matches (tolerances of the brute-force tests above)."""
+    pts = saddles[:30]
+    got = stack(sky, pts, size=6 * DEG, npix=12, method=method, progress=True)
+    assert "stack" in capsys.readouterr().err
+    if method == "pixel":
+        ref, ref_hits, _, n_edge = brute_pixel(sky, pts, pts.angle, 6 * DEG, 12)
+        assert_pixel_match(got, ref, ref_hits, n_edge, field_rms(sky), "pixel, progress bar")
+    else:
+        ref, ref_hits = brute_exact(sky, pts, pts.angle, 6 * DEG, 12)
+        np.testing.assert_array_equal(got.hits, ref_hits)
+        assert_stack_close(got, ref, field_rms(sky), 1e-8, what="exact, progress bar")
+
+
+def test_min_coverage_is_a_deprecated_alias(sky, masked_case):
+    usable, pts = masked_case
+    with pytest.deprecated_call(match="min_patch_usable="):
+        got = stack(sky, pts, size=8 * DEG, npix=16, mask=usable, min_coverage=0.85)
+    assert got.meta["min_patch_usable"] == 0.85 and got.meta["n_dropped"] >= 1
 
 
 def test_random_orientation(sky, saddles):
     pts = saddles[:30]
-    kw = dict(size=6 * DEG, npix=12, oriented=False, orientation="random")
+    kw = dict(size=6 * DEG, npix=12, orientation="random")
     a = stack(sky, pts, rng=5, **kw)
     b = stack(sky, pts, rng=np.random.default_rng(5), **kw)
     c = stack(sky, pts, rng=6, **kw)
@@ -879,24 +924,31 @@ def test_random_orientation(sky, saddles):
 
 # -- 10. E and B fields -----------------------------------------------------------------------------
 @pytest.mark.parametrize("method", ["pixel", "exact"])
-def test_e_and_b_fields_are_their_alm_stacked_as_t(sky, saddles, method):
-    """Stacking "E" ("B") equals stacking T of a sky whose T coefficients are the E (B) ones:
-    the same scalar map, reached through the T route."""
+def test_e_and_b_fields_match_brute_force_of_their_maps(sky, saddles, method):
+    """Stacking "E" ("B") is the brute-force stack of the scalar map synthesised from the E (B)
+    coefficients (put in the T slot of a sky, which the brute force reads as T)."""
     pts = saddles[:40]
-    kw = dict(size=6 * DEG, npix=12, method=method)
-    got = stack(sky, pts, fields=("E", "B", "T"), **kw)
-    scale = field_rms(sky)
+    size, npix = 6 * DEG, 12
+    got = stack(sky, pts, size=size, npix=npix, method=method, fields=("E", "B", "T"))
     for name, row in (("E", 1), ("B", 2)):
         alm = np.zeros_like(sky.alm)
         alm[0] = sky.alm[row]
         as_t = ss.Sky(maps=synthesize(alm, NSIDE), fwhm=sky.fwhm, alm=alm)
-        ref = stack(as_t, _strip(pts), fields=("T",), **kw)
-        np.testing.assert_array_equal(got.hits, ref.hits)
-        # the same synthesis of the same coefficients, binned the same way: rounding only
-        rms = as_t.T.std()  # the scalar map's own rms (lensing B is ~100× below E)
-        np.testing.assert_allclose(got[name], ref["T"], rtol=0, atol=1e-12 * rms)
-        assert np.abs(got[name]).max() > 0.05 * rms
-    assert np.abs(got["E"] - got["T"]).max() > 0.05 * scale["T"]  # E is not T
+        scale = {"T": as_t.T.std()}  # the scalar map's own rms (lensing B is ~100× below E)
+        mine = {"T": got[name]}
+        if method == "exact":
+            ref, ref_hits = brute_exact(as_t, pts, pts.angle, size, npix, fields=("T",))
+            np.testing.assert_array_equal(got.hits, ref_hits)
+            # as in test_exact_sampler_matches_brute_force: ducc0's epsilon 1e-10 against 1e-12
+            assert_stack_close(mine, ref, scale, 1e-8, fields=("T",), what=f"exact {name}")
+        else:
+            ref, ref_hits, _, n_edge = brute_pixel(as_t, pts, pts.angle, size, npix, fields=("T",))
+            assert n_edge == 0  # generic Hessian angles
+            np.testing.assert_array_equal(got.hits, ref_hits)
+            # the same pixels of a map synthesised the same way: rounding only (see assert_pixel_match)
+            assert_stack_close(mine, ref, scale, 1e-11, fields=("T",), what=f"pixel {name}")
+        assert np.abs(got[name]).max() > 0.05 * scale["T"]
+    assert np.abs(got["E"] - got["T"]).max() > 0.05 * field_rms(sky)["T"]  # E is not T
 
 
 def test_e_without_alm_uses_map_analysis(sky, saddles):
@@ -913,37 +965,67 @@ def test_e_without_alm_uses_map_analysis(sky, saddles):
     assert np.abs(with_alm["E"]).max() > 0.2 * field_rms(sky)["E"]
 
 
-@pytest.mark.parametrize("size_deg", [1.0, 4.0, 20.0])
-def test_ring_trimming_changes_nothing(sky, size_deg):
-    # The kernel cuts each ring's run down to the slabs |n.x|, |n.y| <= half before projecting
-    # it; the per-pixel test is unchanged, so with and without the cut the same pixels reach
-    # the accumulators in the same order: the sums must be bitwise identical. Points include
-    # both poles, the phi = 0 seam and all orientations.
-    import importlib
-
-    stack_mod = importlib.import_module("saddlestack.stacking")
-    from saddlestack._stack_kernels import asin_ratio_coefficients, pixel_stack
-
-    rng = np.random.default_rng(11)
-    n = 300
+def awkward_points(n=300, seed=11):
+    """Random points plus the cases a ring walk can get wrong: on and within a pixel of the
+    poles (a 20° patch holds whole rings there), on and beside the φ = 0 / 2π seam, and
+    orientations along and between the axes (the slabs |n·x̂|, |n·ŷ| <= half that cut each
+    ring's run are then parallel or diagonal to the rings)."""
+    rng = np.random.default_rng(seed)
     theta = np.arccos(rng.uniform(-1, 1, n))
     theta[:6] = [0.0, 1e-3, 0.02, np.pi, np.pi - 2e-3, np.pi - 0.05]
     phi = rng.uniform(0, 2 * np.pi, n)
-    phi[6:12] = [0.0, 1e-9, 2 * np.pi - 1e-9, 0.5 * np.pi, np.pi, 1.5 * np.pi]
+    phi[6:12] = [0.0, 1e-9, 2 * np.pi - 1e-9, 0.5 * np.pi + 1e-3, np.pi - 1e-3, 1.5 * np.pi + 2e-3]
     angle = rng.uniform(-np.pi, np.pi, n)
-    angle[12:16] = [0.0, 0.25 * np.pi, 0.5 * np.pi, -0.25 * np.pi]
-    size, npix = np.radians(size_deg), 40
-    rings = stack_mod._ring_layout(sky.nside)
-    fields = ["T", "Q", "U", "Qr", "Ur"]
-    slots = stack_mod._slots(fields)
-    rcoef = asin_ratio_coefficients(math.sin(math.sqrt(0.5) * size) ** 2)
-    out = []
-    for trim in (False, True):
-        acc = np.zeros((1, npix * npix, len(fields) + 1))
-        n_in, n_use = np.zeros(n, np.int64), np.zeros(n, np.int64)
-        pixel_stack(theta, phi, angle, np.ones(n, bool), *rings, sky.maps, np.zeros((0, 0)), np.zeros(0, bool), slots,
-                    0.5 * size, npix, 1.0, rcoef, 1, False, acc, n_in, n_use, trim)
-        out.append((acc, n_in))
-    assert out[0][1].min() > 0
-    assert np.array_equal(out[0][1], out[1][1])
-    assert np.array_equal(out[0][0], out[1][0])
+    angle[:4] = angle[12:16] = [0.0, 0.25 * np.pi, 0.5 * np.pi, -0.25 * np.pi]
+    return make_points(theta, phi, angle)
+
+
+@pytest.mark.parametrize("size_deg", [1.0, 4.0, 20.0])
+def test_pixel_sampler_brute_force_sizes_poles_seam(sky, size_deg):
+    """Pixel sampler against the brute force at the smallest, default and largest patch
+    sizes, on the poles, the seam and axis-aligned orientations (:func:`awkward_points`):
+    the same pixels in the same bins, and the same means to rounding (1e-11, see
+    :func:`assert_pixel_match`). A ring run cut too short loses pixels (hits differ); one
+    cut in the wrong place loses or misplaces them."""
+    pts = awkward_points()
+    size, npix = size_deg * DEG, 40
+    ref, ref_hits, n_in, n_edge = brute_pixel(sky, pts, pts.angle, size, npix)
+    got = stack(sky, pts, size=size, npix=npix)
+    assert n_in.min() > 0 and n_edge == 0
+    assert got.hits.sum() == n_in.sum()
+    np.testing.assert_array_equal(got.hits, ref_hits)
+    assert_stack_close(got, ref, field_rms(sky), 1e-11, what=f"pixel vs brute force, {size_deg} deg")
+
+
+@pytest.mark.parametrize("fields", [FIELDS, ("Ur", "T", "Qr")])
+@pytest.mark.parametrize("sign", [1, -1])
+def test_radial_stokes_of_both_samplers_follow_the_convention(sky, sign, fields):
+    """Q_r, U_r of both samplers equal :func:`conventions.radial_stokes` applied by the brute
+    force to its own patch-frame Q, U at each sample's ψ, for both signs and for both paths
+    of the pixel kernel (the default fields, and any other set). The kernel and the exact
+    sampler compile or call :func:`conventions.radial_rotation` itself, not a copy."""
+    from saddlestack import _stack_kernels
+
+    assert _stack_kernels._radial_rotation.py_func is conventions.radial_rotation
+    pts = awkward_points(60, seed=4)
+    size, npix = 6 * DEG, 13
+    ref, ref_hits, _, n_edge = brute_pixel(sky, pts, pts.angle, size, npix, sign=sign, fields=fields)
+    got = stack(sky, pts, size=size, npix=npix, radial_sign=sign, fields=fields)
+    assert n_edge == 0 and got.meta["radial_sign"] == sign
+    np.testing.assert_array_equal(got.hits, ref_hits)
+    assert_stack_close(got, ref, field_rms(sky), 1e-11, fields=fields, what=f"pixel, sign {sign}")
+    ref, ref_hits = brute_exact(sky, pts, pts.angle, size, npix, sign=sign, fields=fields)
+    got = stack(sky, pts, size=size, npix=npix, radial_sign=sign, fields=fields, method="exact")
+    np.testing.assert_array_equal(got.hits, ref_hits)
+    # as in test_exact_sampler_matches_brute_force: ducc0's epsilon 1e-10 against 1e-12
+    assert_stack_close(got, ref, field_rms(sky), 1e-8, fields=fields, what=f"exact, sign {sign}")
+
+
+def test_module_and_function_names():
+    """saddlestack.stacking is the module, ss.stack its function (no name shadows a module)."""
+    import importlib
+    import types
+
+    module = importlib.import_module("saddlestack.stacking")
+    assert isinstance(module, types.ModuleType) and module.stack is ss.stack and module.Stack is ss.Stack
+    assert callable(ss.stack) and not isinstance(ss.stack, types.ModuleType)
