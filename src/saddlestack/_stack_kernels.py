@@ -250,12 +250,12 @@ def _ring_run(rings, r, phi, geom, ct0, cos_r, half):
 
 
 @njit(cache=True, inline="always")
-def _deposit(row, slots, values):
-    """One sample into one bin's accumulator row: its hit, and each stacked field into its slot."""
-    row[0] += 1.0
+def _deposit(acc, b, slots, values):
+    """One sample into bin b of ``acc``: its hit, and each stacked field into its slot."""
+    acc[b, 0] += 1.0
     for f in range(len(values)):
         if slots[f] >= 0:
-            row[slots[f]] += values[f]
+            acc[b, slots[f]] += values[f]
 
 
 @njit(cache=True, inline="always")
@@ -296,13 +296,13 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
             continue
         if dense and b >= 0:
             # the default fields T, Q, U, Qr, Ur in slots 1..5: no per-field branches
-            row = acc[b]
-            row[0] += 1.0
-            row[1] += maps[0, pix]
-            row[2] += w0[k]
-            row[3] += w1[k]
-            row[4] += w2[k]
-            row[5] += w3[k]
+            # (element by element: a row view here would cost a reference count per pixel)
+            acc[b, 0] += 1.0
+            acc[b, 1] += maps[0, pix]
+            acc[b, 2] += w0[k]
+            acc[b, 3] += w1[k]
+            acc[b, 4] += w2[k]
+            acc[b, 5] += w3[k]
             continue
         vq = 0.0
         vu = 0.0
@@ -319,13 +319,13 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
         values = (maps[0, pix] if slots[0] >= 0 else 0.0, vq, vu, vqr, vur,
                   eb[0, pix] if slots[5] >= 0 else 0.0, eb[1, pix] if slots[6] >= 0 else 0.0)
         if b >= 0:
-            _deposit(acc[b], slots, values)
+            _deposit(acc, b, slots, values)
         else:
             # a pixel centre at the patch centre sits on the corner of the four
             # central bins (even nbin): it goes into all of them, keeping the symmetry
             for by in range(c_lo, c_hi + 1):
                 for bx in range(c_lo, c_hi + 1):
-                    _deposit(acc[by * nbin + bx], slots, values)
+                    _deposit(acc, by * nbin + bx, slots, values)
     return cnt_in, cnt_use
 
 
