@@ -53,7 +53,12 @@ _radial_rotation = njit(inline="always")(radial_rotation)
 
 
 class RingLayout(NamedTuple):
-    """HEALPix RING layout of one Nside, rings sorted by θ, and the kernel's trigonometric tables."""
+    """HEALPix RING layout of one Nside, rings sorted by θ, and the kernel's trigonometric tables.
+
+    :func:`pixel_stack` takes it as a plain ``tuple(layout)``: numba's cache index would
+    otherwise pickle this class, and a stale cache from another version of the module
+    would then fail to load instead of being recompiled.
+    """
 
     theta: np.ndarray   #: float64 (nring,): colatitude of each ring, radians
     phi0: np.ndarray    #: float64 (nring,): longitude of each ring's first pixel, radians
@@ -102,11 +107,11 @@ def asin_ratio_coefficients(s2_max: float, tol: float = 1e-17) -> tuple:
 
 # -- projection of one ring run -------------------------------------------------------------------
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy", inline="always")
-def _frame(rings, t, geom):
+def _frame(tc, ts, t, geom):
     """cos Δφ, sin Δφ of table row t and the pixel's X = n·x̂, Y = n·ŷ (``geom``: see :func:`pixel_stack`)."""
     cph, sph, a1, a2, st, _, ca, sa = geom
-    cj = rings.cos[t]
-    sj = rings.sin[t]
+    cj = tc[t]
+    sj = ts[t]
     cd = cj * cph - sj * sph     # cos Δφ
     sd = sj * cph + cj * sph     # sin Δφ
     ne_t = a1 * cd - a2          # n·e_θ(p₀)
@@ -135,15 +140,15 @@ def _bin(xx, yy, grid, rcoef):
 
 
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
-def _project(rings, t0, k0, n, geom, grid, rcoef, bidx):
+def _project(tc, ts, t0, k0, n, geom, grid, rcoef, bidx):
     """Branch-free (SIMD) pass over ``n`` pixels of one ring (table rows t0.., outputs k0..): bins."""
     for k in range(n):
-        _, _, xx, yy = _frame(rings, t0 + k, geom)
+        _, _, xx, yy = _frame(tc, ts, t0 + k, geom)
         bidx[k0 + k] = _bin(xx, yy, grid, rcoef)
 
 
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
-def _project_stokes(rings, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, sign, w0, w1, w2, w3):
+def _project_stokes(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, sign, w0, w1, w2, w3):
     """:func:`_project` plus the rotated Stokes parameters, in one pass (polarised stacks).
 
     For ``n`` contiguous pixels of one ring (table rows t0.., map pixels p0.., outputs k0..):
@@ -152,7 +157,7 @@ def _project_stokes(rings, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, s
     outputs (not one 2-D array) let LLVM vectorise the loop."""
     a1, a2, st0 = geom[2], geom[3], geom[5]
     for k in range(n):
-        cd, sd, xx, yy = _frame(rings, t0 + k, geom)
+        cd, sd, xx, yy = _frame(tc, ts, t0 + k, geom)
         bidx[k0 + k] = _bin(xx, yy, grid, rcoef)
         aa = a1 - a2 * cd            # A = −p₀·e_θ(n)
         bb = st0 * sd                # B = −p₀·e_φ(n)
@@ -210,22 +215,21 @@ def _slab_hull(pc, qc, rc, h, delta):
 
 
 @njit(cache=True, inline="always")
-def _ring_run(rings, r, phi, geom, ct0, cos_r, half):
-    """First pixel (index along ring r) and length of the run that can hold patch pixels; length 0: none.
+def _ring_run(theta_r, phi0_r, nphi, phi, geom, ct0, cos_r, half):
+    """First pixel (index along the ring at θ_r, φ₀_r) and length of the run that can hold patch pixels; length 0: none.
 
     The bounding disc (cos ϖ >= ``cos_r``) meets the ring in |Δφ| <= δ; the slabs
     |n·x̂|, |n·ŷ| <= half cut that down (:func:`_slab_hull`). One pixel of margin each side
     against rounding: the exact test is per pixel.
     """
     _, _, a1, a2, st, st0, ca, sa = geom
-    nphi = rings.nphi[r]
     denom = st0 * st
     full = False
     delta = 0.0
     if denom < 1e-300:
         full = True
     else:
-        cmin = (cos_r - ct0 * math.cos(rings.theta[r])) / denom
+        cmin = (cos_r - ct0 * math.cos(theta_r)) / denom
         if cmin <= -1.0:
             full = True
         elif cmin < 1.0:
@@ -241,8 +245,8 @@ def _ring_run(rings, r, phi, geom, ct0, cos_r, half):
     if full and u_lo <= -math.pi and u_hi >= math.pi:
         return 0, nphi
     dphi = 2.0 * math.pi / nphi
-    j_lo = int(math.floor((phi + u_lo - dphi - rings.phi0[r]) / dphi))
-    j_hi = int(math.ceil((phi + u_hi + dphi - rings.phi0[r]) / dphi))
+    j_lo = int(math.floor((phi + u_lo - dphi - phi0_r) / dphi))
+    j_hi = int(math.ceil((phi + u_hi + dphi - phi0_r) / dphi))
     count = j_hi - j_lo + 1
     if count >= nphi:
         return 0, nphi
@@ -340,8 +344,8 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
         Point positions and patch orientations (radians).
     keep : bool (npts,)
         Points to accumulate (all points are counted in ``n_in``/``n_use``).
-    rings : RingLayout
-        HEALPix RING layout of the maps' Nside (:func:`ring_layout`).
+    rings : tuple
+        ``tuple(ring_layout(nside))``: the :class:`RingLayout` of the maps' Nside.
     maps : float64 (3, npix)
         T, Q, U in µK.
     eb : float64 (2, npix) or (0, 0)
@@ -380,7 +384,8 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
     centre_bins = (c_hi - 1 if nbin % 2 == 0 else c_hi, c_hi, nbin)
     qrow = maps[1]
     urow = maps[2]
-    maxn = rings.nphi.max()
+    ring_theta, ring_phi0, ring_nphi, ring_start, ring_trig, tc, ts = rings
+    maxn = ring_nphi.max()
     for c in prange(nchunk):
         # scratch for one ring run; rows padded off multiples of 4 KiB (avoids 4K aliasing stalls)
         bidx = np.empty(maxn + 40, np.int64)
@@ -397,34 +402,34 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
             mode = (usable.size > 0, keep[i] and not count_only, need_pol, dense)
             cnt_in = 0
             cnt_use = 0
-            r0 = np.searchsorted(rings.theta, th0 - radius - 1e-12)
-            r1 = np.searchsorted(rings.theta, th0 + radius + 1e-12, side="right")
-            for r in range(r0, min(r1, rings.theta.size)):
-                st = math.sin(rings.theta[r])
-                ct = math.cos(rings.theta[r])
+            r0 = np.searchsorted(ring_theta, th0 - radius - 1e-12)
+            r1 = np.searchsorted(ring_theta, th0 + radius + 1e-12, side="right")
+            for r in range(r0, min(r1, ring_theta.size)):
+                st = math.sin(ring_theta[r])
+                ct = math.cos(ring_theta[r])
                 # Δφ = φ_j − φ_point = 2πj/nphi + phase: table rows rotated by the phase
-                phase = rings.phi0[r] - phi0[i]
+                phase = ring_phi0[r] - phi0[i]
                 # n·e_θ(p₀) = a1 cos Δφ − a2, A = −p₀·e_θ(n) = a1 − a2 cos Δφ,
                 # n·e_φ(p₀) = st sin Δφ, B = −p₀·e_φ(n) = st0 sin Δφ
                 geom = (math.cos(phase), math.sin(phase), st * ct0, ct * st0, st, st0, ca, sa)
-                jj0, count = _ring_run(rings, r, phi0[i], geom, ct0, cos_r, half)
+                nphi = ring_nphi[r]
+                jj0, count = _ring_run(ring_theta[r], ring_phi0[r], nphi, phi0[i], geom, ct0, cos_r, half)
                 if count == 0:
                     continue
-                nphi = rings.nphi[r]
                 first = min(count, nphi - jj0)
-                start = rings.start[r]
+                start = ring_start[r]
                 for seg in range(2):  # the run may wrap past the ring's last pixel
                     j_seg = jj0 if seg == 0 else 0
                     k_seg = 0 if seg == 0 else first
                     n_seg = first if seg == 0 else count - first
                     if n_seg <= 0:
                         continue
-                    t_seg = rings.trig[r] + j_seg
+                    t_seg = ring_trig[r] + j_seg
                     if need_pol:
-                        _project_stokes(rings, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx, qrow, urow,
+                        _project_stokes(tc, ts, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx, qrow, urow,
                                         start + j_seg, sign, w[0], w[1], w[2], w[3])
                     else:
-                        _project(rings, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx)
+                        _project(tc, ts, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx)
                 n_r, u_r = _accumulate_run(acc[c], (jj0, count, nphi, start), bidx, w, maps, eb, usable, slots,
                                            mode, centre_rot, centre_bins)
                 cnt_in += n_r

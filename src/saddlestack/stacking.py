@@ -457,7 +457,7 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
 
     from ._stack_kernels import asin_ratio_coefficients, pixel_stack, ring_layout
 
-    rings = ring_layout(sky.nside)
+    rings = tuple(ring_layout(sky.nside))  # a plain tuple for the kernel (see RingLayout)
     eb = _eb_maps(sky, fields, nth)
     mask = np.zeros(0, bool) if usable is None else np.ascontiguousarray(usable)
     slots = _slots(fields)
