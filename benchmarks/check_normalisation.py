@@ -166,7 +166,7 @@ def main():
             if name not in cats:
                 continue
             mx = cats[name].select("max")
-            do(f"hot {name}", only(mx, mx.value > 0, "max"), oriented=False, orientation="random", rng=seed)
+            do(f"hot {name}", only(mx, mx.value > 0, "max"), orientation="random", rng=seed)
 
         if models is None:
             t = time.perf_counter()
@@ -175,10 +175,10 @@ def main():
             for flat in (True, False):
                 tag = "flat" if flat else "curved"
                 models["saddle", tag] = binned_model(spec, x, args.oversample, flat=flat, **kw)
-                models["max", tag] = binned_model(spec, x, args.oversample, kind="max", oriented=False,
+                models["max", tag] = binned_model(spec, x, args.oversample, kind="max",
                                                   nu_min=0.0, flat=flat, **kw)
             models["saddle", "centre"] = model_stack(spec, x, x, fields=FIELDS, **kw)
-            models["max", "centre"] = model_stack(spec, x, x, fields=FIELDS, kind="max", oriented=False,
+            models["max", "centre"] = model_stack(spec, x, x, fields=FIELDS, kind="max",
                                                   nu_min=0.0, **kw)
             radius = np.hypot(x[None, :], x[:, None])
             hot_disc = radius < math.radians(args.hot_radius)

@@ -153,7 +153,7 @@ def test_not_fitted_amplitudes_are_null_with_a_reason():
 
 
 def test_failure_during_the_run_leaves_complete_files_and_a_marker(tmp_path, capsys, monkeypatch):
-    stacking_module = importlib.import_module("saddlestack.stack")
+    stacking_module = importlib.import_module("saddlestack.stacking")
 
     def broken(*args, **kwargs):
         raise RuntimeError("disk on fire")

@@ -494,7 +494,7 @@ def simulated_stacks(scalar_spectra):
     pts = ss.find_critical_points(sky).select("saddle")
     kw = dict(size=math.radians(10), npix=40)
     return (ss.stack(sky, pts, **kw),
-            ss.stack(sky, pts, oriented=False, orientation="random", rng=5, **kw))
+            ss.stack(sky, pts, orientation="random", rng=5, **kw))
 
 
 @pytest.mark.parametrize("name,present", [("T", {-2, 2}), ("QrUr", {-2, 2}), ("QU", {0, 4})])

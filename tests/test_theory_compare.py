@@ -140,12 +140,8 @@ STACK_FIELDS = ("T", "Q", "U", "Qr", "Ur")
 
 
 def random_stack(sky, points, **kw):
-    """``ss.stack`` with random patch orientations. Issue 9 makes ``orientation="random"`` the
-    one keyword (``oriented=`` deprecated); before it, it needs ``oriented=False`` too."""
-    try:
-        return ss.stack(sky, points, orientation="random", **kw)
-    except ss.InputError:  # orientation='random' contradicts the old default oriented=True
-        return ss.stack(sky, points, oriented=False, orientation="random", **kw)
+    """``ss.stack`` with random patch orientations."""
+    return ss.stack(sky, points, orientation="random", **kw)
 
 
 @pytest.fixture(scope="module")

@@ -113,12 +113,8 @@ def rotation_angle(images, model):
 
 
 def random_stack(sky, points, **kw):
-    """``ss.stack`` with random patch orientations. Issue 9 makes ``orientation="random"`` the
-    one keyword (``oriented=`` deprecated); before it, it needs ``oriented=False`` too."""
-    try:
-        return ss.stack(sky, points, orientation="random", **kw)
-    except ss.InputError:  # orientation='random' contradicts the old default oriented=True
-        return ss.stack(sky, points, oriented=False, orientation="random", **kw)
+    """``ss.stack`` with random patch orientations."""
+    return ss.stack(sky, points, orientation="random", **kw)
 
 
 def region_stacks(stacker, sky, points, **kw):

@@ -742,7 +742,7 @@ def simulate_vectors(task) -> np.ndarray:
     for kind in task["kinds"]:
         sel, orientation = _SIM_KINDS[kind]
         st = stack(sky, points.select(sel), size=task["size"], npix=task["npix"], fields=("Qr", "Ur"),
-                   oriented=orientation == "hessian", orientation=orientation, rng=orient_rng)
+                   orientation=orientation, rng=orient_rng)
         out.append(compress(st, n_bins=task["n_bins"], r_max=task["r_max"]))
     return np.concatenate(out)
 

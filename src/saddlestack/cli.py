@@ -249,7 +249,7 @@ def _stack(args) -> int:
     from .critical import CriticalPoints
     from .io import inspect_sky_file, read_mask, read_sky
     from .pipeline import check_patch
-    from .stack import stack
+    from .stacking import stack
 
     info = inspect_sky_file(args.sky)
     _checked(check_patch, size=args.size_deg / DEG, npix=args.npix, nside=info.nside)
@@ -261,9 +261,8 @@ def _stack(args) -> int:
         points = points.select(args.kind)
     mask = read_mask(args.mask, sky.nside) if args.mask else None
     fields = tuple(f.strip() for f in args.fields.split(",") if f.strip())
-    result = stack(sky, points, size=args.size_deg / DEG, npix=args.npix, oriented=not args.unoriented,
-                   orientation="random" if args.unoriented else None, rng=args.seed, fields=fields,
-                   method=args.method, mask=mask, min_coverage=args.min_patch_usable,
+    result = stack(sky, points, size=args.size_deg / DEG, npix=args.npix, orientation="random" if args.unoriented else "hessian", rng=args.seed, fields=fields,
+                   method=args.method, mask=mask, min_patch_usable=args.min_patch_usable,
                    radial_sign=-1 if args.tangential_positive else 1, progress=_progress(args))
     result.save(args.out)
     print(f"wrote {args.out}: {result!r}")
@@ -498,7 +497,7 @@ def _birefringence(args) -> int:
     from .pipeline import check_patch, check_simulation
     from .sims import simulate_sky
     from .spectra import camb_spectra, default_lmax
-    from .stack import stack
+    from .stacking import stack
 
     if args.sky is not None and (args.nside is not None or args.seed is not None):
         raise InputError(f"--sky {args.sky}: --nside and --seed describe a simulation and cannot be used with a sky file")
@@ -551,7 +550,7 @@ def _birefringence(args) -> int:
     common = dict(size=size, npix=args.npix, fields=("Qr", "Ur"))
 
     def unoriented(pts):
-        return stack(sky, pts, oriented=False, orientation="random", rng=rng, **common)
+        return stack(sky, pts, orientation="random", rng=rng, **common)
 
     saddles = points.select("saddle")
     stacks = {"saddle": stack(sky, saddles, **common), "max": unoriented(points.select("max")),

@@ -35,7 +35,6 @@ from __future__ import annotations
 import concurrent.futures as cf
 import dataclasses
 import hashlib
-import inspect
 import json
 import logging
 import math
@@ -238,7 +237,7 @@ class StackTask:
         """The sky of ``seed`` (a SeedSequence, or an int root) and its stacks, kind -> Stack."""
         from .critical import find_critical_points
         from .sims import simulate_sky
-        from .stack import stack
+        from .stacking import stack
 
         seed = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
         sky_seed, orient_seed = (_child(seed, k) for k in range(2))
@@ -250,8 +249,6 @@ class StackTask:
             kw = {}
             if kind != "saddle":
                 kw = dict(orientation="random", rng=np.random.default_rng(_child(orient_seed, k)))
-                if "oriented" in inspect.signature(stack).parameters:  # before the orientation= rename
-                    kw["oriented"] = False
             stacks[kind] = stack(sky, points.select(kind), size=self.size, npix=self.npix, fields=self.fields, **kw)
         return sky, stacks
 
@@ -678,7 +675,7 @@ class EnsembleResult:
 
     def mean_stack(self, kind: str):
         """Mean stack of ``kind`` over simulations, as a :class:`saddlestack.Stack`."""
-        from .stack import Stack
+        from .stacking import Stack
 
         if kind not in self.kinds:
             raise InputError(f"kind {kind!r} is not in this ensemble; it has {', '.join(self.kinds)}")

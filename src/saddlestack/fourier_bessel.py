@@ -10,7 +10,7 @@ x_mn the n-th positive zero of J_m, and P_nm = ∫_0^s ∫_0^{2π} f Ψ*_nm r dr
 Conventions
     Images are ``img[iy, ix]`` on uniform bin-centre vectors ``x`` (axis 1) and ``y``
     (axis 0) in radians; r = hypot(x, y), φ = atan2(y, x) (from the x-axis towards y), as
-    in :mod:`saddlestack.stack`. Q + iU and Q_r + iU_r are passed as ONE complex image
+    in :mod:`saddlestack.stacking`. Q + iU and Q_r + iU_r are passed as ONE complex image
     each, as the paper does; T (or Q, U alone) as a real image.
 Negative m
     J_{−m} = (−1)^m J_m and x_{−m,n} = x_{|m|,n}, so Ψ_{n,−m} = (−1)^m conj(Ψ_nm). The paper's

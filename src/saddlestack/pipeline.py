@@ -25,7 +25,7 @@ from .errors import InputError, check_choice
 from .io import SkyFileInfo, inspect_sky_file
 from .sky import Sky
 from .spectra import default_lmax
-from .stack import MAX_NPIX, MAX_SIZE, MIN_NPIX, MIN_SIZE
+from .stacking import MAX_NPIX, MAX_SIZE, MIN_NPIX, MIN_SIZE
 
 __all__ = ["RunConfig", "ConfigError", "run_pipeline", "sky_summary", "check_simulation", "check_patch", "LIMITS"]
 
@@ -376,7 +376,7 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer) -> dict:
     from .hessian import derivatives
     from .plots import plot_stack
     from .theory import SPOT_THRESHOLDS
-    from .stack import stack
+    from .stacking import stack
 
     sky, spec = _get_sky(config, out, timer)
     lmax, lmax_why = config.band_limit()
@@ -404,7 +404,7 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer) -> dict:
             pts = hot_cold.select(kind)
             cut = SPOT_THRESHOLDS[kind]
             keep = (pts.nu >= cut.get("nu_min", -np.inf)) & (pts.nu <= cut.get("nu_max", np.inf))
-            stacks[kind] = stack(sky, pts[keep], size=size, npix=config.npix, fields=fields, oriented=False,
+            stacks[kind] = stack(sky, pts[keep], size=size, npix=config.npix, fields=fields,
                                  orientation="random", rng=config.seed, progress=config.progress)
     figures = []
     with timer("write_stacks_and_figures"):

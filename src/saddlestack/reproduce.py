@@ -208,7 +208,7 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
     from .report import Figure, Section, Table, fmt, write_page
     from .sims import simulate_sky
     from .spectra import camb_spectra, default_lmax
-    from .stack import stack
+    from .stacking import stack
     from .theory import SPOT_THRESHOLDS, compare_stack, point_counts, profile_biases
 
     if planck is not None and not Path(planck).is_file():
@@ -320,7 +320,7 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
             cut = SPOT_THRESHOLDS[kind]
             p = scalar["neighbour"].select(kind)
             keep = (p.nu >= cut.get("nu_min", -np.inf)) & (p.nu <= cut.get("nu_max", np.inf))
-            spots[label] = stack(sky, p[keep], size=size4, npix=cfg.npix, fields=FIELDS, oriented=False,
+            spots[label] = stack(sky, p[keep], size=size4, npix=cfg.npix, fields=FIELDS,
                                  orientation="random", rng=cfg.seed, progress=progress)
             save_stack(spots[label], f"stack-{kind}-scalar.fits")
             spot_fits[kind] = _fit_summary(compare_stack(spots[label], spectra["scalar"], sky, **cut))
@@ -373,7 +373,7 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
             rng = np.random.default_rng(cfg.seed)
 
             def unoriented(p):
-                return stack(bsky, p, oriented=False, orientation="random", rng=rng, **common)
+                return stack(bsky, p, orientation="random", rng=rng, **common)
 
             sad = stack(bsky, bpts.select("saddle"), **common)
             fits = {"saddles": bf.fit_alpha(sad, spec, noise=cfg.pol_noise),
