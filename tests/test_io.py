@@ -10,12 +10,12 @@ from astropy.io import fits
 
 import saddlestack as ss
 from saddlestack.errors import InputError
-from saddlestack.io import (PIXEL_WEIGHTS_ENV, PLANCK_NATIVE_FWHM, read_planck, read_planck_halfdiff, read_points,
+from saddlestack.io import (PLANCK_NATIVE_FWHM, read_planck, read_planck_halfdiff, read_points,
                             read_sky, read_stack, write_points, write_sky, write_stack)
 from saddlestack.sky import Sky
 
 NSIDE = 64
-LMAX = 2 * NSIDE  # map2alm (iter=3) is accurate for a sky band-limited at 2*nside
+LMAX = 2 * NSIDE  # band-limited well below 2.5 nside, where the analysis is exact to its tolerance
 NPIX = 12 * NSIDE**2
 ARCMIN = np.radians(1 / 60)
 
@@ -402,17 +402,19 @@ def test_read_planck_resmooth_matches_direct_synthesis(pr3):
     sky = read_planck(pr3["path"], fwhm=fwhm, lmax=LMAX)
     target = beamed(pr3["alm"], fwhm)
     ref = hp.alm2map(target, NSIDE, lmax=LMAX, pol=True)
-    # Measured with this seed (healpy 1.20, iter=3, no pixel weights): max|alm - target| /
-    # max|target| = 3.6e-7 (T), 6.8e-7 (E), 1.5e-6 (B) and max|map - ref| / rms(ref) = 3.2e-5 (T),
-    # 1.5e-4 (Q), 2.4e-4 (U). That is the quadrature residual of map2alm at lmax = 2*nside: the
-    # same pipeline on float64 maps gives the same numbers to 1e-9, so the float32 storage does
-    # not matter. Tolerances sit 3-4x above it (5e-6, 1e-3) and still fail for real mistakes:
-    # forgetting to divide by the native beam (1.6e-4 on alm, 3e-3 on maps), the T beam applied
-    # to E/B (2.7e-5 on alm), a 31' target (3.8e-4), a 4.9' native beam (6.2e-6).
+    # Measured with this seed (sims.analyse: ducc0 pseudo_analysis to 1e-10, 12 iterations):
+    # max|alm - target| / max|target| = 2.1e-9 (T), 9.5e-10 (E), 2.3e-9 (B) and max|map - ref| /
+    # rms(ref) = 1.0e-7 (T), 1.3e-7 (Q, U): the float32 storage of the file (its pixel residual is
+    # 2e-8 rms). healpy map2alm (iter=3) gave 3.6e-7..1.5e-6 and 3e-5..2.4e-4 here. Tolerances sit
+    # ~5x above (1e-8, 1e-6) and fail for real mistakes: forgetting to divide by the native beam
+    # (1.6e-4 on alm, 3e-3 on maps), the T beam applied to E/B (2.7e-5 on alm), a 31' target
+    # (3.8e-4), a 4.9' native beam (6.2e-6).
     alm_err = np.abs(sky.alm - target).max(axis=1) / np.abs(target).max(axis=1)
-    assert np.all(alm_err < 5e-6), alm_err
+    assert np.all(alm_err < 1e-8), alm_err
     map_err = np.abs(sky.maps - ref).max(axis=1) / ref.std(axis=1)
-    assert np.all(map_err < 1e-3), map_err
+    assert np.all(map_err < 1e-6), map_err
+    analysis = sky.meta["analysis"]
+    assert analysis["converged"] and max(analysis["residual"].values()) < 1e-6  # float32 rounding, 2e-8
     assert sky.fwhm == fwhm and sky.lmax == LMAX
     assert sky.meta["fwhm_arcmin"] == pytest.approx(30) and sky.meta["smoothed"] is True
     assert sky.meta["native_fwhm_arcmin"] == pytest.approx(5) and sky.meta["lmax"] == LMAX
@@ -420,33 +422,9 @@ def test_read_planck_resmooth_matches_direct_synthesis(pr3):
 
 
 def test_read_planck_default_lmax(pr3):
+    # 2.5 nside: the highest band limit at which the least-squares analysis is well conditioned
     sky = read_planck(pr3["path"], fwhm=PLANCK_NATIVE_FWHM)
-    assert sky.lmax == 3 * NSIDE - 1
-
-
-def test_pixel_weights_only_from_the_named_directory(pr3, tmp_path, monkeypatch):
-    """Pixel weights come from $SADDLESTACK_PIXEL_WEIGHTS_DIR through healpy's public datapath=;
-    without the file nothing is fetched and map2alm runs with iterations alone."""
-    calls = []
-    real = hp.map2alm
-
-    def spy(*args, **kwargs):
-        calls.append(dict(kwargs))
-        plain = {k: v for k, v in kwargs.items() if k not in ("use_pixel_weights", "datapath")}
-        return real(*args, **plain)  # the empty stand-in file is never opened
-
-    monkeypatch.setattr(hp, "map2alm", spy)
-    monkeypatch.delenv(PIXEL_WEIGHTS_ENV, raising=False)
-    assert read_planck(pr3["path"], fwhm=PLANCK_NATIVE_FWHM, lmax=LMAX).meta["map2alm"] == "iter=3"
-    monkeypatch.setenv(PIXEL_WEIGHTS_ENV, str(tmp_path))
-    assert read_planck(pr3["path"], fwhm=PLANCK_NATIVE_FWHM, lmax=LMAX).meta["map2alm"] == "iter=3"
-    assert not any("use_pixel_weights" in c for c in calls)
-    weights = tmp_path / "full_weights" / f"healpix_full_weights_nside_{NSIDE:04d}.fits"
-    weights.parent.mkdir()
-    weights.write_bytes(b"")  # only its presence matters to the routing checked here
-    sky = read_planck(pr3["path"], fwhm=PLANCK_NATIVE_FWHM, lmax=LMAX)
-    assert sky.meta["map2alm"] == "pixel weights, iter=3"
-    assert calls[-1]["use_pixel_weights"] is True and calls[-1]["datapath"] == str(tmp_path)
+    assert sky.lmax == int(2.5 * NSIDE)
 
 
 def test_halfdiff_is_half_the_difference(pr3, tmp_path):

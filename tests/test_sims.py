@@ -162,3 +162,27 @@ def test_bad_simulation_input(kwargs, match, scalar_spectra):
 def test_bad_spectra_type():
     with pytest.raises(ss.InputError, match="Spectra"):
         ss.simulate_sky(np.ones((4, 100)), 32, fwhm=FWHM)
+
+
+def test_analyse_recovers_band_limited_alm(scalar_spectra, caplog):
+    """sims.analyse inverts synthesize: a sky band-limited at 2.5 nside, whose a_lm are known,
+    comes back to the LSMR tolerance; healpy map2alm (iter=3), the old path, is compared."""
+    nside = 32
+    lmax = int(ss.sims.ANALYSIS_LMAX_PER_NSIDE * nside)  # 80
+    sky = ss.simulate_sky(scalar_spectra, nside, fwhm=np.radians(1.0), rng=7, lmax=lmax)
+    alm, info = ss.sims.analyse(sky.maps, lmax)
+    err = np.abs(alm - sky.alm).max(axis=1) / np.abs(sky.alm).max(axis=1)
+    # Measured: 5e-11, 5e-12, 2e-10 (T, E, B) for epsilon 1e-10; healpy's map2alm (iter=3) gives
+    # 8e-5, 1.4e-4, 9.5e-4 here. 1e-8 leaves room for other thread orders and is 1e4x below healpy.
+    assert np.all(err < 1e-8), err
+    assert info["converged"] and max(info["residual"].values()) < 1e-8, info
+    healpy_err = np.abs(hp.map2alm(sky.maps, lmax=lmax, iter=3, pol=True) - sky.alm).max(axis=1)
+    assert np.all(healpy_err / np.abs(sky.alm).max(axis=1) > 10 * err)
+    t_alm, t_info = ss.sims.analyse(sky.maps[0], lmax)  # one spin-0 map
+    np.testing.assert_allclose(t_alm, alm[0], rtol=0, atol=1e-8 * np.abs(alm[0]).max())
+    assert set(t_info["residual"]) == {"T"}
+    with caplog.at_level("WARNING", logger="saddlestack.sims"):
+        ss.sims.analyse(sky.maps[0], 3 * nside - 1, maxiter=5)
+    assert "ill determined" in caplog.text and "did not reach" in caplog.text
+    with pytest.raises(ss.InputError, match="lmax must be an integer in 0..95"):
+        ss.sims.analyse(sky.maps, 96)

@@ -47,10 +47,12 @@ from astropy.io import fits
 from ._atomic import atomic_path
 from .conventions import POLARIZATION_CONVENTION, POLARIZATION_CONVENTIONS
 from .errors import InputError, bad_pixels, check_finite_maps, check_fwhm, check_nside, nside_from_npix
+from .sims import ANALYSIS_LMAX_PER_NSIDE
 from .sky import Sky, package_version
 
 __all__ = ["write_sky", "read_sky", "read_planck", "read_planck_halfdiff", "read_mask", "write_points",
-           "read_points", "write_stack", "read_stack", "PLANCK_NATIVE_FWHM", "PIXEL_WEIGHTS_ENV"]
+           "read_points", "write_stack", "read_stack", "PLANCK_NATIVE_FWHM", "inspect_map_file", "MapFileInfo",
+           "unit_warning"]
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +69,7 @@ _COLUMNS = {
 # Multiplicative factor to µK for each accepted unit (normalised: lower case, no spaces).
 _UNITS = {"k_cmb": 1e6, "kcmb": 1e6, "k": 1e6, "mk_cmb": 1e3, "mkcmb": 1e3, "mk": 1e3}
 _UNITS.update({f"{u}{s}": 1.0 for u in ("uk", "µk", "μk", "muk") for s in ("_cmb", "cmb", "")})
+_PRODUCT = re.compile(r"^COM_CMB_IQU-(?P<method>.+?)_\d+_R(?P<release>\d+\.\d+)_(?P<split>.+)$")
 _CORRUPT = ("truncated", "corrupt", "multiple of 2880")
 _ALM_PARTS = ("T_REAL", "T_IMAG", "E_REAL", "E_IMAG", "B_REAL", "B_IMAG")
 
@@ -171,6 +174,85 @@ def inspect_sky_file(path) -> SkyFileInfo:
                        has_alm=has_alm, lmax=lmax)
 
 
+@dataclass(frozen=True)
+class MapFileInfo:
+    """What the header of a Planck/healpy map file says (:func:`inspect_map_file`), no data read."""
+
+    path: str
+    nside: int
+    nested: bool
+    has_pol: bool
+    columns: dict  # Stokes key (I_STOKES, Q_STOKES, U_STOKES) -> the file's column name
+    units: dict  # column name -> TUNIT as written ("" when missing)
+    has_field_mask: bool  # TMASK and PMASK columns
+    product: str | None  # e.g. "smica/full" for a Planck PR3 file name, else None
+
+
+def inspect_map_file(path, *, nest: bool | None = None, unit: str | None = None, mask=None) -> MapFileInfo:
+    """Check from its headers that :func:`read_planck` can read ``path`` (and ``mask``).
+
+    Raises InputError naming the problem before any map is loaded: a missing file, not FITS,
+    no I_STOKES column (or Q without U), a table that is not 12·nside², a missing or unknown
+    ORDERING (unless ``nest`` says it), an unknown or contradicting unit, an unknown
+    POLCCONV, or a ``mask`` file of another Nside.
+    """
+    path = Path(path)
+    with _open_fits(path, "map file") as hdul:
+        hdr, cols = _table(hdul, 1, path)
+        nside = _nside(hdr, cols, path)
+        file_nest = _ordering(hdr, nest, path, hint="pass the ordering (nest=True/False)")
+        names = {key: _find_column(cols, key, path, required=key == "I_STOKES") for key in _COLUMNS}
+        has_pol = names["Q_STOKES"] is not None or names["U_STOKES"] is not None
+        if has_pol:
+            names = {key: _find_column(cols, key, path) for key in _COLUMNS}
+        units = {}
+        for name in (n for n in names.values() if n is not None):
+            col_unit = cols[name].unit or ""
+            if col_unit.strip() or unit is not None:
+                _unit_factor(col_unit, unit, name, path)  # raises on an unknown or contradicting unit
+            units[name] = col_unit.strip()
+        upper = {n.upper() for n in cols.names}
+        _polcconv(hdr, path)
+    if mask is not None and (isinstance(mask, (str, Path)) or hasattr(mask, "__fspath__")):
+        mpath = Path(mask)
+        with _open_fits(mpath, "mask file") as hdul:
+            mhdr, mcols = _table(hdul, 1, mpath)
+            mnside = _nside(mhdr, mcols, mpath)
+            _ordering(mhdr, None, mpath, hint="read it yourself and pass a RING boolean array")
+        if mnside != nside:
+            raise InputError(f"mask file {mpath} has Nside {mnside} but the map {path} has Nside {nside}; "
+                             "regrade the mask first")
+    stem = path.name.split(".fits")[0]
+    match = _PRODUCT.match(stem)
+    return MapFileInfo(path=str(path), nside=nside, nested=file_nest, has_pol=has_pol,
+                       columns={k: v for k, v in names.items() if v is not None}, units=units,
+                       has_field_mask={"TMASK", "PMASK"} <= upper,
+                       product=f"{match['method']}/{match['split']}" if match else None)
+
+
+#: rms of CMB temperature maps, µK: about 30 (degree beams) to 300 (with foreground residuals).
+CMB_T_RMS_RANGE = (20.0, 1000.0)
+
+
+def unit_warning(t_rms: float, unit_label: str = "uK_CMB") -> str | None:
+    """A sentence saying which unit a T map of rms ``t_rms`` (µK, as read) looks like, if not µK.
+
+    A CMB temperature map has an rms in :data:`CMB_T_RMS_RANGE` µK. If the rms is outside but
+    a factor 10³ or 10⁶ brings it inside, the map is probably in mK or K (or labelled so wrongly);
+    None when it looks right (or matches no unit).
+    """
+    lo, hi = CMB_T_RMS_RANGE
+    if not math.isfinite(t_rms) or t_rms <= 0 or lo <= t_rms <= hi:
+        return None
+    for factor, name in ((1e3, "mK_CMB"), (1e6, "K_CMB"), (1e-3, "nK (or K_CMB labelled µK)"),
+                         (1e-6, "µK labelled K_CMB")):
+        if lo <= t_rms * factor <= hi:
+            return (f"the T map has rms {t_rms:.3g} µK read as {unit_label}; a CMB map has {lo:g}-{hi:g} µK, "
+                    f"so it looks like {name} (rms {t_rms * factor:.3g} µK after ×{factor:g}); "
+                    "give the right unit (--unit / unit=)")
+    return None
+
+
 def read_planck(path, *, fwhm: float | None = None, field_mask: bool = True, nest: bool | None = None,
                 mask=None, lmax: int | None = None, native_fwhm: float = PLANCK_NATIVE_FWHM,
                 unit: str | None = None) -> Sky:
@@ -198,7 +280,9 @@ def read_planck(path, *, fwhm: float | None = None, field_mask: bool = True, nes
         Extra mask, True = usable: a HEALPix FITS file (first column, ordering from its
         header) or a RING array of the same Nside. Combined with the field mask by AND.
     lmax : int, optional
-        Band limit of the re-smoothing (default 3*nside - 1); only with ``fwhm``.
+        Band limit of the re-smoothing (default ``floor(2.5 nside)``, the highest at which the
+        analysis is well conditioned, :data:`saddlestack.sims.ANALYSIS_LMAX_PER_NSIDE`); only
+        with ``fwhm``. ``meta['analysis']`` records the analysis (iterations, residual).
     native_fwhm : float
         Beam FWHM of the file, radians (5 arcmin for Planck PR3 CMB maps).
     unit : str, optional
@@ -404,11 +488,18 @@ def _finish(raw: _Raw, *, mask, fwhm, lmax, native) -> Sky:
         check_finite_maps(maps, usable, what=what)  # raises unless every bad pixel is masked
         maps = np.where(bad, 0.0, maps)
     meta["n_bad_pixels_filled"] = int(bad.sum())
+    good = ~bad if usable is None else usable & ~bad
+    t_rms = float(np.sqrt(np.mean(maps[0][good] ** 2))) if good.any() else math.nan
+    label = next(iter(meta.get("units", {}).values()), "uK_CMB").split(" -> ")[0]
+    warning = unit_warning(t_rms, label)
+    if warning:
+        log.warning("%s: %s", meta["source"], warning)
+        meta["unit_warning"] = warning
     alm = None
     if fwhm is not None:
-        lmax = 3 * nside - 1 if lmax is None else lmax
-        maps, alm, method = _resmooth(maps, fwhm, native, lmax)
-        meta.update(lmax=lmax, map2alm=method)
+        lmax = int(ANALYSIS_LMAX_PER_NSIDE * nside) if lmax is None else lmax
+        maps, alm, analysis = _resmooth(maps, fwhm, native, lmax)
+        meta.update(lmax=lmax, analysis=analysis)
     meta.update(fwhm_arcmin=(native if fwhm is None else fwhm) / _ARCMIN, smoothed=fwhm is not None)
     return Sky(maps=maps, fwhm=native if fwhm is None else fwhm, mask=usable, alm=alm, meta=meta)
 
@@ -453,43 +544,19 @@ def _user_mask(mask, nside):
 
 
 def _resmooth(maps, fwhm, native, lmax):
-    """Re-beam µK T,Q,U maps from ``native`` to ``fwhm`` (radians) up to ``lmax``."""
-    alm, method = _map2alm(maps, lmax)
+    """Re-beam µK T,Q,U maps from ``native`` to ``fwhm`` (radians) up to ``lmax``.
+
+    The a_ℓm come from :func:`saddlestack.sims.analyse` (iterative least squares to 1e-10);
+    returns the maps, the a_ℓm and the analysis record (method, iterations, residual).
+    """
+    from .sims import analyse, synthesize
+
+    alm, info = analyse(maps, lmax)
     ratio = hp.gauss_beam(fwhm, lmax=lmax, pol=True) / hp.gauss_beam(native, lmax=lmax, pol=True)
     for i in range(3):  # columns of gauss_beam(pol=True): T, E, B, TE
         alm[i] = hp.almxfl(alm[i], ratio[:, i])
     nside = hp.npix2nside(maps.shape[1])
-    return hp.alm2map(alm, nside, lmax=lmax, pol=True), alm, method
-
-
-#: Environment variable naming a directory with healpy's pixel-weight files
-#: (``full_weights/healpix_full_weights_nside_XXXX.fits``, as in a healpy-data checkout).
-PIXEL_WEIGHTS_ENV = "SADDLESTACK_PIXEL_WEIGHTS_DIR"
-
-
-def _map2alm(maps, lmax):
-    """healpy map2alm (pol=True, iter=3), with pixel weights when ``$SADDLESTACK_PIXEL_WEIGHTS_DIR`` has them.
-
-    The weights go through healpy's public ``datapath=``; without them nothing is downloaded.
-    """
-    nside = hp.npix2nside(maps.shape[1])
-    datapath = _pixel_weights_dir(nside)
-    if datapath is not None:
-        alm = hp.map2alm(maps, lmax=lmax, iter=3, pol=True, use_pixel_weights=True, datapath=datapath)
-        return alm, "pixel weights, iter=3"
-    return hp.map2alm(maps, lmax=lmax, iter=3, pol=True), "iter=3"
-
-
-def _pixel_weights_dir(nside) -> str | None:
-    """The directory of ``$SADDLESTACK_PIXEL_WEIGHTS_DIR`` if it holds the weights of ``nside``."""
-    datapath = os.environ.get(PIXEL_WEIGHTS_ENV)
-    if not datapath:
-        return None
-    name = Path(datapath) / "full_weights" / f"healpix_full_weights_nside_{nside:04d}.fits"
-    if not name.is_file():
-        log.info("no pixel weights for nside %d in $%s (%s); using iter=3", nside, PIXEL_WEIGHTS_ENV, name)
-        return None
-    return datapath
+    return synthesize(alm, nside), alm, info
 
 
 # -- FITS helpers ------------------------------------------------------------------------------
@@ -681,7 +748,7 @@ def _load_map_file(path: Path, *, nest, field_mask, unit) -> _Raw:
         maps = hp.reorder(maps, n2r=True)
         fmask = None if fmask is None else hp.reorder(fmask, n2r=True)
     stem = path.name.split(".fits")[0]
-    product = re.match(r"^COM_CMB_IQU-(?P<method>.+?)_\d+_R(?P<release>\d+\.\d+)_(?P<split>.+)$", stem)
+    product = _PRODUCT.match(stem)
     meta = {"source": str(path.resolve()), "product": stem, "nside": nside,
             "ordering_in": "NESTED" if file_nest else "RING", "has_pol": has_pol,
             "polcconv_in": convention, "polcconv": POLARIZATION_CONVENTION,

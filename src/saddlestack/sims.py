@@ -13,12 +13,12 @@ import math
 import healpy as hp
 import numpy as np
 
-from .errors import InputError, check_fwhm, check_nonnegative, check_nside, lmax_of_alm
+from .errors import InputError, check_fwhm, check_nonnegative, check_nside, lmax_of_alm, nside_from_npix
 from .sky import Sky, package_version
 from .spectra import Spectra, beam_window
 from .threads import n_threads
 
-__all__ = ["simulate_sky", "synthesize", "rotate_eb"]
+__all__ = ["simulate_sky", "synthesize", "analyse", "rotate_eb", "ANALYSIS_LMAX_PER_NSIDE", "ANALYSIS_EPSILON"]
 
 log = logging.getLogger(__name__)
 ARCMIN = math.pi / (180 * 60)
@@ -92,6 +92,87 @@ def synthesize(alm: np.ndarray, nside: int, *, nthreads: int | None = None) -> n
     elif alm.shape[0] != 1:
         raise InputError(f"alm must have 1 (T) or 3 (T, E, B) rows, got {alm.shape[0]}")
     return maps[0] if single else maps
+
+
+#: Highest band limit, in units of nside, at which the least-squares analysis of a HEALPix map is well
+#: conditioned: band-limited maps come back to 1e-10 up to 2.5 nside, but to only 0.7-2.5 % at
+#: 2.75-3 nside (tests/test_sims.py::test_analyse_recovers_band_limited_alm; healpy map2alm with
+#: 3 iterations: 5e-2 at 3 nside - 1, 1e-5 at 2.5 nside).
+ANALYSIS_LMAX_PER_NSIDE = 2.5
+#: Relative tolerance of the iterative analysis (LSMR stopping criterion).
+ANALYSIS_EPSILON = 1e-10
+
+
+def analyse(maps: np.ndarray, lmax: int | None = None, *, epsilon: float = ANALYSIS_EPSILON, maxiter: int = 100,
+            nthreads: int | None = None) -> tuple[np.ndarray, dict]:
+    """Harmonic coefficients (µK) of HEALPix RING maps by iterative least squares (ducc0).
+
+    The inverse of :func:`synthesize`: ``ducc0.sht.pseudo_analysis`` (LSMR) finds the a_ℓm
+    minimising the pixel residual |map − Y a|², spin 0 for T and spin 2 for (Q, U) → (E, B).
+    A map band-limited at ``lmax`` ≤ :data:`ANALYSIS_LMAX_PER_NSIDE` · nside comes back to the
+    relative tolerance ``epsilon``; above that the problem is ill conditioned (a warning is
+    logged), and a map with power above ``lmax`` keeps that power in the residual.
+
+    Parameters
+    ----------
+    maps : ndarray, shape (npix,) or (3, npix)
+        T, or T, Q, U in µK (RING, COSMO). Masked pixels are analysed as they are: zero them
+        first for the pseudo-a_ℓm of a cut sky.
+    lmax : int, optional
+        Band limit; default ``floor(ANALYSIS_LMAX_PER_NSIDE · nside)``.
+    epsilon : float
+        Relative stopping tolerance of LSMR.
+    maxiter : int
+        Iteration limit per transform (a band-limited map needs about 10).
+
+    Returns
+    -------
+    alm : ndarray, shape (nalm,) or (3, nalm)
+        T (, E, B) coefficients, healpy ordering.
+    info : dict
+        ``method``, ``lmax``, ``epsilon``, ``iterations`` (per transform), ``converged``, and
+        ``residual``: rms of map − synthesize(alm) over the rms of the map, per map (T, Q, U).
+    """
+    import ducc0
+
+    maps = np.asarray(maps, dtype=np.float64)
+    single = maps.ndim == 1
+    maps = np.atleast_2d(maps)
+    if maps.shape[0] not in (1, 3):
+        raise InputError(f"maps must be one (T) or three (T, Q, U) HEALPix maps, got shape {maps.shape}")
+    nside = nside_from_npix(maps.shape[1], "maps")
+    if not np.all(np.isfinite(maps)):
+        raise InputError("maps hold NaN or infinite values; fill or mask them before the analysis")
+    if lmax is None:
+        lmax = int(ANALYSIS_LMAX_PER_NSIDE * nside)
+    if isinstance(lmax, bool) or int(lmax) != lmax or not 0 <= lmax <= 3 * nside - 1:
+        raise InputError(f"lmax must be an integer in 0..{3 * nside - 1} (3 nside - 1), got {lmax!r}")
+    lmax = int(lmax)
+    if lmax > ANALYSIS_LMAX_PER_NSIDE * nside:
+        log.warning("analysis to lmax %d > %.2g nside (%d): the coefficients near lmax are ill determined "
+                    "(about 2%% errors at 3 nside - 1)", lmax, ANALYSIS_LMAX_PER_NSIDE, nside)
+    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
+    nth = n_threads(nthreads)
+    nalm = (lmax + 1) * (lmax + 2) // 2
+    alm = np.zeros((maps.shape[0], nalm), np.complex128)
+    iterations, converged = [], True
+    common = dict(lmax=lmax, maxiter=int(maxiter), epsilon=float(epsilon), nthreads=nth, **info)
+    for rows, spin in (((0, 1), 0), ((1, 3), 2))[: 1 if maps.shape[0] == 1 else 2]:
+        out, istop, itn, *_ = ducc0.sht.pseudo_analysis(map=np.ascontiguousarray(maps[rows[0]:rows[1]]),
+                                                        spin=spin, **common)
+        alm[rows[0]:rows[1]] = out
+        iterations.append(int(itn))
+        converged &= itn < maxiter
+    back = synthesize(alm, nside, nthreads=nthreads) if maps.shape[0] == 3 else synthesize(alm[0], nside)[None]
+    norm = np.sqrt(np.mean(maps ** 2, axis=1))
+    resid = np.sqrt(np.mean((maps - back) ** 2, axis=1)) / np.where(norm > 0, norm, 1.0)
+    if not converged:
+        log.warning("analysis did not reach epsilon %.1e in %d iterations (relative residual %s)",
+                    epsilon, maxiter, ", ".join(f"{r:.2e}" for r in resid))
+    meta = {"method": "ducc0.sht.pseudo_analysis (LSMR)", "lmax": lmax, "epsilon": float(epsilon),
+            "iterations": iterations, "converged": bool(converged),
+            "residual": dict(zip("TQU", map(float, resid)))}
+    return (alm[0] if single else alm), meta
 
 
 def simulate_sky(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: int | None = None,
