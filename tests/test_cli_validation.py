@@ -30,7 +30,8 @@ def no_work(monkeypatch):
             raise AssertionError(f"{name} was called before validation finished")
         return f
 
-    for module, name in ((spectra, "camb_spectra"), (sims, "simulate_sky"), (io, "read_sky"),
+    for module, name in ((spectra, "camb_spectra"), (sims, "simulate_sky"), (io, "read_sky"), (io, "read_planck"),
+                         (sims, "analyse"),
                          (critical, "find_critical_points"), (pipeline, "run_pipeline")):
         monkeypatch.setattr(module, name, trap(name))
     return reached
@@ -56,6 +57,13 @@ BAD_RUNS = [
     (["--nside", "64", "--lmax", "500"], "--lmax 500: the band limit must be ≤ 191 (3·nside − 1 for nside 64)"),
     (["--seed", "-4"], "--seed -4: the seed must be ≥ 0"),
     (["--sky", "missing.fits"], "sky file missing.fits does not exist"),
+    (["--map", "missing.fits"], "map file missing.fits does not exist"),
+    (["--unit", "mK_CMB"], "--unit only applies to a map (--map)"),
+    (["--mask", "m.fits"], "--mask m.fits: a mask needs a sky file or a map to apply to"),
+    (["--nside", "64", "--mask-margin-arcmin", "-1"], "--mask-margin-arcmin -1: the mask margin must be ≥ 0 arcmin"),
+    (["--nside", "64", "--nbins", "2"], "--nbins 2: the radial bins of the profiles must be ≥ 3"),
+    (["--nside", "64", "--no-such-option"], "unrecognized arguments: --no-such-option"),
+    (["--nside", "64", "--field", "X"], "argument --field: invalid choice: 'X'"),
 ]
 
 
@@ -92,6 +100,50 @@ def test_sky_file_checked_from_its_header(tmp_path, capsys, no_work, small_sky):
                  "--out", str(tmp_path / "D")]) == 2
     assert "temperature-only" in capsys.readouterr().err
     assert no_work == [] and not (tmp_path / "D").exists()
+
+
+def test_map_and_mask_checked_from_their_headers(tmp_path, capsys, no_work):
+    """--map/--mask: the Planck file and the mask are read as headers only before any work."""
+    from test_io import write_pr3
+
+    nside = 16
+    npix = 12 * nside**2
+    ones = np.ones(npix, bool)
+    path = write_pr3(tmp_path / "COM_CMB_IQU-smica_16_R3.00_full.fits", np.zeros((3, npix), np.float32), ones, ones,
+                     nside=nside)
+    other = tmp_path / "mask32.fits"
+    hp.write_map(other, np.ones(12 * 32**2), nest=False, dtype=np.float64)
+    runs = [(["--mask", str(other)], f"mask file {other} has Nside 32 but {path} has Nside 16"),
+            (["--fwhm-arcmin", "3"], "--fwhm-arcmin 3: the target beam FWHM must be ≥ 5 arcmin (the native beam"),
+            (["--native-fwhm-arcmin", "0"], "--native-fwhm-arcmin 0: the native beam FWHM must be > 0"),
+            (["--nside", "64"], "--nside describes a simulation"),
+            (["--sky", str(path)], "give a sky file or a map, not both")]
+    for extra, message in runs:
+        assert main(["-q", "run", "--map", str(path), "--size-deg", "20", *extra, "--out", str(tmp_path / "D")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, (extra, err)
+    rj = write_pr3(tmp_path / "rj.fits", np.zeros((3, npix), np.float32), ones, ones, nside=nside, unit="K_RJ")
+    assert main(["-q", "run", "--map", str(rj), "--size-deg", "20", "--out", str(tmp_path / "D")]) == 2
+    assert "unknown unit 'K_RJ' for column I_STOKES" in capsys.readouterr().err
+    assert no_work == [] and not (tmp_path / "D").exists()
+
+
+def test_usage_errors_are_one_line_in_a_real_process(tmp_path):
+    """An unknown option, a missing file and a mask of another Nside: exit 2, one stderr line."""
+    from test_io import write_pr3
+
+    nside = 16
+    ones = np.ones(12 * nside**2, bool)
+    path = write_pr3(tmp_path / "map.fits", np.zeros((3, 12 * nside**2), np.float32), ones, ones, nside=nside)
+    other = tmp_path / "mask8.fits"
+    hp.write_map(other, np.ones(12 * 8**2), dtype=np.float64)
+    for argv, message in ((["--bogus"], "unrecognized arguments: --bogus"),
+                          (["--map", str(tmp_path / "nope.fits")], "nope.fits does not exist"),
+                          (["--map", str(path), "--mask", str(other)], "has Nside 8 but")):
+        proc = subprocess.run([sys.executable, "-m", "saddlestack", "run", *argv, "--out", str(tmp_path / "D")],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and message in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr and not (tmp_path / "D").exists()
 
 
 def test_other_commands_validate_first(tmp_path, capsys, no_work, small_sky):

@@ -28,10 +28,18 @@ DEG = 180 / math.pi
 OPTIONS = {"fwhm": ("--fwhm-arcmin", ARCMIN, "arcmin"), "alpha": ("--alpha-deg", DEG, "deg"),
            "size": ("--size-deg", DEG, "deg"), "pol_noise": ("--pol-noise", 1.0, "µK·arcmin"),
            "nside": ("--nside", 1.0, ""), "lmax": ("--lmax", 1.0, ""), "npix": ("--npix", 1.0, ""),
-           "seed": ("--seed", 1.0, ""), "sky": ("--sky", 1.0, ""), "out": ("--out", 1.0, "")}
-#: Options of ``run`` that describe a simulation (refused together with --sky).
+           "seed": ("--seed", 1.0, ""), "sky": ("--sky", 1.0, ""), "out": ("--out", 1.0, ""),
+           "map": ("--map", 1.0, ""), "mask": ("--mask", 1.0, ""), "unit": ("--unit", 1.0, ""),
+           "native_fwhm": ("--native-fwhm-arcmin", ARCMIN, "arcmin"), "map_fwhm": ("--fwhm-arcmin", ARCMIN, "arcmin"),
+           "mask_margin": ("--mask-margin-arcmin", ARCMIN, "arcmin"),
+           "min_patch_usable": ("--min-patch-usable", 1.0, ""), "nbins": ("--nbins", 1.0, ""),
+           "mode": ("--mode", 1.0, ""), "field": ("--field", 1.0, "")}
+#: Options of ``run`` that describe a simulation (refused together with --sky or --map; with --map,
+#: --fwhm-arcmin is the beam to re-smooth to).
 SIMULATION_OPTIONS = {"mode": "--mode", "nside": "--nside", "fwhm_arcmin": "--fwhm-arcmin", "seed": "--seed",
                       "alpha_deg": "--alpha-deg", "pol_noise": "--pol-noise", "lmax": "--lmax"}
+#: Options of ``run`` that only apply to a map (refused without --map).
+MAP_OPTIONS = {"unit": "--unit", "native_fwhm_arcmin": "--native-fwhm-arcmin"}
 
 
 class Terminated(BaseException):
@@ -42,15 +50,22 @@ class Terminated(BaseException):
     """
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors on one stderr line (exit 2), like every other refusal."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def _parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    common = argparse.ArgumentParser(add_help=False)
+    common = _Parser(add_help=False)
     common.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
                         help="only print errors and the final summary (no progress bars, no log)")
     common.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
                         help="debug logging")
-    p = argparse.ArgumentParser(prog="saddlestack", parents=[common], epilog=EXIT_CODES,
+    p = _Parser(prog="saddlestack", parents=[common], epilog=EXIT_CODES,
                                 formatter_class=argparse.RawDescriptionHelpFormatter, description=(
         "Saddle points, extrema and oriented stacks of CMB maps (Jow et al., 'Taller in the saddle')."))
     p.add_argument("--version", action="version", version=f"saddlestack {__version__}")
@@ -117,13 +132,28 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--pol-noise", type=float, default=None, help="white Q/U noise [µK arcmin], default 0")
     run.add_argument("--lmax", type=int, default=None,
                      help="band limit (default: first ℓ where the beam's b_ℓ² < 1e-6, at most 3 nside - 1)")
-    run.add_argument("--sky", default=None, help="use this sky FITS instead of simulating")
+    run.add_argument("--sky", default=None, help="use this saddlestack sky FITS instead of simulating")
+    run.add_argument("--map", default=None,
+                     help="use this Planck PR3 CMB map (SMICA, Commander, NILC, SEVEM; full or half-mission) or "
+                          "healpy IQU file instead of simulating; --fwhm-arcmin then re-smooths it to that total beam")
+    run.add_argument("--mask", default=None, help="HEALPix mask FITS of the same Nside (1 = usable), with --sky or --map")
+    run.add_argument("--unit", default=None, choices=["K_CMB", "mK_CMB", "uK_CMB"],
+                     help="unit of the map's columns when their TUNIT is missing")
+    run.add_argument("--native-fwhm-arcmin", type=float, default=None,
+                     help="beam FWHM of the map [arcmin], default 5 (Planck PR3 CMB maps)")
+    run.add_argument("--mask-margin-arcmin", type=float, default=None,
+                     help="masked sky: keep critical points with no masked pixel within this distance "
+                          "[arcmin], default half the beam FWHM")
+    run.add_argument("--min-patch-usable", type=float, default=None,
+                     help="masked sky: drop points whose patch has a smaller usable fraction (0..1)")
     run.add_argument("--field", default="T", choices=["T", "E"], help="stack on critical points of this field")
     run.add_argument("--grid", action="store_true",
                      help="stack on the paper's grid catalogue (minima of |grad T|^2) instead of the "
                           "Newton-refined critical points; its saddle stack sits ~9%% below theory")
     run.add_argument("--size-deg", type=float, default=None, help="patch side [deg] (default 4; 20 for tensors)")
     run.add_argument("--npix", type=int, default=80, help="stack bins per side")
+    run.add_argument("--nbins", type=int, default=None,
+                     help="radial bins of the profiles compared with theory (default min(8, npix/2))")
 
     ens = command("ensemble", help="an ensemble of simulated skies: mean stacks, covariance (serial, processes or Dask)")
     ens.add_argument("--nsims", type=int, default=200, help="simulations (indices 0..nsims-1)")
@@ -288,47 +318,75 @@ def _progress(args) -> bool:
 
 
 def _run(args) -> int:
-    from .pipeline import RunConfig, run_pipeline
+    from .pipeline import PLANCK_NATIVE_FWHM, RunConfig, run_pipeline
 
+    source = "--sky" if args.sky is not None else "--map" if args.map is not None else None
     typed = {name: getattr(args, name) for name in SIMULATION_OPTIONS if getattr(args, name) is not None}
-    if args.sky is not None and typed:
+    if args.map is not None:
+        typed.pop("fwhm_arcmin", None)  # the target beam of a map
+    if source and typed:
         names = ", ".join(SIMULATION_OPTIONS[n] for n in typed)
-        raise InputError(f"--sky {args.sky}: {names} {'describes' if len(typed) == 1 else 'describe'} a "
-                         "simulation and cannot be used with a sky file")
+        raise InputError(f"{source} {args.sky or args.map}: {names} {'describes' if len(typed) == 1 else 'describe'} "
+                         "a simulation and cannot be used with a sky file or map")
+    for name, option in MAP_OPTIONS.items():
+        if args.map is None and getattr(args, name) is not None:
+            raise InputError(f"{option} only applies to a map (--map)")
 
     def given(name, default, scale=1.0):  # ``default`` in the option's own unit
         value = getattr(args, name)
         value = default if value is None else value
         return value if value is None or scale == 1.0 else value / scale
 
+    is_map = args.map is not None
     config = _checked(RunConfig, out=args.out, mode=given("mode", "scalar"), nside=given("nside", 1024),
-                      fwhm=given("fwhm_arcmin", 10.0, ARCMIN), seed=given("seed", 42),
+                      fwhm=10.0 / ARCMIN if is_map else given("fwhm_arcmin", 10.0, ARCMIN), seed=given("seed", 42),
                       alpha=given("alpha_deg", 0.0, DEG), pol_noise=given("pol_noise", 0.0), lmax=args.lmax,
                       sky=args.sky, field=args.field, refine=not args.grid, size=given("size_deg", None, DEG),
-                      npix=args.npix, progress=_progress(args))
+                      npix=args.npix, progress=_progress(args), map=args.map, mask=args.mask, unit=args.unit,
+                      native_fwhm=PLANCK_NATIVE_FWHM if args.native_fwhm_arcmin is None else args.native_fwhm_arcmin / ARCMIN,
+                      map_fwhm=given("fwhm_arcmin", None, ARCMIN) if is_map else None,
+                      mask_margin=given("mask_margin_arcmin", None, ARCMIN), min_patch_usable=args.min_patch_usable,
+                      nbins=args.nbins)
     summary = run_pipeline(config)
     sky, pts, band = summary["sky"], summary["points"], summary["band_limit"]
     print(f"saddlestack run -> {config.out}/")
-    print(f"  sky: nside {sky['nside']}, fwhm {sky['fwhm_arcmin']:.1f} arcmin, "
+    print(f"  sky: nside {sky['nside']}, fwhm {sky['fwhm_arcmin']:.1f} arcmin, usable {sky['usable_fraction']:.1%}, "
           f"rms T {sky['rms_uK']['T']:.1f} µK, Q {sky['rms_uK']['Q']:.2f} µK, U {sky['rms_uK']['U']:.2f} µK")
+    prov = summary["provenance"]
+    if "unit_warning" in prov:
+        print(f"  WARNING: {prov['unit_warning']}")
     print(f"  lmax {band['lmax']}: {band['why']}")
+    if "analysis" in prov:
+        a = prov["analysis"]
+        print(f"  a_lm from the maps: {a['method']}, tolerance {a['epsilon']:g}, {a['iterations']} iterations; "
+              "residual |map - synthesis|/|map|: " + ", ".join(f"{k} {v:.1e}" for k, v in a["residual"].items()))
     print(f"  {config.field} critical points ({pts['method']}): {pts['saddle']} saddles, {pts['max']} maxima, "
           f"{pts['min']} minima (Euler {pts['euler']}); neighbour method: {pts['neighbour']['max']} hot, "
           f"{pts['neighbour']['min']} cold spots")
+    if pts["mask"]:
+        m = pts["mask"]
+        print(f"  mask: kept {m['points']['kept']} of {m['points']['before_mask']} critical points (pixel usable, "
+              f"no masked pixel within {m['margin_arcmin']:.3g} arcmin)")
     for kind, st in summary["stacks"].items():
         peaks = ", ".join(f"{f} {v:.2f}" for f, v in st["peak_abs_uK"].items())
         print(f"  stack on {kind}: {st['n_points']} points; peak |value| [µK]: {peaks}")
     for kind, res in summary["theory"].items():
-        fits = []
-        for f, r in res.items():
-            if not isinstance(r, dict) or "amplitude" not in r:
-                continue
-            if r["amplitude"] is None:
-                fits.append(f"{f} not fitted: {r['not_fitted']}")
-            else:
-                fits.append(f"{f} {r['amplitude']:.3f}±{r['amplitude_error']:.3f} (χ²/dof {r['chi2_per_dof']:.2f})")
-        print(f"  stack/theory on {kind} ({res['model']} sky): {', '.join(fits)}")
-    print("  (amplitude of stack = A x model; errors and χ² from the diagonal rms/hits covariance: indicative)")
+        if "not_compared" in res:
+            print(f"  {kind}: not compared with theory ({res['not_compared']})")
+            continue
+        prof = res.get("profiles", {})
+        if "profiles" not in prof:
+            print(f"  profiles on {kind}: not compared ({prof.get('not_compared')})")
+            continue
+        parts = []
+        for name, r in prof["profiles"].items():
+            parts.append(f"{name} {r['chi2_per_dof']:.2f}±{r['chi2_per_dof_scatter']:.2f}"
+                         + (f" (A {r['amplitude']:.3f}±{r['amplitude_error']:.3f})" if r["amplitude"] is not None
+                            and name != "joint" else ""))
+        print(f"  profiles/theory on {kind} ({res['images_diagonal']['model']} sky), χ²/dof ± its scatter: "
+              + ", ".join(parts))
+    print("  (χ² of the compressed profiles, covariance from a jackknife over sky regions: it knows the bins are "
+          "correlated; summary.json also has the per-bin image χ² with the diagonal σ²/hits, which does not)")
     print("  timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in summary["timings_s"].items()))
     print("  outputs: " + ", ".join(summary["outputs"]))
     return 0

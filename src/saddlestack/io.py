@@ -51,7 +51,7 @@ from .sims import ANALYSIS_LMAX_PER_NSIDE
 from .sky import Sky, package_version
 
 __all__ = ["write_sky", "read_sky", "read_planck", "read_planck_halfdiff", "read_mask", "write_points",
-           "read_points", "write_stack", "read_stack", "PLANCK_NATIVE_FWHM", "inspect_map_file", "MapFileInfo",
+           "read_points", "write_stack", "read_stack", "PLANCK_NATIVE_FWHM", "inspect_map_file", "MapFileInfo", "inspect_mask_nside",
            "unit_warning"]
 
 log = logging.getLogger(__name__)
@@ -214,20 +214,26 @@ def inspect_map_file(path, *, nest: bool | None = None, unit: str | None = None,
         upper = {n.upper() for n in cols.names}
         _polcconv(hdr, path)
     if mask is not None and (isinstance(mask, (str, Path)) or hasattr(mask, "__fspath__")):
-        mpath = Path(mask)
-        with _open_fits(mpath, "mask file") as hdul:
-            mhdr, mcols = _table(hdul, 1, mpath)
-            mnside = _nside(mhdr, mcols, mpath)
-            _ordering(mhdr, None, mpath, hint="read it yourself and pass a RING boolean array")
-        if mnside != nside:
-            raise InputError(f"mask file {mpath} has Nside {mnside} but the map {path} has Nside {nside}; "
-                             "regrade the mask first")
+        inspect_mask_nside(mask, nside, path)
     stem = path.name.split(".fits")[0]
     match = _PRODUCT.match(stem)
     return MapFileInfo(path=str(path), nside=nside, nested=file_nest, has_pol=has_pol,
                        columns={k: v for k, v in names.items() if v is not None}, units=units,
                        has_field_mask={"TMASK", "PMASK"} <= upper,
                        product=f"{match['method']}/{match['split']}" if match else None)
+
+
+def inspect_mask_nside(mask, nside: int, against) -> None:
+    """Check from its header that the mask file ``mask`` is a full-sky HEALPix map of ``nside``
+    (that of the file ``against``) with an ORDERING; InputError naming the problem otherwise."""
+    mpath = Path(mask)
+    with _open_fits(mpath, "mask file") as hdul:
+        mhdr, mcols = _table(hdul, 1, mpath)
+        mnside = _nside(mhdr, mcols, mpath)
+        _ordering(mhdr, None, mpath, hint="read it yourself and pass a RING boolean array")
+    if mnside != nside:
+        raise InputError(f"mask file {mpath} has Nside {mnside} but {against} has Nside {nside}; "
+                         "regrade the mask first")
 
 
 #: rms of CMB temperature maps, µK: about 30 (degree beams) to 300 (with foreground residuals).

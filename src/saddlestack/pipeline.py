@@ -1,9 +1,20 @@
 """The main job behind ``saddlestack run``: a configuration and the steps it runs.
 
-sky (simulated by default, or read) → derivatives → critical points → oriented stacks of
-T, Q, U, Qr, Ur on saddles and un-oriented stacks on hot and cold spots → FITS outputs,
-figures and a JSON summary with timings in the output directory. Every file is written
-atomically, so an interrupted run leaves only complete files.
+sky (simulated by default, a saddlestack sky file, or a Planck/healpy map with a mask) →
+a_ℓm (stored, or a least-squares analysis, :func:`saddlestack.sims.analyse`) → derivatives →
+critical points (exact, and the neighbour method's hot/cold spots) → oriented stacks of
+T, Q, U, Qr, Ur on saddles, un-oriented stacks on maxima and minima → theory comparisons
+(compressed profiles with a jackknife covariance) → FITS outputs, figures and a JSON summary
+with timings in the output directory. Every file is written atomically, so an interrupted
+run leaves only complete files.
+
+Masked skies. The maps are analysed as stored (masked pixels keep their values; bad ones are
+zero), so the a_ℓm, derivatives and E/B are those of the whole map. A critical point is kept
+when its pixel is usable and no masked pixel centre lies within ``mask_margin`` (default half
+the beam FWHM: inside it a masked pixel carries more than half the beam's peak weight in the
+value at the point). Stacks skip masked samples, so their ``hits`` — and the comparison —
+use the masked patch coverage. E and B on a masked sky are those of the map as stored, not
+pure E/B: where the masked pixels hold foregrounds, E near the mask carries their E part.
 """
 from __future__ import annotations
 
@@ -22,7 +33,7 @@ import numpy as np
 
 from ._atomic import atomic_path
 from .errors import InputError, check_choice
-from .io import SkyFileInfo, inspect_sky_file
+from .io import PLANCK_NATIVE_FWHM, MapFileInfo, SkyFileInfo, inspect_map_file, inspect_sky_file
 from .sky import Sky
 from .spectra import default_lmax
 from .stack import MAX_NPIX, MAX_SIZE, MIN_NPIX, MIN_SIZE
@@ -44,11 +55,20 @@ LIMITS = {
     "seed": (0, 2**63 - 1),
     "npix": (MIN_NPIX, MAX_NPIX),
     "size": (MIN_SIZE, MAX_SIZE),
+    "native_fwhm": (0.0, math.radians(20.0)),
+    "map_fwhm": (0.0, math.radians(20.0)),
+    "mask_margin": (0.0, math.radians(5.0)),
+    "min_patch_usable": (0.0, 1.0),
+    "nbins": (3, 40),
 }
+UNITS = ("K_CMB", "mK_CMB", "uK_CMB")
 WHAT = {"nside": "the HEALPix Nside", "fwhm": "the beam FWHM", "alpha": "the birefringence angle",
         "pol_noise": "the polarisation noise", "seed": "the seed", "npix": "the bins per side",
         "size": "the patch side", "lmax": "the band limit", "sky": "the sky file", "out": "the output folder",
-        "mode": "the mode", "field": "the field"}
+        "mode": "the mode", "field": "the field", "map": "the map file", "mask": "the mask file",
+        "unit": "the map unit", "native_fwhm": "the native beam FWHM of the map",
+        "map_fwhm": "the target beam FWHM", "mask_margin": "the mask margin",
+        "min_patch_usable": "the usable fraction of a patch", "nbins": "the radial bins of the profiles"}
 #: A patch must span at least this many map pixels (healpy.nside2resol) per side.
 MIN_PATCH_PIXELS = 4
 
@@ -64,7 +84,10 @@ class ConfigError(InputError):
     def render(self, name: str, scale: float = 1.0, unit: str = "") -> str:
         """The message with ``name`` for the setting and its numbers multiplied by ``scale``."""
         if self.message is not None:
-            return f"{name} {self.value}: {self.message}"
+            value = self.value
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+                value = f"{value * scale:g}"
+            return f"{name} {value}: {self.message}"
 
         def num(v):
             return f"{v * scale:.4g}{' ' + unit if unit else ''}"
@@ -83,7 +106,7 @@ class ConfigError(InputError):
         return f"{name} {shown}: {what} {rule}{self.why}"
 
 
-ANGLES = ("fwhm", "alpha", "size")
+ANGLES = ("fwhm", "alpha", "size", "native_fwhm", "map_fwhm", "mask_margin")
 
 
 def _in_range(param, value, lo, hi, *, integer=False, why=""):
@@ -127,11 +150,18 @@ class RunConfig:
     """Settings of the main job, validated on construction; the defaults are the paper's
     simulated scalar sky (Nside 1024, 10′ beam).
 
-    Angles are in radians (``fwhm``, ``alpha``, ``size``); ``pol_noise`` is the white Q/U noise
-    in µK·arcmin. ``lmax=None`` takes :func:`saddlestack.spectra.default_lmax` of the beam and
-    pixel. ``sky`` is the path of a sky FITS file to use instead of a simulation (then the
-    simulation settings are not used, and the file's header is checked here). ``size=None``
-    is the paper's patch: 4° (20° for tensor skies).
+    Angles are in radians (``fwhm``, ``alpha``, ``size``, ``native_fwhm``, ``map_fwhm``,
+    ``mask_margin``); ``pol_noise`` is the white Q/U noise in µK·arcmin. ``lmax=None`` takes
+    :func:`saddlestack.spectra.default_lmax` of the beam and pixel. ``size=None`` is the
+    paper's patch: 4° (20° for tensor skies).
+
+    Instead of a simulation: ``sky``, a saddlestack sky file, or ``map``, a Planck PR3 CMB
+    product or any healpy IQU file read by :func:`saddlestack.read_planck` (``unit`` when its
+    TUNIT is missing, ``native_fwhm`` its beam, ``map_fwhm`` a larger total beam to re-smooth
+    to, None to keep the native one). ``mask`` (either) is a HEALPix mask file of the same
+    Nside (1 = usable). Their headers are checked here, before any work. ``mask_margin``
+    (None: half the beam FWHM) and ``min_patch_usable`` set which points a masked sky keeps
+    (module docstring). ``nbins`` radial bins per compared profile (None: min(8, npix // 2)).
     """
 
     out: str = "saddlestack-out"
@@ -151,22 +181,65 @@ class RunConfig:
     size: float | None = None
     npix: int = 80
     progress: bool = False
-    sky_info: SkyFileInfo | None = dataclasses.field(default=None, init=False, repr=False, compare=False)
+    map: str | None = None
+    mask: str | None = None
+    unit: str | None = None
+    native_fwhm: float = PLANCK_NATIVE_FWHM
+    map_fwhm: float | None = None
+    mask_margin: float | None = None
+    min_patch_usable: float | None = None
+    nbins: int | None = None
+    sky_info: SkyFileInfo | MapFileInfo | None = dataclasses.field(default=None, init=False, repr=False,
+                                                                   compare=False)
 
     def __post_init__(self):
         check_choice(self.mode, MODES, "mode")
         check_choice(self.field, ("T", "E"), "field")
-        if self.sky is not None:
+        if self.sky is not None and self.map is not None:
+            raise ConfigError("map", self.map, message="give a sky file or a map, not both")
+        for name in ("mask_margin", "min_patch_usable", "map_fwhm"):
+            if getattr(self, name) is not None:
+                _in_range(name, getattr(self, name), *LIMITS[name])
+        if self.nbins is not None:
+            _in_range("nbins", self.nbins, *LIMITS["nbins"], integer=True)
+        if self.map is None:
+            for name, default in (("unit", None), ("map_fwhm", None), ("native_fwhm", PLANCK_NATIVE_FWHM)):
+                if getattr(self, name) != default:
+                    raise ConfigError(name, getattr(self, name), message="only applies to a map (map=)")
+        if self.mask is not None and self.sky is None and self.map is None:
+            raise ConfigError("mask", self.mask, message="a mask needs a sky file or a map to apply to")
+        if self.map is not None:
+            if self.unit is not None and self.unit not in UNITS:
+                raise ConfigError("unit", self.unit, message=f"the map unit must be one of {', '.join(UNITS)}")
+            native = _in_range("native_fwhm", self.native_fwhm, *LIMITS["native_fwhm"])
+            if native <= 0:
+                raise ConfigError("native_fwhm", native, lo=0.0, message="the native beam FWHM must be > 0")
+            if self.map_fwhm is not None and self.map_fwhm < native * (1 - 1e-12):
+                raise ConfigError("map_fwhm", self.map_fwhm, lo=native,
+                                  why=" (the native beam: a map cannot be deconvolved)")
+            info = inspect_map_file(self.map, unit=self.unit, mask=self.mask)
+            has_pol = info.has_pol
+        elif self.sky is not None:
             info = inspect_sky_file(self.sky)
-            object.__setattr__(self, "sky_info", info)
+            has_pol = info.has_pol
+            if self.mask is not None:
+                from .io import inspect_mask_nside
+
+                inspect_mask_nside(self.mask, info.nside, self.sky)
+        else:
+            info, has_pol = None, True
+        object.__setattr__(self, "sky_info", info)
+        if info is not None:
             nside = info.nside
-            if self.field == "E" and not info.has_pol:
-                raise ConfigError("sky", self.sky, message="field 'E' needs a sky with polarisation; "
-                                                           "this file is temperature-only")
+            if self.field == "E" and not has_pol:
+                raise ConfigError("map" if self.map else "sky", self.map or self.sky,
+                                  message="field 'E' needs a sky with polarisation; this file is temperature-only")
         else:
             nside = check_simulation(nside=self.nside, fwhm=self.fwhm, alpha=self.alpha, pol_noise=self.pol_noise,
                                      seed=self.seed, lmax=self.lmax)
         check_patch(self.patch_size, self.npix, nside)
+        if self.nbins is not None and self.nbins > self.npix // 2:
+            raise ConfigError("nbins", self.nbins, hi=self.npix // 2, why=f" (half the {self.npix} bins per side)")
         out = Path(self.out)
         if out.exists() and not out.is_dir():
             raise ConfigError("out", self.out, message="exists and is not a folder")
@@ -182,11 +255,21 @@ class RunConfig:
         return math.radians(20.0 if self.mode == "tensor" else 4.0)
 
     def band_limit(self) -> tuple[int | None, str]:
-        """(lmax, why) of the simulated sky; for a sky file, its own band limit."""
-        if self.sky is not None:
+        """(lmax, why) of the simulated sky; for a sky or map file, its own band limit (None:
+        analysed to ``floor(2.5 nside)``, :data:`saddlestack.sims.ANALYSIS_LMAX_PER_NSIDE`)."""
+        from .sims import ANALYSIS_LMAX_PER_NSIDE
+
+        if self.sky is not None or self.map is not None:
             info = self.sky_info
-            return (info.lmax, "the sky file's a_lm") if info.lmax is not None else \
-                (None, "the sky file has no a_lm: maps analysed to 3·nside − 1")
+            cap = int(ANALYSIS_LMAX_PER_NSIDE * info.nside)
+            if self.map is not None and self.map_fwhm is not None:
+                lmax, _ = default_lmax(self.map_fwhm, info.nside)
+                return min(lmax, cap), (f"re-smoothed to {math.degrees(self.map_fwhm) * 60:.3g}′ up to "
+                                        f"min(beam limit {lmax}, 2.5·nside = {cap})")
+            if getattr(info, "lmax", None) is not None:
+                return info.lmax, "the sky file's a_lm"
+            return cap, (f"the file has no a_lm: maps analysed (least squares, sims.analyse) to 2.5·nside = {cap}, "
+                         "the highest band limit at which that is well conditioned")
         if self.lmax is not None:
             return int(self.lmax), "set explicitly"
         return default_lmax(self.fwhm, self.nside)
@@ -258,52 +341,112 @@ class _RunFolder:
 
 
 def _get_sky(config: RunConfig, out: Path, timer: _Timer):
-    """The sky and the spectra it was drawn from (for a sky read from a file: the fiducial
-    spectra of its mode, rotated by its birefringence angle, for the theory overlays)."""
-    from .io import read_sky
-    from .sims import simulate_sky
+    """The sky (with a_ℓm: stored, or from :func:`saddlestack.sims.analyse`), the spectra for
+    the theory (a file's: the fiducial spectra of its mode, rotated by its birefringence angle)
+    and a provenance dict (the analysis record, a unit warning)."""
+    from .io import read_mask, read_planck, read_sky
+    from .sims import analyse, simulate_sky
     from .spectra import camb_spectra
 
-    if config.sky is not None:
+    provenance = {}
+    if config.sky is None and config.map is None:
+        lmax, _ = config.band_limit()
+        with timer("spectra"):
+            spec = camb_spectra(config.mode, lmax=max(lmax, 2))
+        with timer("simulate"):
+            sky = simulate_sky(spec, config.nside, fwhm=config.fwhm, rng=config.seed, lmax=lmax, alpha=config.alpha,
+                               pol_noise=config.pol_noise)
+        with timer("write_sky"):
+            sky.write(out / "sky.fits")
+        return sky, (spec.rotated(config.alpha) if config.alpha else spec), provenance
+    lmax, _ = config.band_limit()
+    if config.map is not None:
+        with timer("read_map"):
+            sky = read_planck(config.map, fwhm=config.map_fwhm, mask=config.mask, native_fwhm=config.native_fwhm,
+                              unit=config.unit, lmax=lmax if config.map_fwhm is not None else None)
+        if "unit_warning" in sky.meta:
+            provenance["unit_warning"] = sky.meta["unit_warning"]
+        if "analysis" in sky.meta:
+            provenance["analysis"] = sky.meta["analysis"]
+    else:
         with timer("read_sky"):
             sky = read_sky(config.sky)
-        mode = sky.meta.get("mode") if sky.meta.get("mode") in MODES else "scalar"
-        with timer("spectra"):
-            spec = camb_spectra(mode, lmax=max(sky.lmax or 3 * sky.nside - 1, 2))
-            alpha = float(sky.meta.get("alpha") or 0.0)
-            spec = spec.rotated(alpha) if alpha else spec
-        return sky, spec
-    lmax, _ = config.band_limit()
+            if config.mask is not None:
+                user = read_mask(config.mask, sky.nside)
+                sky = sky.with_mask(user if sky.mask is None else sky.mask & user)
+    if sky.alm is None:
+        with timer("analysis"):
+            maps = sky.maps if sky.has_polarization else sky.maps[:1]
+            alm, info = analyse(maps, lmax)
+            if alm.ndim == 1 or alm.shape[0] == 1:
+                alm = np.vstack([np.atleast_2d(alm), np.zeros((2, alm.shape[-1]), complex)])
+            sky = dataclasses.replace(sky, alm=alm, meta=dict(sky.meta, analysis=info))
+        provenance["analysis"] = info
+        log.info("analysed the maps to lmax %d: residual %s, %s iterations", info["lmax"],
+                 ", ".join(f"{k} {v:.2e}" for k, v in info["residual"].items()), info["iterations"])
+    mode = sky.meta.get("mode") if sky.meta.get("mode") in MODES else "scalar"
     with timer("spectra"):
-        spec = camb_spectra(config.mode, lmax=max(lmax, 2))
-    with timer("simulate"):
-        sky = simulate_sky(spec, config.nside, fwhm=config.fwhm, rng=config.seed, lmax=lmax, alpha=config.alpha,
-                           pol_noise=config.pol_noise)
-    with timer("write_sky"):
-        sky.write(out / "sky.fits")
-    return sky, (spec.rotated(config.alpha) if config.alpha else spec)
+        spec = camb_spectra(mode, lmax=max(sky.lmax, 2))
+        alpha = float(sky.meta.get("alpha") or 0.0)
+        spec = spec.rotated(alpha) if alpha else spec
+    return sky, spec, provenance
 
 
-def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, out: Path) -> tuple[dict, list]:
-    """Model stacks, residual χ², the Q m = 0 profile and the Fourier–Bessel spectra.
+def _mask_rule(points, usable, margin: float, sigma: float, nside: int):
+    """Points of an unmasked search kept on a masked sky: pixel usable and no masked pixel
+    centre within ``margin`` (radians); ν renormalised by σ over the usable sky."""
+    from scipy.spatial import cKDTree
 
-    The analysis (model settings, σ, the hot/cold-spot T plateau) is
-    :func:`saddlestack.theory.compare_stack`; here only its calls, the figures and the
-    summary numbers. ``rms`` is the sky's map rms (µK), from which it takes σ per pixel.
+    n_before = len(points)
+    keep = usable[points.pix]
+    masked = np.flatnonzero(~usable)
+    if margin > 0 and masked.size and len(points):
+        import ducc0
+
+        # only masked pixels with a usable neighbour can be the nearest to a usable point
+        nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(masked)
+        edge = masked[np.any(np.where(nb >= 0, usable[np.maximum(nb, 0)], False), axis=1)]
+        chord, _ = cKDTree(np.transpose(hp.pix2vec(nside, edge))).query(hp.ang2vec(points.theta, points.phi))
+        keep &= 2 * np.arcsin(np.minimum(chord / 2, 1.0)) >= margin
+    meta = dict(points.meta, sigma=sigma, masked=True, mask_rule=f"pixel usable, no masked pixel within "
+                f"{math.degrees(margin) * 60:.3g} arcmin", mask_margin=margin)
+    points = dataclasses.replace(points, nu=points.value / sigma, meta=meta)[keep]
+    return points, {"before_mask": n_before, "kept": int(keep.sum())}
+
+
+def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, regions: dict, out: Path) -> tuple[dict, list]:
+    """Model stacks, their χ² (compressed profiles, jackknife covariance; and the images with
+    the diagonal σ²/hits), the Q m = 0 profile and the Fourier–Bessel spectra.
+
+    The model is :func:`saddlestack.theory.compare_stack` of each stack of exact critical points;
+    the neighbour-method hot/cold spots (paper App. A) are not the critical points the theory
+    describes and are not compared. ``rms`` is the sky's map rms (µK).
     """
     from . import fourier_bessel as fb
     from .plots import plot_fb_power, plot_profiles, plot_stack_comparison
     from .theory import SPOT_THRESHOLDS, compare_stack
+    from .theory.compare import compare_profiles
 
     results, figures = {}, []
     for kind, st in stacks.items():
+        if kind.endswith("-neighbour"):
+            results[kind] = {"not_compared": "neighbour-method extrema (pixels above/below their 8 neighbours) are "
+                                             "not the critical points of the band-limited field the theory describes; "
+                                             "kept for the paper's Appendix A figure"}
+            continue
         if st.n_points == 0:
             continue
         analysis = compare_stack(st, spec, sky, map_rms=rms, **SPOT_THRESHOLDS.get(kind, {}))
         model = analysis.model
-        results[kind] = analysis.as_dict()
+        results[kind] = {"images_diagonal": analysis.as_dict()}
+        try:
+            nbins = config.nbins if config.nbins is not None else min(8, config.npix // 2)
+            prof = compare_profiles(st, model, regions[kind], nbins=nbins)
+            results[kind]["profiles"] = prof.as_dict()
+        except InputError as exc:  # too few regions with points (a small unmasked patch)
+            results[kind]["profiles"] = {"not_compared": str(exc)}
         figures.append(plot_stack_comparison(st, model, out / f"stack-{kind}-model.png",
-                                             fields=[f for f in ("T", "Qr", "Ur") if f in st.fields]).name)
+                                             fields=[f for f in (config.field, "Qr", "Ur") if f in st.fields]).name)
         if kind != "saddle":
             continue
         half = 0.5 * st.size
@@ -375,59 +518,82 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer) -> dict:
     from .critical import find_critical_points
     from .hessian import derivatives
     from .plots import plot_stack
-    from .theory import SPOT_THRESHOLDS
     from .stack import stack
+    from .theory import SPOT_THRESHOLDS
+    from .theory.compare import region_of
 
-    sky, spec = _get_sky(config, out, timer)
+    sky, spec, provenance = _get_sky(config, out, timer)
     lmax, lmax_why = config.band_limit()
     if config.field == "E" and not sky.has_polarization:
         raise InputError("field='E' needs a sky with polarisation")
 
+    usable = sky.usable()
+    search = sky if usable is None else dataclasses.replace(sky, mask=None)
     with timer("derivatives"):
-        derivs = derivatives(sky, field=config.field)
+        derivs = derivatives(search, field=config.field)
     with timer("critical_points"):
-        points = find_critical_points(sky, field=config.field, refine=config.refine, derivs=derivs)
-        hot_cold = find_critical_points(sky, field=config.field, method="neighbour", derivs=derivs)
+        points = find_critical_points(search, field=config.field, refine=config.refine, derivs=derivs)
+        hot_cold = find_critical_points(search, field=config.field, method="neighbour", derivs=derivs)
+        mask_stats = {}
+        if usable is not None:
+            margin = config.mask_margin if config.mask_margin is not None else 0.5 * sky.fwhm
+            sigma = float(np.std(derivs.value[usable]))
+            points, mask_stats["points"] = _mask_rule(points, usable, margin, sigma, sky.nside)
+            hot_cold, mask_stats["neighbour"] = _mask_rule(hot_cold, usable, margin, sigma, sky.nside)
+            mask_stats["margin_arcmin"] = math.degrees(margin) * 60
     with timer("write_points"):
         points.save(out / "points.fits")
         hot_cold.save(out / "points-neighbour.fits")
 
     size = config.patch_size
     fields = (config.field,) + STACK_FIELDS[1:] if config.field != "T" else STACK_FIELDS
-    stacks = {}
+    common = dict(size=size, npix=config.npix, fields=fields, min_coverage=config.min_patch_usable,
+                  progress=config.progress)
+    unoriented = dict(oriented=False, orientation="random", rng=config.seed)
+
+    def spots(pts, kind):  # paper App. A: maxima (minima) above (below) nu = 0
+        pts = pts.select(kind)
+        cut = SPOT_THRESHOLDS[kind]
+        return pts[(pts.nu >= cut.get("nu_min", -np.inf)) & (pts.nu <= cut.get("nu_max", np.inf))]
+
+    selections = {"saddle": (points.select("saddle"), {}), "max": (spots(points, "max"), unoriented),
+                  "min": (spots(points, "min"), unoriented), "max-neighbour": (spots(hot_cold, "max"), unoriented),
+                  "min-neighbour": (spots(hot_cold, "min"), unoriented)}
+    stacks, regions = {}, {}
     with timer("stacks"):
-        stacks["saddle"] = stack(sky, points.select("saddle"), size=size, npix=config.npix, fields=fields,
-                                 progress=config.progress)
-        # Paper Appendix A: hot (cold) spots are neighbour-method maxima (minima) above
-        # (below) nu = 0, stacked with random orientations.
-        for kind in ("max", "min"):
-            pts = hot_cold.select(kind)
-            cut = SPOT_THRESHOLDS[kind]
-            keep = (pts.nu >= cut.get("nu_min", -np.inf)) & (pts.nu <= cut.get("nu_max", np.inf))
-            stacks[kind] = stack(sky, pts[keep], size=size, npix=config.npix, fields=fields, oriented=False,
-                                 orientation="random", rng=config.seed, progress=config.progress)
+        for kind, (pts, kw) in selections.items():
+            stacks[kind] = stack(sky, pts, **common, **kw)
+    with timer("jackknife_stacks"):  # the same points by sky region, for the profiles' covariance
+        for kind, (pts, kw) in selections.items():
+            if kind.endswith("-neighbour"):
+                continue
+            reg = region_of(pts)
+            regions[kind] = [stack(sky, pts[reg == r], **dict(common, progress=False), **kw) for r in np.unique(reg)]
     figures = []
     with timer("write_stacks_and_figures"):
         for kind, st in stacks.items():
             st.save(out / f"stack-{kind}.fits")
-            label = {"saddle": "saddles (oriented)", "max": "hot spots, ν > 0 (un-oriented)",
-                     "min": "cold spots, ν < 0 (un-oriented)"}[kind]
+            label = {"saddle": "saddles (oriented)", "max": "maxima, ν > 0 (un-oriented)",
+                     "min": "minima, ν < 0 (un-oriented)", "max-neighbour": "hot spots (neighbour method), ν > 0",
+                     "min-neighbour": "cold spots (neighbour method), ν < 0"}[kind]
             figures.append(plot_stack(st, out / f"stack-{kind}.png",
                                       title=f"{config.field} {label}: {st.n_points} points").name)
 
     with timer("theory"):
         summary_sky = sky_summary(sky)
-        theory, theory_figures = _theory(config, sky, summary_sky["rms_uK"], spec, stacks, out)
+        theory, theory_figures = _theory(config, sky, summary_sky["rms_uK"], spec, stacks, regions, out)
     figures += theory_figures
 
     config_dict = {k: v for k, v in asdict(config).items() if k != "sky_info"}
     summary = {
         "config": config_dict,
-        "units": {"fwhm": "rad", "alpha": "rad", "size": "rad", "pol_noise": "uK arcmin"},
+        "units": {"fwhm": "rad", "alpha": "rad", "size": "rad", "pol_noise": "uK arcmin", "native_fwhm": "rad",
+                  "map_fwhm": "rad", "mask_margin": "rad"},
         "band_limit": {"lmax": sky.lmax if sky.lmax is not None else lmax, "why": lmax_why},
         "sky": summary_sky,
+        "provenance": provenance,
         "points": {"method": "gradient" + (" (refined)" if config.refine else ""), **points.counts(),
-                   "euler": points.euler, "neighbour": hot_cold.counts()},
+                   "euler": points.euler, "neighbour": hot_cold.counts(), "mask": mask_stats},
         "stacks": {kind: {"n_points": st.n_points,
                           "peak_abs_uK": {f: float(np.abs(st.images[f]).max()) for f in st.images}}
                    for kind, st in stacks.items()},

@@ -35,7 +35,8 @@ from .points import KINDS
 from .profiles import ModelStack, model_stack
 
 __all__ = ["Comparison", "compare", "check_conventions", "simulation_covariance", "StackComparison", "compare_stack",
-           "SPOT_THRESHOLDS", "FLAT_MAX_SIZE", "PIXEL_BIN_AVERAGE", "SPOT_T_RADIUS", "SPOT_T_RING"]
+           "SPOT_THRESHOLDS", "FLAT_MAX_SIZE", "PIXEL_BIN_AVERAGE", "SPOT_T_RADIUS", "SPOT_T_RING",
+           "stack_profiles", "ProfileComparison", "compare_profiles", "region_of", "PROFILE_MODES", "JACKKNIFE_NSIDE"]
 
 #: Paper App. A: hot spots are maxima with ν > 0, cold spots minima with ν < 0.
 SPOT_THRESHOLDS = {"max": {"nu_min": 0.0}, "min": {"nu_max": 0.0}}
@@ -392,3 +393,153 @@ def _selection(stack, r_max):
     if not sel.any():
         raise InputError(f"no bin centre lies within r_max={r_max!r} rad")
     return sel
+
+
+# -- compressed profiles with a jackknife covariance ---------------------------------------------
+#: Azimuthal modes compared, by kind of point: (field, m, part) with part "c" = 2 Re f_m (the
+#: cos 2ψ amplitude), "s" = −2 Im f_m (sin), "0" = f_0. "*" is the field whose points were stacked.
+PROFILE_MODES = {"saddle": (("*", 0, "0"), ("*", 2, "c"), ("Qr", 0, "0"), ("Qr", 2, "c"), ("Ur", 2, "s")),
+                 "extremum": (("*", 0, "0"), ("Qr", 0, "0"), ("Ur", 0, "0"))}
+#: Jackknife regions: HEALPix pixels of this Nside (48 regions of ~29°).
+JACKKNIFE_NSIDE = 2
+
+
+def stack_profiles(images, x, y, *, kind: str, point_field: str = "T", nbins: int = 8) -> dict:
+    """Compressed data vector of a stack or model (µK): the radial profiles of :data:`PROFILE_MODES`.
+
+    ``nbins`` radial bins of equal width out to half the patch side, each the circle average of
+    the cubic interpolant (:func:`saddlestack.fourier_bessel.azimuthal_modes`). Returns
+    ``{"<field>_m<m><part>": (nbins,) array}`` for the fields present in ``images``.
+    """
+    from ..fourier_bessel import azimuthal_modes
+
+    out = {}
+    for name, m, part in PROFILE_MODES["saddle" if kind == "saddle" else "extremum"]:
+        name = point_field if name == "*" else name
+        if name not in images:
+            continue
+        _, modes = azimuthal_modes(images[name], x, y, m_max=m, nr=nbins)
+        f_m = modes[:, 2 * m]
+        out[f"{name}_m{m}{'' if part == '0' else part}"] = {"0": f_m.real, "c": 2 * f_m.real, "s": -2 * f_m.imag}[part].copy()
+    return out
+
+
+@dataclass(frozen=True)
+class ProfileComparison:
+    """χ² of a stack's compressed profiles against its model, with a jackknife covariance.
+
+    Attributes
+    ----------
+    r : ndarray (nbins,)
+        Radial bin centres, radians.
+    data, model : dict name -> ndarray (nbins,)
+        Profiles of the stack and the model (µK).
+    chi2, dof, p_value, amplitude, amplitude_error : dict name -> float
+        Per profile, with the Hartlap-corrected inverse of its jackknife covariance; ``"joint"``
+        is all profiles together (when the regions outnumber its length + 2).
+    covariance : ndarray (D, D)
+        Jackknife covariance of the concatenated profiles (µK²).
+    n_regions : int
+        Jackknife regions with points (delete-one).
+    """
+
+    r: np.ndarray
+    data: dict
+    model: dict
+    chi2: dict
+    dof: dict
+    p_value: dict
+    amplitude: dict
+    amplitude_error: dict
+    covariance: np.ndarray
+    n_regions: int
+    meta: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        """Plain numbers for a JSON summary: per profile χ², dof, χ²/dof with its expected
+        scatter √(2/dof), p, amplitude; the profiles themselves (µK) and r in degrees."""
+        per = {k: {"chi2": self.chi2[k], "dof": self.dof[k], "chi2_per_dof": self.chi2[k] / self.dof[k],
+                   "chi2_per_dof_scatter": math.sqrt(2.0 / self.dof[k]), "p_value": self.p_value[k],
+                   "amplitude": self.amplitude[k], "amplitude_error": self.amplitude_error[k]}
+               for k in self.chi2}
+        return {"covariance": f"jackknife over {self.n_regions} sky regions (HEALPix Nside "
+                              f"{self.meta.get('jackknife_nside')}), Hartlap-corrected inverse",
+                "n_regions": self.n_regions, "profiles": per, "r_deg": np.degrees(self.r).tolist(),
+                "data_uK": {k: v.tolist() for k, v in self.data.items()},
+                "model_uK": {k: v.tolist() for k, v in self.model.items()}}
+
+
+def region_of(points, nside: int = JACKKNIFE_NSIDE) -> np.ndarray:
+    """Jackknife region (HEALPix RING pixel at ``nside``) of each point of a catalogue."""
+    import healpy as hp
+
+    return hp.ang2pix(nside, points.theta, points.phi)
+
+
+def compare_profiles(stack, model, region_stacks, *, nbins: int = 8,
+                     jackknife_nside: int = JACKKNIFE_NSIDE) -> ProfileComparison:
+    """Compare the compressed profiles of ``stack`` with those of ``model``, jackknife covariance.
+
+    Parameters
+    ----------
+    stack : Stack
+        The stack of all points (pixel sampler: each image is the mean per bin, so
+        ``image · hits`` are the sums).
+    model : ModelStack
+        Its model on the same grid (from :func:`compare_stack`, checked for conventions).
+    region_stacks : sequence of Stack
+        The same points split by sky region (:func:`region_of`), stacked with the same settings.
+        The delete-one-region stacks are (Σ sums − sums_k) / (Σ hits − hits_k); their profiles'
+        scatter, times (K − 1)/K, is the covariance. It holds the correlations between bins and
+        between nearby points that the diagonal σ²/hits ignores, but not modes larger than a
+        region (ℓ ≲ 6 for Nside-2 regions).
+    nbins : int
+        Radial bins per profile.
+
+    Returns
+    -------
+    ProfileComparison
+    """
+    check_conventions(stack, model, stack.fields)
+    regions = [s for s in region_stacks if s.n_points > 0]
+    k = len(regions)
+    if k < nbins + 3:
+        raise InputError(f"a jackknife covariance of {nbins}-bin profiles needs more than {nbins + 2} regions "
+                         f"with points, got {k}")
+    meta = stack.meta
+    kind, point_field = meta.get("kind"), meta.get("catalogue_field") or "T"
+    opts = dict(kind=kind, point_field=point_field, nbins=nbins)
+    data = stack_profiles(stack.images, stack.x, stack.y, **opts)
+    theory = stack_profiles(model.images, stack.x, stack.y, **opts)
+    sums = {f: sum(s[f] * s.hits for s in regions) for f in stack.fields}
+    hits = sum(s.hits for s in regions)
+    vectors = []
+    for s in regions:
+        rest = hits - s.hits
+        with np.errstate(invalid="ignore", divide="ignore"):
+            images = {f: np.where(rest > 0, (sums[f] - s[f] * s.hits) / rest, 0.0) for f in stack.fields}
+        prof = stack_profiles(images, stack.x, stack.y, **opts)
+        vectors.append(np.concatenate([prof[n] for n in data]))
+    vectors = np.array(vectors)
+    cov = (k - 1) / k * ((vectors - vectors.mean(0)).T @ (vectors - vectors.mean(0)))
+    d_all = np.concatenate([data[n] for n in data])
+    m_all = np.concatenate([theory[n] for n in data])
+    blocks = {n: slice(i * nbins, (i + 1) * nbins) for i, n in enumerate(data)}
+    if k > d_all.size + 2:
+        blocks["joint"] = slice(0, d_all.size)
+    out = {key: {} for key in ("chi2", "dof", "p_value", "amplitude", "amplitude_error")}
+    for name, sl in blocks.items():
+        c = cov[sl, sl]
+        p = c.shape[0]
+        prec = (k - p - 2) / (k - 1) * np.linalg.pinv(c, rcond=1e-12, hermitian=True)
+        d, m = d_all[sl], m_all[sl]
+        r = d - m
+        chi2, fisher = float(r @ prec @ r), float(m @ prec @ m)
+        out["chi2"][name], out["dof"][name] = chi2, p
+        out["p_value"][name] = float(stats.chi2.sf(chi2, p))
+        # a model below 3σ of the profile's noise (e.g. T m = 0 on saddles) has no amplitude to fit
+        out["amplitude"][name] = float(m @ prec @ d) / fisher if fisher > 9 else math.nan
+        out["amplitude_error"][name] = 1.0 / math.sqrt(fisher) if fisher > 9 else math.nan
+    r_centres = (np.arange(nbins) + 0.5) * (0.5 * stack.size) / nbins
+    return ProfileComparison(r=r_centres, data=data, model=theory, covariance=cov, n_regions=k,
+                             meta={"jackknife_nside": jackknife_nside, "nbins": nbins, "kind": kind}, **out)
