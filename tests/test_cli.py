@@ -48,8 +48,11 @@ def test_run_writes_outputs(tmp_path, capsys):
     assert summary["points"]["saddle"] == points.counts()["saddle"]
     saddle = ss.Stack.load(out / "stack-saddle.fits")
     assert saddle.n_points == summary["stacks"]["saddle"]["n_points"] == points.counts()["saddle"]
-    assert set(summary["theory"]["saddle"]) >= {"T", "Qr", "Ur", "covariance"}
-    assert np.isfinite(summary["theory"]["saddle"]["T"]["amplitude"])
+    assert set(summary["theory"]["saddle"]["images_diagonal"]) >= {"T", "Qr", "Ur", "covariance"}
+    assert np.isfinite(summary["theory"]["saddle"]["images_diagonal"]["T"]["amplitude"])
+    # exact extrema are compared through their profiles; neighbour-method spots are not compared
+    assert "jackknife" in summary["theory"]["max"]["profiles"]["covariance"]
+    assert "not_compared" in summary["theory"]["max-neighbour"]
 
 
 def test_stack_command(tmp_path, capsys):
@@ -116,3 +119,48 @@ def test_points_command(tmp_path, capsys):
     assert points.euler == 2
     assert main(["-q", "points", str(sky_path), "--exhaustive", "--out", str(out)]) == 2
     assert "--exhaustive only applies with --refine" in capsys.readouterr().err
+
+
+def _parses(path):
+    """Open an output as what its name says it is."""
+    if path.suffix == ".fits":
+        from astropy.io import fits
+
+        with fits.open(path) as hdul:
+            hdul.verify("exception")
+            for hdu in hdul:
+                _ = hdu.data
+    elif path.suffix == ".json":
+        json.loads(path.read_text())
+    elif path.suffix == ".png":
+        import matplotlib.image
+
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert matplotlib.image.imread(path).ndim == 3
+    else:
+        raise AssertionError(f"unexpected output {path.name}")
+
+
+def test_subprocess_run_nside_128(tmp_path):
+    """The main job as a user runs it: a real process, every listed output parses, and the
+    summary's counts are the catalogue's and the stacks'."""
+    out = tmp_path / "tmp"
+    proc = subprocess.run([sys.executable, "-m", "saddlestack", "-q", "run", "--nside", "128", "--out", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    listed = summary["outputs"]
+    assert set(listed) == {p.name for p in out.iterdir()} and set(summary["figures"]) <= set(listed)
+    for name in listed:
+        _parses(out / name)
+    points = ss.CriticalPoints.load(out / "points.fits")
+    neighbour = ss.CriticalPoints.load(out / "points-neighbour.fits")
+    for kind, n in points.counts().items():
+        assert summary["points"][kind] == n
+    assert summary["points"]["neighbour"] == neighbour.counts()
+    assert ss.Stack.load(out / "stack-saddle.fits").n_points == points.counts()["saddle"]
+    for kind in ("max", "min"):
+        cut = points.select(kind)
+        n = int(np.count_nonzero(cut.nu >= 0 if kind == "max" else cut.nu <= 0))
+        assert ss.Stack.load(out / f"stack-{kind}.fits").n_points == summary["stacks"][kind]["n_points"] == n
+    assert "stack on saddle" in proc.stdout and "profiles/theory on max" in proc.stdout

@@ -511,6 +511,8 @@ def run_pipeline(config: RunConfig) -> dict:
         folder.fail(timer.current, exc)
         raise
     summary["outputs"] = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    with atomic_path(out / "summary.json") as tmp:  # again, now listing every output (itself included)
+        tmp.write_text(json.dumps(summary, indent=2, default=str, allow_nan=False))
     return summary
 
 

@@ -1,0 +1,191 @@
+"""saddlestack run end to end: Planck-layout maps with masks, E points, vector and tensor skies,
+the least-squares a_lm of maps without them, and the jackknife profile comparison."""
+import json
+
+import healpy as hp
+import numpy as np
+import pytest
+
+import saddlestack as ss
+from saddlestack.cli import main
+from saddlestack.io import unit_warning
+from saddlestack.theory.compare import compare_profiles, compare_stack, region_of, stack_profiles
+from test_io import LMAX, NSIDE, beamed, gauss_alm, write_pr3
+
+ARCMIN = np.radians(1 / 60)
+
+
+def point_source_mask(nside, n_holes, radius, seed, *, cut_deg=0.0):
+    """RING mask (True = usable): ``n_holes`` discs of ``radius`` (rad) at random places and a
+    |b| < cut_deg band, like Planck's point-source and Galactic masks."""
+    rng = np.random.default_rng(seed)
+    usable = np.ones(12 * nside**2, bool)
+    vec = rng.normal(size=(n_holes, 3))
+    for v in vec / np.linalg.norm(vec, axis=1)[:, None]:
+        usable[hp.query_disc(nside, v, radius)] = False
+    theta, _ = hp.pix2ang(nside, np.arange(usable.size))
+    usable &= np.abs(90 - np.degrees(theta)) >= cut_deg
+    return usable
+
+
+@pytest.fixture(scope="module")
+def planck_like(tmp_path_factory):
+    """A band-limited (lmax 128) 5'-beam sky in the PR3 layout (K_CMB, NESTED, float32, full
+    TMASK/PMASK) at Nside 64, and a point-source + Galactic mask file (RING)."""
+    d = tmp_path_factory.mktemp("planck")
+    alm = beamed(gauss_alm(np.random.default_rng(11)), ss.io.PLANCK_NATIVE_FWHM)
+    maps_uk = hp.alm2map(alm, NSIDE, lmax=LMAX, pol=True)
+    ones = np.ones(maps_uk.shape[1], bool)
+    path = write_pr3(d / "COM_CMB_IQU-smica_64_R3.00_full.fits",
+                     hp.reorder(maps_uk * 1e-6, r2n=True).astype(np.float32), ones, ones)
+    usable = point_source_mask(NSIDE, 300, np.radians(1.2), 5, cut_deg=10)
+    mask = d / "mask.fits"
+    hp.write_map(mask, usable.astype(np.float64), dtype=np.float64)
+    return {"path": path, "mask": mask, "usable": usable, "alm": alm, "maps_uk": maps_uk, "dir": d}
+
+
+def test_run_on_a_planck_map_with_a_mask(planck_like, tmp_path, capsys):
+    out = tmp_path / "job"
+    assert main(["-q", "run", "--map", str(planck_like["path"]), "--mask", str(planck_like["mask"]),
+                 "--size-deg", "4", "--npix", "16", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    usable = planck_like["usable"]
+    assert summary["sky"]["usable_fraction"] == pytest.approx(usable.mean())
+    # no a_lm in the file: analysed by least squares to 2.5 nside; the sky is band-limited at
+    # 128 < 160, so only the float32 rounding of the file (2e-8 rms) is left
+    analysis = summary["provenance"]["analysis"]
+    assert analysis["lmax"] == 160 and analysis["converged"] and max(analysis["residual"].values()) < 1e-6
+    assert "a_lm from the maps: ducc0.sht.pseudo_analysis" in text and "unit" not in summary["provenance"]
+    # the mask rule: every kept point sits in a usable pixel with no masked pixel centre within
+    # the margin (half the 5' beam), checked by brute force with query_disc
+    points = ss.CriticalPoints.load(out / "points.fits")
+    margin = summary["points"]["mask"]["margin_arcmin"] * ARCMIN
+    assert margin == pytest.approx(2.5 * ARCMIN)
+    assert usable[points.pix].all()
+    for v in hp.ang2vec(points.theta, points.phi):
+        assert usable[hp.query_disc(NSIDE, v, margin)].all()
+    kept = summary["points"]["mask"]["points"]
+    assert kept["kept"] == len(points) < kept["before_mask"]
+    # the stacks skip masked samples: the same points stacked on the masked sky, and fewer hits
+    # than on the full sky
+    sky = ss.read_planck(planck_like["path"], mask=planck_like["mask"])
+    saddles = points.select("saddle")
+    on_disk = ss.Stack.load(out / "stack-saddle.fits")
+    ref = ss.stack(sky, saddles, size=np.radians(4), npix=16)
+    np.testing.assert_array_equal(on_disk.hits, ref.hits)
+    assert on_disk.hits.sum() < ss.stack(sky.with_mask(None), saddles, size=np.radians(4), npix=16).hits.sum()
+    assert "profiles" in summary["theory"]["saddle"]["profiles"]
+
+
+def test_mask_rule_keeps_what_the_neighbour_rule_drops(planck_like):
+    """The cost of find_critical_points' own rule (pixel and its 8 neighbours usable) on a mask of
+    point-source holes, against the run's (pixel usable, no masked pixel within half the beam)."""
+    from saddlestack.pipeline import _mask_rule
+
+    holes = point_source_mask(NSIDE, 3000, np.radians(0.6), 5)  # 8% of the sky in 1-2 pixel holes
+    sky = ss.read_planck(planck_like["path"], mask=holes)
+    # the a_lm of the whole map, as the run attaches them (without, a masked sky is re-analysed
+    # with its masked pixels zeroed: another field)
+    sky = sky.with_mask(None).with_mask(sky.mask)
+    import dataclasses
+
+    sky = dataclasses.replace(sky, alm=ss.sims.analyse(sky.maps)[0])
+    full = ss.find_critical_points(sky.with_mask(None), refine=True)
+    neighbour_rule = ss.find_critical_points(sky, refine=True)
+    kept, stats = _mask_rule(full, sky.mask, 2.5 * ARCMIN, 1.0, NSIDE)
+    in_usable = int(sky.mask[full.pix].sum())
+    # measured: the run's rule keeps all 8406 points in usable pixels (a 2.5' margin is below half
+    # a 55' pixel), the neighbour rule 0.68 of them; at a 55' margin the run's rule keeps 0.87
+    assert stats["kept"] == len(kept) == in_usable
+    assert len(neighbour_rule) < 0.75 * in_usable
+    wide, _ = _mask_rule(full, sky.mask, hp.nside2resol(NSIDE), 1.0, NSIDE)
+    assert 0.8 * in_usable < len(wide) < 0.95 * in_usable
+    assert set(map(tuple, np.c_[neighbour_rule.theta, neighbour_rule.phi].round(9))) <= \
+        set(map(tuple, np.c_[kept.theta, kept.phi].round(9)))  # the same points, fewer of them
+
+
+def test_unit_warning_says_which_unit(planck_like, tmp_path, capsys, monkeypatch):
+    assert unit_warning(0.2) is not None and "looks like mK_CMB" in unit_warning(0.2)
+    assert "looks like K_CMB" in unit_warning(1e-4)
+    assert unit_warning(110.0) is None and unit_warning(0.0) is None
+    mk = write_pr3(tmp_path / "mk.fits", hp.reorder(planck_like["maps_uk"] * 1e-3, r2n=True).astype(np.float32),
+                   planck_like["usable"], planck_like["usable"], unit="uK_CMB")  # mK values labelled µK
+    sky = ss.read_planck(mk)
+    assert "looks like mK_CMB" in sky.meta["unit_warning"] and "read as uK_CMB" in sky.meta["unit_warning"]
+    assert "unit_warning" not in ss.read_planck(planck_like["path"]).meta
+    # the run says it on stdout (the pipeline's steps after reading are stubbed: only the report)
+    from saddlestack import pipeline
+
+    def stub(config):
+        return {"sky": pipeline.sky_summary(sky), "provenance": {"unit_warning": sky.meta["unit_warning"]},
+                "points": {"method": "gradient", "saddle": 0, "max": 0, "min": 0, "euler": 0,
+                           "neighbour": {"max": 0, "min": 0}, "mask": {}},
+                "band_limit": {"lmax": 1, "why": ""}, "stacks": {}, "theory": {}, "timings_s": {}, "outputs": []}
+
+    monkeypatch.setattr(pipeline, "run_pipeline", stub)
+    assert main(["-q", "run", "--map", str(mk), "--size-deg", "4", "--out", str(tmp_path / "job")]) == 0
+    text = capsys.readouterr().out
+    assert "WARNING: the T map has rms" in text and "looks like mK_CMB" in text
+
+
+def test_sky_file_without_alm_gives_the_points_of_its_alm(tmp_path, scalar_spectra, capsys):
+    """E points (paper Figure 7) of a sky written without a_lm: the least-squares a_lm give the
+    catalogue of the stored ones (band-limited at 2 nside, so the analysis is exact to 1e-10)."""
+    nside, lmax = 64, 128
+    sky = ss.simulate_sky(scalar_spectra, nside, fwhm=np.radians(1.5), rng=4, lmax=lmax)
+    without = tmp_path / "b.fits"
+    ss.Sky(maps=sky.maps, fwhm=sky.fwhm, meta=sky.meta).write(without)
+    assert main(["-q", "run", "--sky", str(without), "--field", "E", "--size-deg", "4", "--npix", "16",
+                 "--out", str(tmp_path / "B")]) == 0
+    a = ss.find_critical_points(sky, field="E", refine=True)
+    b = ss.CriticalPoints.load(tmp_path / "B" / "points.fits")
+    assert a.counts() == b.counts() and b.meta["field"] == "E"
+    # positions agree to far below a pixel (0.9 deg): 1e-6 rad allows the analysis' 1e-10
+    # relative error through the Newton refinement
+    np.testing.assert_allclose(np.c_[a.theta, a.phi], np.c_[b.theta, b.phi], atol=1e-6)
+    summary = json.loads((tmp_path / "B" / "summary.json").read_text())
+    assert summary["band_limit"]["lmax"] == 160 and summary["provenance"]["analysis"]["converged"]
+    prof = summary["theory"]["saddle"]["profiles"]["profiles"]
+    assert {"E_m0", "E_m2c", "Qr_m2c"} <= set(prof)
+    assert ss.Stack.load(tmp_path / "B" / "stack-saddle.fits").meta["catalogue_field"] == "E"
+
+
+@pytest.mark.parametrize("mode, argv", [("vector", ["--nside", "64", "--fwhm-arcmin", "90", "--size-deg", "4"]),
+                                        ("tensor", ["--nside", "32", "--fwhm-arcmin", "180"])])
+def test_vector_and_tensor_runs(tmp_path, mode, argv):
+    """Figure 2's skies end to end: tensor patches default to 20° with the curved-sky model."""
+    out = tmp_path / mode
+    assert main(["-q", "run", "--mode", mode, *argv, "--npix", "16", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["sky"]["meta"]["mode"] == mode
+    saddle = summary["theory"]["saddle"]
+    assert saddle["images_diagonal"]["model"] == ("curved" if mode == "tensor" else "flat")
+    if mode == "tensor":
+        assert summary["config"]["size"] is None and ss.Stack.load(out / "stack-saddle.fits").size == \
+            pytest.approx(np.radians(20))
+    assert np.isfinite(saddle["profiles"]["profiles"]["Qr_m2c"]["chi2"])
+
+
+def test_jackknife_covariance_matches_delete_one_stacks(scalar_spectra):
+    """compare_profiles' delete-one stacks (sums minus one region) against stacking the
+    complement of each region directly."""
+    sky = ss.simulate_sky(scalar_spectra, 32, fwhm=np.radians(3.0), rng=9, lmax=64)
+    pts = ss.find_critical_points(sky, refine=True).select("saddle")
+    kw = dict(size=np.radians(20), npix=16)
+    full = ss.stack(sky, pts, **kw)
+    reg = region_of(pts)
+    regions = np.unique(reg)
+    comp = compare_profiles(full, compare_stack(full, scalar_spectra, sky).model,
+                            [ss.stack(sky, pts[reg == r], **kw) for r in regions], nbins=6)
+    vectors = []
+    for r in regions:
+        rest = ss.stack(sky, pts[reg != r], **kw)
+        prof = stack_profiles(rest.images, rest.x, rest.y, kind="saddle", nbins=6)
+        vectors.append(np.concatenate(list(prof.values())))
+    vectors = np.array(vectors)
+    k = len(regions)
+    cov = (k - 1) * np.cov(vectors, rowvar=False, ddof=0)  # (K - 1)/K Σ (v_k - v̄)(v_k - v̄)ᵀ
+    # the same sums in another order: 1e-9 of the largest variance
+    np.testing.assert_allclose(comp.covariance, cov, rtol=0, atol=1e-9 * np.abs(cov).max())
+    assert comp.n_regions == k
