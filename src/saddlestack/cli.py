@@ -363,6 +363,8 @@ def _run(args) -> int:
     print(f"  {config.field} critical points ({pts['method']}): {pts['saddle']} saddles, {pts['max']} maxima, "
           f"{pts['min']} minima (Euler {pts['euler']}); neighbour method: {pts['neighbour']['max']} hot, "
           f"{pts['neighbour']['min']} cold spots")
+    if pts.get("completeness"):
+        print(f"  NOTE: {pts['completeness']}")
     if pts["mask"]:
         m = pts["mask"]
         print(f"  mask: kept {m['points']['kept']} of {m['points']['before_mask']} critical points (pixel usable, "

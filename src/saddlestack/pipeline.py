@@ -414,6 +414,25 @@ def _mask_rule(points, usable, margin: float, sigma: float, nside: int):
     return points, {"before_mask": n_before, "kept": int(keep.sum())}
 
 
+def _completeness(points, usable) -> str | None:
+    """A sentence when a full-sky catalogue misses points (Euler characteristic ≠ 2), else None.
+
+    Missing points are mostly one of a close saddle–extremum pair with small |det H|, so the
+    catalogue over-represents sharp points and the stacks come out above the theory: measured
+    A ≈ 1.02–1.03 and profile χ²/dof 3–4 at Nside 128 with a 30′ beam (Euler −1217), against
+    A = 1.00 and χ²/dof 0.9–1.1 at 90′ (Euler −16), over 30 skies (benchmarks/check_profile_chi2.py).
+    """
+    if usable is not None or not len(points):
+        return None
+    missing = abs(points.euler - 2)
+    if missing <= max(20, 0.001 * len(points)):
+        return None
+    return (f"the catalogue is incomplete: N_max + N_min - N_saddle = {points.euler}, not 2, so at least "
+            f"{missing} points ({missing / len(points):.1%}) are missing, mostly close saddle-extremum pairs of "
+            "small |det H| (a beam of under ~3 pixels); the stacks then sit a few per cent above the theory "
+            "and their profile chi2/dof above 1 measures that, not the model")
+
+
 def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, regions: dict, out: Path) -> tuple[dict, list]:
     """Model stacks, their χ² (compressed profiles, jackknife covariance; and the images with
     the diagonal σ²/hits), the Q m = 0 profile and the Fourier–Bessel spectra.
@@ -595,7 +614,8 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer) -> dict:
         "sky": summary_sky,
         "provenance": provenance,
         "points": {"method": "gradient" + (" (refined)" if config.refine else ""), **points.counts(),
-                   "euler": points.euler, "neighbour": hot_cold.counts(), "mask": mask_stats},
+                   "euler": points.euler, "neighbour": hot_cold.counts(), "mask": mask_stats,
+                   "completeness": _completeness(points, usable)},
         "stacks": {kind: {"n_points": st.n_points,
                           "peak_abs_uK": {f: float(np.abs(st.images[f]).max()) for f in st.images}}
                    for kind, st in stacks.items()},
