@@ -34,7 +34,6 @@ import contextlib
 import json
 import logging
 import math
-import os
 import re
 import warnings
 from dataclasses import dataclass

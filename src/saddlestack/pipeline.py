@@ -420,7 +420,8 @@ def _completeness(points, usable) -> str | None:
     Missing points are mostly one of a close saddle–extremum pair with small |det H|, so the
     catalogue over-represents sharp points and the stacks come out above the theory: measured
     A ≈ 1.02–1.03 and profile χ²/dof 3–4 at Nside 128 with a 30′ beam (Euler −1217), against
-    A = 1.00 and χ²/dof 0.9–1.1 at 90′ (Euler −16), over 30 skies (benchmarks/check_profile_chi2.py).
+    A within 0.007 of 1 and χ²/dof 0.78–1.18 at 90′ (Euler −25), over 30 skies
+    (benchmarks/check_profile_chi2.py).
     """
     if usable is not None or not len(points):
         return None
