@@ -686,39 +686,24 @@ def weighted_stack(sky, points, weights, *, n_groups: int = 8, rng=None, **stack
         root = np.random.SeedSequence(int(np.random.default_rng(rng).integers(2**63)))
     seeds = root.spawn(n_groups)
     eps = matched_weights(points)
-    num = den = None
-    hits_total = None
-    sub_meta = None
+    subs, group_weights = [], []
     w_point = np.empty_like(w)
     for g, idx in enumerate(groups):
         wg = float(w[idx].mean())
         w_point[idx] = wg
         if wg == 0 or idx.size == 0:
             continue
-        sub = _stack(sky, points[np.sort(idx)], rng=np.random.default_rng(seeds[g]), **stack_kwargs)
-        if sub.n_points == 0:
-            continue
-        h = sub.hits.astype(np.float64)
-        if num is None:
-            num = {f: np.zeros_like(h) for f in sub.images}
-            den = np.zeros_like(h)
-            hits_total = np.zeros(sub.hits.shape, np.int64)
-            sub_meta, grid = dict(sub.meta), (sub.x, sub.y)
-        for f, img in sub.images.items():
-            num[f] += wg * h * img
-        den += wg * h
-        hits_total += sub.hits
-    if num is None:
-        raise InputError("no point with a positive weight could be stacked")
-    images = {f: np.where(den > 0, v / np.where(den > 0, den, 1.0), 0.0) for f, v in num.items()}
+        subs.append(_stack(sky, points[np.sort(idx)], rng=np.random.default_rng(seeds[g]), **stack_kwargs))
+        group_weights.append(wg)
     n_eff = float(w_point.sum() ** 2 / np.sum(w_point**2))
     scale = float(np.sum(w_point * eps) / w_point.sum() / eps.mean()) if eps.mean() != 0 else 1.0
-    meta = dict(sub_meta, n_input=len(points), n_eff=n_eff, model_scale=scale,
-                weights=f"piecewise constant: {n_groups} quantile groups", kind=points.meta.get("selection"))
-    from . import Stack
+    if not any(sub.n_points for sub in subs):
+        raise InputError("no point with a positive weight could be stacked")
+    from .stacking import combine
 
-    return Stack(images=images, x=grid[0], y=grid[1], hits=hits_total, n_points=int(np.count_nonzero(w_point > 0)),
-                 meta=meta)
+    return combine(subs, group_weights, meta=dict(n_input=len(points), n_eff=n_eff, model_scale=scale,
+                                                  weights=f"piecewise constant: {n_groups} quantile groups",
+                                                  kind=points.meta.get("selection")))
 
 
 # -- simulations -----------------------------------------------------------------------------------

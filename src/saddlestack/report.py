@@ -214,19 +214,35 @@ def _run_caption(name: str):
     return stem, ""
 
 
+def _fit_row(kind, model, name, r, covariance):
+    if r.get("amplitude") is None:
+        amp = {"text": f"not fitted: {r.get('not_fitted', '')}"}
+    else:
+        amp = {"text": f"{r['amplitude']:.3f} ± {r['amplitude_error']:.3f}", "class": "num"}
+    chi = r.get("chi2_per_dof")
+    spread = r.get("chi2_per_dof_scatter")
+    chi_text = "–" if chi is None else fmt(chi, 3) + (f" ± {fmt(spread, 2)}" if spread is not None else "")
+    return [kind, model, name, covariance, amp, {"text": chi_text, "class": "num"}]
+
+
 def _theory_rows(theory: dict) -> list:
+    """One row per compared quantity: the radial profiles of the azimuthal modes (jackknife
+    covariance) first, then the images with the diagonal covariance; stacks that are not
+    compared (neighbour-method spots) say why."""
     rows = []
     for kind, res in theory.items():
-        for fname, r in res.items():
-            if not isinstance(r, dict) or "amplitude" not in r:
-                continue
-            if r.get("amplitude") is None:
-                amp = {"text": f"not fitted: {r.get('not_fitted', '')}"}
-            else:
-                amp = {"text": f"{r['amplitude']:.3f} ± {r['amplitude_error']:.3f}", "class": "num"}
-            chi = r.get("chi2_per_dof")
-            rows.append([kind, res.get("model", ""), fname, amp,
-                         {"text": fmt(chi, 3) if chi is not None else "–", "class": "num"}])
+        if "not_compared" in res:
+            rows.append([kind, "", "", "", {"text": f"not compared: {res['not_compared']}"}, {"text": "–"}])
+            continue
+        images = res.get("images_diagonal", {})
+        model = images.get("model", res.get("model", ""))
+        prof = res.get("profiles", {})
+        for name, r in prof.get("profiles", {}).items():
+            if isinstance(r, dict) and "amplitude" in r:
+                rows.append(_fit_row(kind, model, name, r, f"jackknife ({prof.get('n_regions', '?')} regions)"))
+        for name, r in images.items():
+            if isinstance(r, dict) and "amplitude" in r:
+                rows.append(_fit_row(kind, model, name, r, "diagonal σ²/hits"))
     return rows
 
 
@@ -268,9 +284,12 @@ def write_run_report(summary: dict, out_dir) -> Path:
     theory_rows = _theory_rows(summary.get("theory", {}))
     if theory_rows:
         sections.append(Section("Stacks against theory", anchor="theory", paragraphs=(
-            "Amplitude A of each stack against its model (stack = A × model) and χ²/dof, from the paper's "
-            "diagonal covariance σ²/hits: bins are treated as independent, so χ²/dof and the errors are "
-            "indicative.",), tables=(Table(("points", "model", "field", "amplitude", "χ²/dof"), theory_rows),)))
+            "Amplitude A of each stack against its model (stack = A × model) and χ²/dof. The radial "
+            "profiles of the azimuthal modes that carry the signal use a jackknife covariance over sky "
+            "regions (Hartlap-corrected), which knows that neighbouring bins are correlated: their χ²/dof "
+            "should be 1 within the stated scatter. The whole images use the paper's diagonal covariance "
+            "σ²/hits, which treats the beam-correlated bins as independent: those χ²/dof are indicative.",),
+            tables=(Table(("points", "model", "quantity", "covariance", "amplitude", "χ²/dof"), theory_rows),)))
     figures, missing = [], []
     for name in summary.get("figures", []):
         png = out_dir / name

@@ -59,7 +59,7 @@ from .errors import InputError, check_choice
 from .sky import Sky, sky_fingerprint
 from .threads import n_threads
 
-__all__ = ["Stack", "stack", "radial_stokes", "RADIAL_SIGN", "FIELDS", "ORIENTATIONS", "METHODS"]
+__all__ = ["Stack", "stack", "combine", "radial_stokes", "RADIAL_SIGN", "FIELDS", "ORIENTATIONS", "METHODS"]
 
 log = logging.getLogger(__name__)
 
@@ -176,6 +176,34 @@ def _bin_centres(size: float, npix: int) -> np.ndarray:
 
 
 # -- public entry point --------------------------------------------------------------------------
+def combine(stacks, weights=None, *, meta: dict | None = None) -> Stack:
+    """One stack from stacks of disjoint point sets on the same grid (µK).
+
+    Each bin is Σ_i w_i hits_i img_i / Σ_i w_i hits_i: with unit weights exactly the stack of
+    all the points together (up to the order of the float sums); with a weight per stack, the
+    weighted mean of piecewise-constant point weights. ``hits`` and ``n_points`` add up; the
+    meta is the first non-empty stack's, updated with ``meta``.
+    """
+    stacks = [st for st in stacks]
+    weights = np.ones(len(stacks)) if weights is None else np.asarray(weights, dtype=np.float64)
+    if weights.shape != (len(stacks),) or not np.all(np.isfinite(weights)) or np.any(weights < 0):
+        raise InputError(f"weights must be {len(stacks)} finite non-negative numbers, one per stack")
+    used = [(st, w) for st, w in zip(stacks, weights) if st.n_points > 0 and w > 0]
+    if not used:
+        raise InputError("combine: no stack with points and a positive weight")
+    first = used[0][0]
+    for st, _ in used[1:]:
+        if st.fields != first.fields or st.hits.shape != first.hits.shape or not (
+                np.array_equal(st.x, first.x) and np.array_equal(st.y, first.y)):
+            raise InputError("combine: the stacks differ in their fields or grids")
+    den = sum(w * st.hits.astype(np.float64) for st, w in used)
+    safe = np.where(den > 0, den, 1.0)
+    images = {f: np.where(den > 0, sum(w * st.hits * st.images[f] for st, w in used) / safe, 0.0)
+              for f in first.fields}
+    return Stack(images=images, x=first.x, y=first.y, hits=sum(st.hits for st, _ in used),
+                 n_points=int(sum(st.n_points for st, _ in used)), meta=dict(first.meta, **(meta or {})))
+
+
 def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), npix: int = 80,
           orientation: str | None = None, fields=("T", "Q", "U", "Qr", "Ur"), mask=None,
           method: str = "auto", oversample: int = 1, rng=None, radial_sign: int = RADIAL_SIGN,
