@@ -41,7 +41,7 @@ def no_work(monkeypatch):
 def small_sky(tmp_path_factory):
     path = tmp_path_factory.mktemp("sky") / "sky.fits"
     spec = ss.camb_spectra("scalar", lmax=64)
-    ss.simulate_sky(spec, 32, fwhm=np.radians(1.0), rng=5, lmax=64).write(path)
+    ss.write_sky(ss.simulate_sky(spec, 32, fwhm=np.radians(1.0), rng=5, lmax=64), path)
     return path
 
 

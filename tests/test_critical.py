@@ -175,5 +175,5 @@ def test_bad_input(sky, derivs, tmp_path):
     with pytest.raises(ss.InputError, match="nu_min"):
         find_critical_points(sky, derivs=derivs, nu_min=2, nu_max=1)
     with pytest.raises(ss.InputError, match="not a saddlestack catalogue|cannot read"):
-        sky.write(tmp_path / "sky.fits")
+        ss.write_sky(sky, tmp_path / "sky.fits")
         CriticalPoints.load(tmp_path / "sky.fits")

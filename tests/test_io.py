@@ -133,7 +133,7 @@ def test_write_read_sky_roundtrip_is_exact(tmp_path):
 def test_write_sky_without_mask_or_alm(tmp_path):
     sky = make_sky(mask=False, alm=False)
     path = tmp_path / "sub" / "plain.fits"
-    sky.write(path)
+    ss.write_sky(sky, path)
     back = read_sky(path)
     assert back.mask is None and back.alm is None and back.meta == sky.meta
     np.testing.assert_array_equal(back.maps, sky.maps)

@@ -135,7 +135,7 @@ def test_sky_file_without_alm_gives_the_points_of_its_alm(tmp_path, scalar_spect
     nside, lmax = 64, 128
     sky = ss.simulate_sky(scalar_spectra, nside, fwhm=np.radians(1.5), rng=4, lmax=lmax)
     without = tmp_path / "b.fits"
-    ss.Sky(maps=sky.maps, fwhm=sky.fwhm, meta=sky.meta).write(without)
+    ss.write_sky(ss.Sky(maps=sky.maps, fwhm=sky.fwhm, meta=sky.meta), without)
     assert main(["-q", "run", "--sky", str(without), "--field", "E", "--size-deg", "4", "--npix", "16",
                  "--out", str(tmp_path / "B")]) == 0
     a = ss.find_critical_points(sky, field="E", refine=True)

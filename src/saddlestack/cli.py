@@ -216,6 +216,7 @@ def _checked(fn, **kw):
 
 
 def _simulate(args) -> int:
+    from .io import write_sky
     from .pipeline import check_simulation
     from .sims import simulate_sky
     from .spectra import camb_spectra, default_lmax
@@ -227,7 +228,7 @@ def _simulate(args) -> int:
     spec = camb_spectra(args.mode, lmax=max(lmax, 2), lensed=not args.unlensed, r=args.r)
     sky = simulate_sky(spec, args.nside, fwhm=fwhm, rng=args.seed, lmax=lmax,
                        alpha=args.alpha_deg / DEG, pol_noise=args.pol_noise, pixwin=args.pixwin)
-    sky.write(args.out)
+    write_sky(sky, args.out)
     print(f"wrote {args.out}: {sky!r}")
     return 0
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from ._atomic import atomic_path
 from .errors import InputError, check_choice
-from .io import PLANCK_NATIVE_FWHM, MapFileInfo, SkyFileInfo, inspect_map_file, inspect_sky_file
+from .io import PLANCK_NATIVE_FWHM, MapFileInfo, SkyFileInfo, inspect_map_file, inspect_sky_file, write_sky
 from .sky import Sky
 from .spectra import default_lmax
 from .stacking import MAX_NPIX, MAX_SIZE, MIN_NPIX, MIN_SIZE
@@ -357,7 +357,7 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer):
             sky = simulate_sky(spec, config.nside, fwhm=config.fwhm, rng=config.seed, lmax=lmax, alpha=config.alpha,
                                pol_noise=config.pol_noise)
         with timer("write_sky"):
-            sky.write(out / "sky.fits")
+            write_sky(sky, out / "sky.fits")
         return sky, (spec.rotated(config.alpha) if config.alpha else spec), provenance
     lmax, _ = config.band_limit()
     if config.map is not None:

@@ -131,10 +131,6 @@ class Sky:
         check_finite_maps(self.maps, usable, "sky")
         return usable
 
-    def write(self, path, *, overwrite: bool = True) -> None:
-        """Write the sky to a HEALPix FITS file (readable by ``healpy.read_map``), atomically."""
-        from .io import write_sky
-
         write_sky(self, path, overwrite=overwrite)
 
     def __repr__(self) -> str:
