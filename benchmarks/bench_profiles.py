@@ -57,8 +57,33 @@ def main():
     t_ours = time.perf_counter() - t0
     print(f"T only: direct 2-D Fourier quadrature {t_direct:.2f} s, model_stack {t_ours:.3f} s "
           f"-> {t_direct / t_ours:.0f}x")
+    bench_bin_average(spec, fwhm, lmax, c)
     bench_bessel(lmax, c)
     bench_fb(size, c)
+
+
+def bench_bin_average(spec, fwhm, lmax, c):
+    """The model of a pixel-sampler stack (5 x 5 sub-bins per bin, as compare_stack makes it):
+    kernel sums at the Chebyshev nodes in r and the interpolant on the 400 x 400 sub-bin
+    grid, against the sums at every sub-bin radius (the baseline, as before the interpolant)."""
+    from saddlestack.theory import profiles
+
+    kw = dict(fwhm=fwhm, lmax=lmax, bin_average=5)
+    for flat in (True, False):
+        profiles._kernel_cache.clear()
+        t0, c0 = time.perf_counter(), time.process_time()
+        fast = ss.theory.model_stack(spec, c, c, flat=flat, **kw)
+        t1, c1 = time.perf_counter(), time.process_time()
+        gain, profiles._CHEB_GAIN = profiles._CHEB_GAIN, 10**9
+        try:
+            direct = ss.theory.model_stack(spec, c, c, flat=flat, **kw)
+        finally:
+            profiles._CHEB_GAIN = gain
+        t2, c2 = time.perf_counter(), time.process_time()
+        diff = max(float(np.abs(fast[f] - direct[f]).max() / np.abs(direct[f]).max()) for f in direct)
+        print(f"model_stack 80x80, bin_average 5, {'flat' if flat else 'curved'}: interpolated "
+              f"{t1 - t0:.3f} s ({c1 - c0:.3f} s CPU), sums at every sub-bin {t2 - t1:.2f} s "
+              f"({c2 - c1:.2f} s CPU) -> {(c2 - c1) / (c1 - c0):.0f}x CPU; max |diff| / max {diff:.1e}")
 
 
 def bench_bessel(lmax, c):

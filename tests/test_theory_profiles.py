@@ -421,6 +421,30 @@ def test_chunked_kernels_match_cached(scalar_spectra, monkeypatch, flat):
                            atol=1e-12 * np.abs(cached[name]).max()), name
 
 
+@pytest.mark.parametrize("flat", [True, False])
+def test_interpolated_kernels_match_direct_sums(scalar_spectra, monkeypatch, flat):
+    """A model stack's sub-bin grid (many radii) takes the kernel sums from a Chebyshev
+    interpolant in r; forcing the sums at every radius gives the same images."""
+    from saddlestack.theory import profiles
+
+    x = (np.arange(24) - 11.5) * (4 * DEG / 24)
+    kw = dict(kind="max", nu_min=0.0, oriented=True, fwhm=10 * ARCMIN, flat=flat, bin_average=3,
+              fields=("T", "E", "Q", "U", "Qr", "Ur"))
+    used = []
+    chebyshev = profiles._Kernels._chebyshev
+    monkeypatch.setattr(profiles._Kernels, "_chebyshev",
+                        lambda self, *a: used.append(chebyshev(self, *a)) or used[-1])
+    interpolated = model_stack(scalar_spectra, x, x, **kw)
+    assert used and used[0] is not None  # the interpolated path was taken
+    monkeypatch.setattr(profiles, "_CHEB_GAIN", 10**9)  # never interpolate
+    direct = model_stack(scalar_spectra, x, x, **kw)
+    for name in direct:
+        # Rounding of the node sums (flat: ~1e-15; sphere: the d-function recursion loses
+        # ~ℓ·eps, measured 1e-11 at lmax 3000), well below any model tolerance (1e-4).
+        assert np.allclose(interpolated[name], direct[name], rtol=0,
+                           atol=(1e-13 if flat else 1e-10) * np.abs(direct[name]).max()), name
+
+
 def test_model_bin_average(scalar_spectra):
     """bin_average=b is the mean over b×b sub-bin centres (checked against explicit sub-grids,
     one per sub-bin offset, so a reshape/ordering slip shows), and 1 is the bin-centre model."""

@@ -61,6 +61,12 @@ _JV_SWITCH = 2.0
 _CACHE_BYTES = 256 * 2**20
 #: Elements per kernel matrix in one uncached chunk (bounds the working memory, ~32 MB).
 _CHUNK_ELEMENTS = 4 * 2**20
+#: Interpolate the kernel sums in r (Chebyshev) when there are this many times more radii
+#: than interpolation nodes. The last coefficients must be below this fraction of the
+#: largest: an under-resolved series leaves them orders of magnitude above it, while the
+#: rounding of the node sums (the d-function recursion loses ~ℓ·eps) sits near 1e-12.
+_CHEB_GAIN = 4
+_CHEB_TAIL = 1e-10
 _kernel_cache: OrderedDict = OrderedDict()
 _cache_lock = threading.Lock()
 
@@ -566,7 +572,62 @@ class _Kernels:
         return {spec: _wigner_d(self.lmax, spec[0], spec[1], radii) for spec in specs}
 
     def apply(self, requests: dict) -> dict:
-        """key -> Σ_ℓ w_ℓ K_ℓ(r) (n_radii,) for requests key -> (kernel name, weights w)."""
+        """key -> Σ_ℓ w_ℓ K_ℓ(r) (n_radii,) for requests key -> (kernel name, weights w).
+
+        Many radii (a model stack's sub-bin grid): the sums are done at the nodes of a
+        Chebyshev interpolant in r and the interpolant is evaluated at the radii; its error is
+        at the rounding level (:meth:`_chebyshev`). Few radii: the sums are done at each radius.
+        """
+        n = self._chebyshev_size()
+        if n:
+            out = self._chebyshev(requests, n)
+            if out is not None:
+                return out
+        return self._direct(requests)
+
+    def _chebyshev_size(self) -> int:
+        """Nodes of the Chebyshev interpolant on [0, max r], or 0 where direct sums are cheaper.
+
+        Each kernel sum is a band-limited function of r: K_ℓ(r) oscillates at most like
+        e^{ikr} with k = √(ℓ(ℓ+1)) (flat) or ℓ + ½ (sphere, d^ℓ_{m'm} is a trigonometric
+        polynomial of degree ℓ). On [0, R] mapped to [−1, 1] that is e^{iat} with a = k R/2,
+        whose Chebyshev coefficients are J_j(a): below 1e-17 of the first from
+        j > a + 12 a^{1/3} + 32 on.
+        """
+        r_max = float(self.radii.max())
+        if not r_max > 0:
+            return 0
+        k_max = math.sqrt(self.lmax * (self.lmax + 1.0)) if self.flat else self.lmax + 0.5
+        a = 0.5 * k_max * r_max
+        n = int(math.ceil(a + 12.0 * a ** (1.0 / 3.0) + 32.0))
+        return n if _CHEB_GAIN * n <= self.radii.size else 0
+
+    def _chebyshev(self, requests: dict, n: int) -> dict | None:
+        """The sums by a degree n−1 Chebyshev interpolant through n first-kind nodes (the node
+        kernels are cached); None if a series' last coefficients are not at rounding level."""
+        from scipy.fft import dct
+
+        r_max = float(self.radii.max())
+        nodes = 0.5 * r_max * (1.0 + np.cos(np.pi * (np.arange(n) + 0.5) / n))
+        at_nodes = _Kernels(nodes, self.lmax, self.flat)._direct(requests)
+        t = np.clip(self.radii * (2.0 / r_max) - 1.0, -1.0, 1.0)
+        out = {}
+        for key, values in at_nodes.items():
+            parts = [values.real, values.imag] if np.iscomplexobj(values) else [values]
+            evaluated = []
+            for part in parts:
+                coef = dct(part, type=2) / n
+                coef[0] *= 0.5
+                scale = np.abs(coef).max()
+                if np.abs(coef[-4:]).max() > _CHEB_TAIL * scale:
+                    return None
+                evaluated.append(np.polynomial.chebyshev.chebval(t, coef) if scale > 0
+                                 else np.zeros(t.size))
+            out[key] = evaluated[0] if len(evaluated) == 1 else evaluated[0] + 1j * evaluated[1]
+        return out
+
+    def _direct(self, requests: dict) -> dict:
+        """The sums at each radius: cached kernel matrices, or uncached chunks if too large."""
         specs = sorted({self._spec(name) for name, _ in requests.values()}, key=str)
         n_build = 3 if self.flat else len(specs)
         size = (self.lmax + 1) * self.radii.size
