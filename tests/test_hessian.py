@@ -56,7 +56,11 @@ def test_analytic_ylm_derivatives_with_signs():
     np.testing.assert_allclose(h[0] + h[1], -56 * fs(theta, phi), atol=1e-9)
 
 
-def test_grid_derivatives_match_pointwise_evaluation():
+@pytest.mark.parametrize("chunk", [None, 1000])
+def test_grid_derivatives_match_pointwise_evaluation(monkeypatch, chunk):
+    """(chunk 1000: the in-place Hessian assembly over several chunks and a partial one.)"""
+    if chunk is not None:
+        monkeypatch.setattr(ss.hessian, "_ASSEMBLY_CHUNK", chunk)
     alm, _ = ylm_field(12, [(7, 3, 1.0 + 0.5j), (9, 2, -0.4 + 0.1j)])
     d = derivatives(alm, 16)
     theta, phi = hp.pix2ang(16, np.arange(hp.nside2npix(16)))

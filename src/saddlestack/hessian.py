@@ -183,14 +183,42 @@ def _truncate(alm: np.ndarray, have: int, lmax: int) -> np.ndarray:
 
 
 def _derivative_alms(alm: np.ndarray):
-    """Coefficients whose spin-0/1/2 syntheses give ∇²f, ∇f and ð²f."""
+    """Coefficients whose spin-0/1/2 syntheses give ∇²f, ∇f and ð²f.
+
+    Each is a_ℓm times a factor of ℓ alone, applied block by block (healpy ordering: one
+    block ℓ = m..lmax per m), so no (ℓ, m) index arrays are built.
+    """
     lmax = lmax_of_alm(alm.size)
-    ell = hp.Alm.getlm(lmax)[0].astype(np.float64)
+    ell = np.arange(lmax + 1, dtype=np.float64)
     l1 = ell * (ell + 1)
-    lap = alm * -l1
-    grad = alm * np.sqrt(l1)
-    spin2 = alm * -np.sqrt(np.maximum((ell - 1) * l1 * (ell + 2), 0.0))
-    return lmax, lap, grad, spin2
+    factors = (-l1, np.sqrt(l1), -np.sqrt(np.maximum((ell - 1) * l1 * (ell + 2), 0.0)))
+    outs = tuple(np.empty_like(alm, dtype=np.complex128) for _ in factors)
+    start = 0
+    for m in range(lmax + 1):
+        stop = start + lmax + 1 - m
+        block = alm[start:stop]
+        for factor, out in zip(factors, outs):
+            np.multiply(block, factor[m:], out=out[start:stop])
+        start = stop
+    return (lmax, *outs)
+
+
+#: Pixels per chunk of the in-place Hessian assembly (3 rows of float64 stay in L2 cache).
+_ASSEMBLY_CHUNK = 1 << 15
+
+
+def _assemble_hessian(hess: np.ndarray) -> None:
+    """(Re ð²f, Im ð²f, ∇²f) -> (H_θθ, H_φφ, H_θφ) in place, chunk by chunk (no full-map temporaries):
+    H_θθ = ½(∇²f + Re ð²f), H_φφ = ½(∇²f − Re ð²f), H_θφ = ½ Im ð²f."""
+    npix = hess.shape[1]
+    for start in range(0, npix, _ASSEMBLY_CHUNK):
+        sl = slice(start, start + _ASSEMBLY_CHUNK)
+        re, im, lap = hess[0, sl], hess[1, sl], hess[2, sl]
+        half_lap = 0.5 * lap
+        np.multiply(im, 0.5, out=lap)           # row 2: H_θφ
+        np.multiply(re, 0.5, out=re)
+        np.subtract(half_lap, re, out=im)       # row 1: H_φφ
+        np.add(half_lap, re, out=re)            # row 0: H_θθ
 
 
 def derivatives(sky_or_alm, nside: int | None = None, *, field: str = "T", lmax: int | None = None,
@@ -233,10 +261,7 @@ def derivatives(sky_or_alm, nside: int | None = None, *, field: str = "T", lmax:
     # hess[2] temporarily holds the Laplacian; hess[0:2] the traceless part (Re, Im of ð²f).
     ducc0.sht.synthesis(alm=lap_alm[None], map=hess[2:3], spin=0, **common)
     ducc0.sht.synthesis(alm=spin2_alm[None], map=hess[0:2], spin=2, mode="GRAD_ONLY", **common)
-    lap = hess[2].copy()
-    hess[2] = 0.5 * hess[1]          # H_θφ
-    hess[1] = 0.5 * (lap - hess[0])  # H_φφ
-    hess[0] = lap - hess[1]          # H_θθ
+    _assemble_hessian(hess)
     name = field if isinstance(sky_or_alm, Sky) else "scalar"
     return Derivatives(value=value[0], grad=grad, hessian=hess, field=name, lmax=lmax)
 
