@@ -16,7 +16,9 @@ corrected. Derivations and conventions: docs/theory.md#mean-profiles.
   a positive E spot is ringed by tangential polarisation (docs/theory.md#conventions).
 * Kernels, with w_ℓ = (2ℓ+1)/(4π) C^{Zf}_ℓ b^Z_ℓ b^f_ℓ: flat sky Σ w J_n(kr), k = √(ℓ(ℓ+1));
   sphere Σ w d^ℓ_{m'm}(r) by the d-function recursion (docs/theory.md#kernels; the paper's
-  P_ℓ^± forms: docs/theory.md#curved-sky).
+  P_ℓ^± forms: docs/theory.md#curved-sky). For many radii (a model stack's sub-bin grid)
+  the sums are taken at Chebyshev nodes in r and interpolated: each is band-limited in r, so
+  the interpolant is exact to rounding (``_Kernels._chebyshev_size``).
 * Where the paper is wrong (prefactor 1.027, not 0.513; the TB sign of its flat Q_r, U_r
   formula): docs/theory.md#where-the-paper-is-wrong.
 """
