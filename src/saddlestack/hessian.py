@@ -159,13 +159,16 @@ def field_alm(sky_or_alm, *, field: str = "T", lmax: int | None = None) -> np.nd
 
 
 def _analyse(sky: Sky, field: str, lmax: int | None) -> np.ndarray:
-    lmax = 3 * sky.nside - 1 if lmax is None else int(lmax)
+    """a_lm of one field of a sky stored as maps only: least squares (:func:`sims.analyse`),
+    masked pixels zeroed (they may hold UNSEEN); lmax None is the analysis' own default."""
+    from .sims import analyse
+
     maps = sky.maps if sky.mask is None else np.where(sky.mask, sky.maps, 0.0)
     check_finite_maps(maps, sky.mask, "sky")
-    log.info("no alm stored with the sky: analysing the %s map (lmax %d, 3 iterations)", field, lmax)
+    log.info("no alm stored with the sky: least-squares analysis of the %s map", field)
     if field == "T":
-        return hp.map2alm(maps[0], lmax=lmax, iter=3)
-    return hp.map2alm(maps, lmax=lmax, iter=3, pol=True)[FIELDS.index(field)]
+        return analyse(maps[0], lmax)[0]
+    return analyse(maps, lmax)[0][FIELDS.index(field)]
 
 
 def _truncate(alm: np.ndarray, have: int, lmax: int) -> np.ndarray:

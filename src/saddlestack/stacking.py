@@ -408,11 +408,11 @@ def _eb_maps(sky: Sky, fields, nthreads: int) -> np.ndarray:
 def _eb_alm(sky: Sky) -> np.ndarray:
     if sky.alm is not None:
         return sky.alm[1:3]
-    import healpy as hp
+    from .sims import analyse
 
     maps = sky.maps if sky.mask is None else np.where(sky.mask, sky.maps, 0.0)
-    log.info("no alm stored with the sky: analysing Q, U for the E/B maps (lmax %d)", 3 * sky.nside - 1)
-    return np.asarray(hp.map2alm(maps, lmax=3 * sky.nside - 1, pol=True))[1:3]
+    log.info("no alm stored with the sky: least-squares analysis of Q, U for the E/B maps")
+    return analyse(maps)[0][1:3]
 
 
 # -- pixel sampler -------------------------------------------------------------------------------
