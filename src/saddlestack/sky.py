@@ -1,6 +1,7 @@
 """The :class:`Sky` container: T, Q, U maps in µK on a HEALPix RING grid, with provenance."""
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, replace
 from importlib import metadata
 from typing import Any
@@ -31,6 +32,9 @@ class Sky:
         beam included) when the maps are exactly band-limited, else None.
     meta : dict
         Provenance: seed, mode, alpha, pol_noise, source file, package version...
+
+    A Sky is immutable: its arrays are read-only by contract (checks of them, such as the
+    UNSEEN/NaN scan behind :meth:`usable`, are made once and remembered).
     """
 
     maps: np.ndarray
@@ -83,7 +87,7 @@ class Sky:
         """Band limit of ``alm`` (None when the harmonic coefficients are not known)."""
         return None if self.alm is None else hp.Alm.getlmax(self.alm.shape[1])
 
-    @property
+    @functools.cached_property
     def has_polarization(self) -> bool:
         """True when the sky carries polarisation: non-zero E/B a_lm or Q/U maps.
 
@@ -128,10 +132,17 @@ class Sky:
             usable = mask if usable is None else usable & mask
         if usable is not None and usable.all():
             usable = None
-        check_finite_maps(self.maps, usable, "sky")
+        if not self._all_finite:
+            check_finite_maps(self.maps, usable, "sky")
         return usable
 
-        write_sky(self, path, overwrite=overwrite)
+    @functools.cached_property
+    def _all_finite(self) -> bool:
+        # one scan of the maps per Sky (its arrays are read-only by contract): stacking a
+        # catalogue region by region asks for usable() hundreds of times
+        from .errors import bad_pixels
+
+        return not bool(bad_pixels(self.maps).any())
 
     def __repr__(self) -> str:
         masked = "none" if self.mask is None else f"{self.mask.mean():.1%} usable"
