@@ -594,7 +594,9 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer) -> dict:
             # by sky region, for the profiles' jackknife covariance; the whole stack is their
             # hits-weighted combination (the same numbers, each point stacked once)
             reg = region_of(pts)
-            regions[kind] = [stack(sky, pts[reg == r], **dict(common, progress=False), **kw) for r in np.unique(reg)]
+            regions[kind] = [stack(sky, pts[reg == r], **dict(common, progress=False),
+                                   **(dict(kw, rng=np.random.default_rng((config.seed, int(r)))) if "rng" in kw else kw))
+                             for r in np.unique(reg)]  # random orientations: one stream per region
             stacks[kind] = combine(regions[kind], meta={"n_input": len(pts)}) if regions[kind] else stack(sky, pts, **common, **kw)
     figures = []
     with timer("write_stacks_and_figures"):
