@@ -177,13 +177,23 @@ def test_usage_conventions(capsys):
     assert main(["run", "--no-such-option"]) == 2  # argparse's usage error, not a traceback
 
 
-@pytest.mark.parametrize("fwhm_arcmin, nside", [(5.0, 2048), (10.0, 1024), (30.0, 512)])
+@pytest.mark.parametrize("fwhm_arcmin, nside", [(6.0, 2048), (10.0, 1024), (30.0, 512)])
 def test_default_lmax_follows_the_beam(fwhm_arcmin, nside):
     fwhm = math.radians(fwhm_arcmin / 60)
     lmax, why = default_lmax(fwhm, nside)
     b2 = hp.gauss_beam(fwhm, lmax=3 * nside - 1) ** 2  # healpy's Gaussian beam, the independent reference
     assert b2[lmax] < BEAM_POWER_FLOOR <= b2[lmax - 1]  # the first ℓ below the stated floor
     assert lmax <= 3 * nside - 1 and "b_ℓ²" in why
+
+
+def test_default_lmax_bounded_by_the_spectra():
+    # a 5' beam keeps b_ℓ² = 1.2e-6 at ℓ = 6000, the highest ℓ camb_spectra computes: the run
+    # must not ask for more (it would fail after validation)
+    lmax, why = default_lmax(math.radians(5 / 60), 2048)
+    assert lmax == spectra.MAX_LMAX == 6000 and "CAMB" in why
+    assert RunConfig(nside=2048, fwhm=math.radians(5 / 60)).band_limit()[0] == 6000
+    with pytest.raises(ConfigError, match="the CAMB spectra's highest ℓ"):
+        RunConfig(nside=4096, lmax=7000)
 
 
 def test_default_lmax_bounded_by_the_pixel():

@@ -131,7 +131,11 @@ def check_simulation(*, nside, fwhm, alpha=0.0, pol_noise=0.0, seed=None, lmax=N
     if seed is not None:
         _in_range("seed", seed, *LIMITS["seed"], integer=True)
     if lmax is not None:
-        _in_range("lmax", lmax, 2, 3 * nside - 1, integer=True, why=f" (3·nside − 1 for nside {nside})")
+        from .spectra import MAX_LMAX
+
+        hi = min(3 * nside - 1, MAX_LMAX)
+        _in_range("lmax", lmax, 2, hi, integer=True,
+                  why=f" (3·nside − 1 for nside {nside})" if hi == 3 * nside - 1 else " (the CAMB spectra's highest ℓ)")
     return nside
 
 

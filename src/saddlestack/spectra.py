@@ -215,6 +215,9 @@ def beam_window(fwhm: float, lmax: int, *, pixwin_nside: int | None = None):
     return bt, bp
 
 
+#: Highest multipole :func:`camb_spectra` computes (and so the highest band limit of a sky).
+MAX_LMAX = 6000
+
 #: Default band limit of a sky: the first ℓ where the beam keeps less than this fraction of its
 #: power (b_ℓ² < 1e-6). The Hessian weights C_ℓ by ℓ⁴, so the floor sits well below where the
 #: derivatives stop feeling the beam cut; for a 10′ beam it gives ℓ = 3009 (the paper's 3000).
@@ -230,15 +233,16 @@ def default_lmax(fwhm: float, nside: int, *, floor: float = BEAM_POWER_FLOOR) ->
     import healpy as hp
 
     fwhm = check_fwhm(fwhm)
-    cap = 3 * int(nside) - 1
+    cap = min(3 * int(nside) - 1, MAX_LMAX)
     if not 0 < floor < 1:
         raise InputError(f"floor must be in (0, 1), got {floor!r}")
     b2 = hp.gauss_beam(fwhm, lmax=cap) ** 2 if fwhm > 0 else np.ones(cap + 1)
     below = np.flatnonzero(b2 < floor)
     arcmin = math.degrees(fwhm) * 60
     if below.size == 0:
-        return cap, (f"3·nside − 1 = {cap} (the pixel): the {arcmin:.3g}′ beam keeps "
-                     f"b_ℓ² = {b2[cap]:.2g} ≥ {floor:g} there")
+        limit = f"3·nside − 1 = {cap} (the pixel)" if cap == 3 * int(nside) - 1 else \
+            f"{cap}, the highest ℓ of the CAMB spectra"
+        return cap, f"{limit}: the {arcmin:.3g}′ beam keeps b_ℓ² = {b2[cap]:.2g} ≥ {floor:g} there"
     lmax = int(below[0])
     return lmax, f"first ℓ where the {arcmin:.3g}′ beam's b_ℓ² < {floor:g} (3·nside − 1 = {cap})"
 
@@ -295,8 +299,8 @@ def camb_spectra(mode: str = "scalar", *, lmax: int = 3000, lensed: bool = True,
     """
     check_choice(mode, MODES, "mode")
     lmax_int = int(lmax) if isinstance(lmax, (int, np.integer)) else None
-    if lmax_int is None or not 2 <= lmax_int <= 6000:
-        raise InputError(f"lmax must be an integer in 2..6000, got {lmax!r}")
+    if lmax_int is None or not 2 <= lmax_int <= MAX_LMAX:
+        raise InputError(f"lmax must be an integer in 2..{MAX_LMAX}, got {lmax!r}")
     lmax = lmax_int
     cosmo = dict(FIDUCIAL_PARAMS)
     for key, value in (params or {}).items():
