@@ -21,7 +21,6 @@ from typing import Any
 import healpy as hp
 import numpy as np
 
-from ._atomic import atomic_path
 from .errors import InputError, check_choice
 from .hessian import KINDS, Derivatives, classify_hessian, derivatives, field_alm, hessian_frame
 from .sky import Sky, sky_fingerprint

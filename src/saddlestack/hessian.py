@@ -24,7 +24,6 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-import healpy as hp
 import numpy as np
 
 from .errors import InputError, check_choice, check_finite_maps, check_nside, lmax_of_alm, nside_from_npix

@@ -28,7 +28,6 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import healpy as hp
 import numpy as np
 
 from ._atomic import atomic_path

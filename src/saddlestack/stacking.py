@@ -43,7 +43,6 @@ Empty selections return an all-zero :class:`Stack` with ``n_points == 0`` and em
 """
 from __future__ import annotations
 
-import json
 import logging
 import math
 import warnings
@@ -52,7 +51,6 @@ from typing import Any
 
 import numpy as np
 
-from ._atomic import atomic_path
 from .conventions import CENTRE_EPS, RADIAL_SIGN, check_radial_sign, radial_rotation, radial_stokes
 from .critical import CriticalPoints
 from .errors import InputError, check_choice
