@@ -158,7 +158,7 @@ def _ring_layout(nside: int):
 
 
 def _grid_minima(values: np.ndarray, nside: int):
-    """Pixels strictly below all their HEALPix neighbours; returns (pixels, neighbours (N, 8))."""
+    """Pixels strictly below all their HEALPix neighbours (RING indices)."""
     import ducc0
 
     v = values
@@ -175,7 +175,7 @@ def _grid_minima(values: np.ndarray, nside: int):
     nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(pix)
     nbv = np.where(nb >= 0, v[np.maximum(nb, 0)], np.inf)
     keep = np.all(v[pix, None] < nbv, axis=1)
-    return pix[keep], nb[keep]
+    return pix[keep]
 
 
 def _disc_usable(usable: np.ndarray, radius: float, pix: np.ndarray) -> np.ndarray:
@@ -267,11 +267,10 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
 
     grad2 = derivs.grad2
     if method == "gradient":
-        pix, nb = _grid_minima(grad2, nside)
+        pix = _grid_minima(grad2, nside)
     else:
-        pmax, nbmax = _grid_minima(-derivs.value, nside)
-        pmin, nbmin = _grid_minima(derivs.value, nside)
-        pix, nb = np.concatenate([pmax, pmin]), np.concatenate([nbmax, nbmin])
+        pmax, pmin = _grid_minima(-derivs.value, nside), _grid_minima(derivs.value, nside)
+        pix = np.concatenate([pmax, pmin])
     order = np.argsort(pix, kind="stable")
     pix = pix[order]
 
