@@ -100,18 +100,19 @@ def test_default_refinement(sky, derivs, exact):
 
     dist, j = cKDTree(unit(exact)).query(unit(fast))
     assert np.all(dist < 1e-6)
-    # The default's last iteration reuses the previous Hessian: the points converging there
-    # report H from < 0.05 pixel before the root. Against the exhaustive run (H evaluated at
-    # the root): the kind never changes; the error, measured 1.2e-3 of max |λ| at worst and
-    # 4e-5 at the 99th percentile here, stays below 5e-3 and 2e-4 (O(lag |∇H|) bounds).
-    lag = fast.meta["newton"]["hessian_lag_max"]
-    assert 0 < lag < 0.05 * hp.nside2resol(NSIDE)
+    # Complete by Morse's count on this hard sky (1.5 pixels per beam), after the
+    # Poincaré-Hopf checks: the first pass alone ends at Euler -96 here.
+    assert fast.euler == 2
+    assert fast.meta["newton"]["search"][0]["euler"] != 2
+    # One-to-one with the exhaustive search for 99.8% of its points (measured 99.83%: the
+    # rest are saddle-extremum pairs closer than ~0.3 pixel inside one cell).
+    assert np.unique(j).size == len(fast) and len(fast) >= 0.998 * len(exact)
+    # Same kinds; Hessians evaluated at the roots themselves by the same evaluator, so they
+    # differ only by |dH/ds| times the two searches' position difference (< 2e-9 rad):
+    # measured 8e-7 of max |lambda| at worst here, bound 1e-5.
     assert np.array_equal(fast.kind, exact.kind[j])
     err = np.abs(fast.hessian - exact.hessian[j]).max(1) / np.abs(fast.eigenvalues).max(1)
-    assert err.max() < 5e-3 and np.percentile(err, 99) < 2e-4
-    # On this hard (1.5 pixels per beam) sky it finds > 90% of all points, the grid
-    # method's own classification is wrong for the rest; the grid over-counts zeros.
-    assert len(fast) > 0.9 * len(exact)
+    assert err.max() < 1e-5
     assert fast.meta["n_grid_not_zeros"] > 0
     assert grid.meta["refine"] is False and fast.meta["refine"] is True
 

@@ -16,12 +16,11 @@ single minimum of |∇f|²). Refinement therefore does not start from those mini
    one-step estimates of its corner pixels, so no isolated critical point goes unseeded.
 4. Seeds are de-duplicated on a fine sub-pixel grid, then Newton-iterated on the sphere,
    with δ evaluated exactly from the a_ℓm at arbitrary points
-   (:class:`saddlestack.hessian.PointEvaluator`, ``ducc0.sht.synthesis_general``). Points that
+   (:class:`saddlestack.torus.TorusEvaluator`: one transform, then a window sum per point). Points that
    do not converge within ``max_travel`` pixels of their seed are dropped, and roots reached
    from several seeds are merged.
 
-One exact evaluation costs nearly the same for 10⁴ or 10⁶ points, so all seeds share
-iterations. Every returned point is a zero of ∇f to |δ| < ``tol`` radians.
+All seeds share iterations. Every returned point is a zero of ∇f to |δ| < ``tol`` radians.
 
 This module returns plain arrays (:class:`Roots`); :mod:`saddlestack.critical` alone turns
 them into a :class:`~saddlestack.critical.CriticalPoints` catalogue.
@@ -82,7 +81,7 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
 
     Parameters
     ----------
-    alm : ndarray or PointEvaluator
+    alm : ndarray, PointEvaluator or TorusEvaluator
         Coefficients of the field (healpy ordering), or an evaluator built from them.
     theta, phi : ndarray
         Starting points, radians.
@@ -114,7 +113,7 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
         ``iterations``, ``seeds``, ``lost`` (abandoned), ``unconverged``, ``converged_per_iteration``,
         ``hessian_lag_max``, ``n_hessian_lagged``.
     """
-    ev = alm if isinstance(alm, PointEvaluator) else PointEvaluator(alm, nthreads=nthreads)
+    ev = alm if hasattr(alm, "gradient") else PointEvaluator(alm, nthreads=nthreads)
     theta = np.array(theta, dtype=np.float64)
     phi = np.array(phi, dtype=np.float64)
     start = _vec(theta, phi)
@@ -124,19 +123,20 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
     lost = np.zeros(n, bool)
     grad = np.zeros((2, n))
     hess = np.zeros((3, n))
-    hess_at = start.copy()  # where each point's Hessian was last evaluated
+    hess_at = start.copy() if full_iters is not None else None  # where each H was last evaluated
     per_iter = []
     iterations = 0
     for iterations in range(1, max_iter + 1):
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
-        g = ev.gradient(theta[idx], phi[idx])
         if full_iters is None or iterations <= full_iters:
-            h = ev.hessian(theta[idx], phi[idx])
+            _, g, h = ev(theta[idx], phi[idx], value=False)
             hess[:, idx] = h
-            hess_at[idx] = hp.ang2vec(theta[idx], phi[idx])
+            if full_iters is not None:
+                hess_at[idx] = hp.ang2vec(theta[idx], phi[idx])
         else:
+            g = ev.gradient(theta[idx], phi[idx])
             h = np.ascontiguousarray(hess[:, idx])
         grad[:, idx] = g
         status = np.empty(idx.size, np.int8)
@@ -152,7 +152,8 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
             dup = np.ones(still.size, bool)
             dup[first] = False
             active[still[dup]] = False
-    lag = np.linalg.norm(hp.ang2vec(theta[converged], phi[converged]) - hess_at[converged], axis=1)
+    lag = (np.linalg.norm(hp.ang2vec(theta[converged], phi[converged]) - hess_at[converged], axis=1)
+           if full_iters is not None else np.zeros(0))
     stats = {"iterations": iterations, "seeds": n, "lost": int(lost.sum()),
              "unconverged": int((~converged & ~lost).sum()), "converged_per_iteration": per_iter,
              "hessian_lag_max": float(lag.max()) if lag.size else 0.0,
@@ -355,49 +356,196 @@ def _dedupe_seeds(theta, phi, nside):
     return theta[first], phi[first]
 
 
+class _Clock:
+    """Wall seconds of the named stages of one call, for ``stats["seconds"]``."""
+
+    def __init__(self):
+        import time
+
+        self._now = time.perf_counter
+        self._last = self._now()
+        self.times = {}
+
+    def __call__(self, name):
+        now = self._now()
+        self.times[name] = round(now - self._last, 3)
+        self._last = now
+
+
+def cell_mismatch(cells: Cells, theta, phi, hessian) -> np.ndarray:
+    """Per cell, its Poincaré–Hopf index less the sum of the indices (+1 extremum, −1 saddle)
+    of the roots that lie in it: zero everywhere for a complete catalogue whose cells'
+    indices are right."""
+    det = hessian[0] * hessian[1] - hessian[2] ** 2
+    row = locate(cells, theta, phi)
+    total = np.zeros(cells.index.size, np.int64)
+    ok = row >= 0
+    np.add.at(total, row[ok], np.sign(det[ok]).astype(np.int64))
+    return cells.index - total
+
+
+def mismatched_regions(cells: Cells, mismatch: np.ndarray):
+    """Cells of non-zero ``mismatch``, grouped into regions of cells that share a corner pixel;
+    returns (cells, region label of each, net mismatch of each region). A region whose net
+    mismatch is zero is explained by roots that sit in a neighbouring cell (near a cell edge the
+    grid's winding gives a root to the cell next door); a non-zero net means missing roots, or
+    a cell whose index the grid got wrong (∇f turning by more than π between two pixels)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    bad = np.flatnonzero(mismatch)
+    npix = cells.vec.shape[0]
+    corners = cells.corners[bad]
+    rows = np.repeat(np.arange(bad.size), corners.shape[1])
+    pix = corners.ravel()
+    ok = pix >= 0
+    n = bad.size + npix
+    graph = coo_matrix((np.ones(int(ok.sum())), (rows[ok], bad.size + pix[ok])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    label = label[:bad.size]
+    _, label = np.unique(label, return_inverse=True)
+    net = np.bincount(label, weights=mismatch[bad]).astype(np.int64) if bad.size else np.zeros(0, np.int64)
+    return bad, label, net
+
+
+def _pixel_seeds(nside, pix, pixsize, offsets):
+    """Seeds at the given (δθ, δφ) offsets (in pixels) about each pixel centre."""
+    theta, phi = hp.pix2ang(nside, pix)
+    out_t, out_p = [], []
+    for a, b in offsets:
+        t, p = move(theta, phi, a * pixsize, b * pixsize)
+        out_t.append(t)
+        out_p.append(p)
+    return np.concatenate(out_t), np.concatenate(out_p)
+
+
+def _euler(hessian) -> int:
+    det = hessian[0] * hessian[1] - hessian[2] ** 2
+    return int(np.count_nonzero(det > 0) - np.count_nonzero(det < 0))
+
+
+#: Offsets (pixels) of the 4 × 4 lattice of seeds in each pixel of a region whose roots
+#: disagree with its Poincaré–Hopf index (a 3 × 3 lattice left Euler 1 at Nside 256, 30′).
+LATTICE = (-0.375, -0.125, 0.125, 0.375)
+
+
 def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6, claim: float = 0.8,
                   soft_ratio: float = 0.2, soft_reach: float = 2.0, tol: float = 1e-9,
-                  exhaustive: bool = False) -> Roots:
+                  exhaustive: bool = False, evaluator: str = "torus", rounds: int = 3) -> Roots:
     """Exact zeros of ∇f over the whole sky, for the field with coefficients ``alm`` (µK) and
     its grid derivatives ``derivs``; returns :class:`Roots` (positions in radians).
 
-    ``exhaustive=True`` seeds Newton from every pixel centre and four points around it
-    (trust region 0.3 pixel, up to 30 iterations): slow, but on the tested skies it finds
-    every critical point (N_max + N_min − N_saddle = 2 exactly). The default seeding (Taylor,
-    pair and Poincaré–Hopf cell seeds) costs a fraction of that. Guarantee: every cell of
-    non-zero index is seeded; not that its seed converges to the root inside it (a seed
-    between a close saddle–extremum pair can reach the partner, which the merge then
-    drops), so the default still misses a small fraction of points (about 1% at Nside 256,
-    30′, against the exhaustive search; docs/theory.md).
+    Default: Taylor, pair and Poincaré–Hopf cell seeds, one Newton pass, then a check of the
+    catalogue against the cells (:func:`cell_mismatch`): the corner pixels of every cell whose
+    roots disagree with its index are searched again from their centres, and the regions
+    whose net disagreement is not zero (:func:`mismatched_regions`) from a 4 × 4 lattice in
+    each pixel and its neighbours, for up to ``rounds`` rounds or until
+    N_max + N_min − N_saddle = 2. What is guaranteed: every cell of non-zero index is seeded,
+    and every region where the catalogue and the indices disagree is searched densely.
+    What is measured, not guaranteed: Euler characteristic 2 and ≥ 99.9% of the exhaustive
+    search's points on the skies of ``tests/test_critical.py`` and the issue's skies
+    (docs/theory.md gives the numbers); ``stats["search"]`` records each round (roots, Euler
+    characteristic, cells and regions that disagree). A saddle–extremum pair closer than
+    ~0.3 pixel inside one cell leaves no trace in the indices and can still be missed.
 
-    The default's last iteration only confirms convergence and reuses the previous Hessian
-    (saving a spin-0 and a spin-2 transform): the ~8% of points that converge in it report
-    the Hessian from one step (<~0.01 pixel) before the root. Measured at Nside 1024 (10′,
-    lmax 3000): relative error <= 8e-5 of max |λ| for 99% of all points, 3e-3 at worst,
-    orientation 0.33° at worst (a near-degenerate Hessian); the kind never changes.
-    ``stats["newton"]`` reports ``n_hessian_lagged`` and ``hessian_lag_max`` (radians).
-    Positions, values and gradients are exact.
+    ``exhaustive=True`` seeds Newton from every pixel centre and four points around it
+    (trust region 0.3 pixel, up to 30 iterations): 10–20× slower, and not complete either
+    (Euler 3 at Nside 256, 30′, seed 3: it misses a saddle the default finds).
+
+    ``evaluator="torus"`` (default) evaluates f and its derivatives at the iterates with
+    :class:`saddlestack.torus.TorusEvaluator` (one transform, then a 16 × 16 window sum per
+    point and iteration; ~1e-10 relative); ``"nufft"`` with
+    :class:`saddlestack.hessian.PointEvaluator` (``ducc0.sht.synthesis_general``: three
+    transforms per iteration), whose last iteration then reuses the previous Hessian (the
+    points converging in it report H from < 0.01 pixel before the root). Values, gradients
+    and Hessians are evaluated once more at the returned positions (within ``tol`` of the
+    root).
     """
     nside = derivs.nside
     pixsize = hp.nside2resol(nside)
     fine = min(1 << 20, nside << 10)
-    ev = PointEvaluator(alm, nthreads=nthreads)
+    clock = _Clock()
+    if evaluator == "torus":
+        from .torus import TorusEvaluator
+
+        ev = TorusEvaluator(alm, nthreads=nthreads)
+        clock("evaluator")
+        full_iters = None
+    elif evaluator == "nufft":
+        ev = PointEvaluator(alm, nthreads=nthreads)
+        # The last iteration only confirms convergence (the steps left are ~1e-5 pixel or
+        # less): it reuses the previous Hessian and evaluates only the gradient.
+        full_iters = max_iter - 1
+    else:
+        raise ValueError(f"evaluator must be 'torus' or 'nufft', got {evaluator!r}")
     if exhaustive:
         seed_t, seed_p = _all_pixel_seeds(nside, pixsize)
         theta, phi, g, h, stats = newton(ev, seed_t, seed_p, max_step=0.3 * pixsize, max_travel=3 * pixsize,
                                          tol=tol, max_iter=30, dedupe_nside=fine)
     else:
         seed_t, seed_p = _seeds(derivs, pixsize, claim=claim, soft_ratio=soft_ratio, soft_reach=soft_reach)
+        clock("seeds")
         cells = poincare_hopf(derivs)
+        clock("cells")
         cell_t, cell_p = _cell_seeds(cells, derivs, pixsize)
         seed_t, seed_p = _dedupe_seeds(np.concatenate([seed_t, cell_t]), np.concatenate([seed_p, cell_p]), nside)
-        # The last iteration only confirms convergence (the steps left are ~1e-5 pixel or
-        # less): it reuses the previous Hessian and evaluates only the gradient.
+        clock("cell_seeds")
         theta, phi, g, h, stats = newton(ev, seed_t, seed_p, max_step=0.5 * pixsize,
                                          max_travel=1.5 * pixsize, tol=tol, max_iter=max_iter,
-                                         dedupe_nside=fine, full_iters=max_iter - 1)
+                                         dedupe_nside=fine, full_iters=full_iters)
+        clock("newton")
+        keep = _merge(theta, phi, 1e-3 * pixsize)
+        theta, phi, g, h = theta[keep], phi[keep], g[:, keep], h[:, keep]
+        clock("merge")
+        # Check against the cells: where the roots found disagree with the Poincaré–Hopf
+        # indices, search again, from the centre of every corner pixel of the cells that
+        # disagree, then, in the regions whose net disagreement is not zero, from a 4 × 4
+        # lattice in each pixel and its neighbours, until N_ext − N_saddle = 2.
+        search = []
+        for r in range(rounds + 1):
+            mismatch = cell_mismatch(cells, theta, phi, h)
+            bad, label, net = mismatched_regions(cells, mismatch)
+            clock(f"check_{r}")
+            record = {"round": r, "roots": int(theta.size), "euler": _euler(h),
+                      "cells_mismatched": int(bad.size), "regions_net_mismatch": int(np.count_nonzero(net))}
+            if r == rounds or not bad.size or (r > 0 and record["euler"] == 2):
+                search.append(record)
+                break
+            if r == 0:
+                cand = bad
+                offsets = [(0.0, 0.0)]
+                step, iters = 0.3, 30
+            else:
+                cand = bad[net[label] != 0]
+                offsets = [(a, b) for a in LATTICE for b in LATTICE]
+                step, iters = 0.15, 60
+            corners = cells.corners[cand]
+            pix = np.unique(corners[corners >= 0])
+            if r > 0:
+                nb = hp.get_all_neighbours(nside, pix).ravel()
+                pix = np.unique(np.concatenate([pix, nb[nb >= 0]]))
+            st, sp = _pixel_seeds(nside, pix, pixsize, offsets)
+            t2, p2, g2, h2, s2 = newton(ev, st, sp, max_step=step * pixsize, max_travel=3 * pixsize, tol=tol,
+                                        max_iter=iters, dedupe_nside=fine,
+                                        full_iters=None if full_iters is None else iters - 1)
+            clock(f"search_{r}")
+            record.update(pixels=int(pix.size), seeds=int(st.size), converged=int(t2.size))
+            search.append(record)
+            theta, phi = np.concatenate([theta, t2]), np.concatenate([phi, p2])
+            g, h = np.concatenate([g, g2], axis=1), np.concatenate([h, h2], axis=1)
+            keep = _merge(theta, phi, 1e-3 * pixsize)
+            theta, phi, g, h = theta[keep], phi[keep], g[:, keep], h[:, keep]
+            clock(f"merge_{r}")
+            if theta.size == record["roots"]:
+                search[-1]["new"] = 0
+                if r > 0:
+                    break
+        stats["search"] = search
     keep = _merge(theta, phi, 1e-3 * pixsize)
     theta, phi = theta[keep], phi[keep]
+    stats["seconds"] = clock.times
     log.info("refined: %d seeds -> %d exact roots (%d iterations)", stats["seeds"], theta.size, stats["iterations"])
-    return Roots(theta=theta, phi=phi, value=ev.value(theta, phi), grad=g[:, keep], hessian=h[:, keep],
+    # Value, gradient and Hessian evaluated at the returned positions themselves.
+    value, g, h = ev(theta, phi)
+    return Roots(theta=theta, phi=phi, value=value, grad=g, hessian=h,
                  stats={"newton": stats, "tol": tol, "exhaustive": bool(exhaustive)})

@@ -1,0 +1,311 @@
+"""Band-limited fields at arbitrary points: one transform, then interpolation on the doubled sphere.
+
+A field with harmonics up to ℓ_max, continued across the poles by f(−θ, φ) = f(θ, φ + π), is a
+2-D trigonometric polynomial of degree ℓ_max in (θ, φ) on the torus [0, 2π)². Its Fourier
+coefficients follow exactly from one Clenshaw–Curtis synthesis (ℓ_max + 2 rings of
+2 ℓ_max + 2 pixels) and two FFTs. Divided by the Fourier transform of a Kaiser–Bessel window
+and resampled on a grid oversampled by ``sigma``, they give a real grid g such that
+
+    f(θ, φ) = Σ_ij g_ij ψ((θ − θ_i)/h_θ) ψ((φ − φ_j)/h_φ)
+
+to a relative accuracy of about 1e-13 (``w`` = 16, ``sigma`` = 1.5; measured against
+``ducc0.sht.synthesis_general`` in ``tests/test_torus.py``). This is what a non-uniform
+spherical transform does internally (``ducc0.sht.synthesis_general``); here the grid is
+built *once* and kept, so each further evaluation costs only the w × w sum, and the first
+and second partial derivatives come from differentiating the window (ψ is an entire
+function, so they are as accurate as the value). A Newton iteration over 10⁶ points then
+pays one transform in all, not three transforms per iteration.
+
+The covariant gradient and Hessian in the orthonormal frame (e_θ, e_φ) follow from the partial
+derivatives:
+
+    ∇_θ f = f_θ,   ∇_φ f = f_φ / sin θ,
+    H_θθ = f_θθ,   H_φφ = f_φφ / sin²θ + cot θ f_θ,   H_θφ = (f_θφ − cot θ f_φ) / sin θ,
+
+the same quantities as :class:`saddlestack.hessian.PointEvaluator` (which stays the reference).
+The 1/sin θ factors amplify the interpolation error only within about 10⁻³ pixel of a pole.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .threads import n_threads
+
+__all__ = ["TorusEvaluator"]
+
+
+def _kb(a, w, beta, deriv=0):
+    """Kaiser–Bessel window ψ(a) = I₀(β√(1 − (2a/w)²)) / I₀(β) on |a| ≤ w/2, or its derivatives
+    (in the units of a), from the entire functions I₁(z)/z and I₂(z)/z² (finite at the edge)."""
+    from scipy.special import ive
+
+    s = 2.0 * np.asarray(a, float) / w
+    z = beta * np.sqrt(np.clip(1.0 - s * s, 0.0, None))
+    # I_ν(z) / I₀(β) = ive(ν, z) e^{z − β}; the ratios I₁(z)/z, I₂(z)/z² by series near z = 0.
+    scale = np.exp(z - beta) / ive(0, beta)
+    small = z < 1e-3
+    zs = np.where(small, 1.0, z)
+    # (ive carries e^{−z}; so must the series)
+    j1 = np.where(small, (0.5 + z * z / 16.0) * np.exp(-z), ive(1, zs) / zs)
+    j2 = np.where(small, (0.125 + z * z / 96.0) * np.exp(-z), ive(2, zs) / (zs * zs))
+    if deriv == 0:
+        return ive(0, z) * scale
+    if deriv == 1:
+        return -(2.0 / w) * beta ** 2 * s * j1 * scale
+    return -(2.0 / w) ** 2 * beta ** 2 * (j1 - beta ** 2 * s * s * j2) * scale
+
+
+def _window(w: int, sigma: float, degree: int):
+    """β, and the polynomial coefficients (3, w, degree + 1) of ψ, ψ′, ψ″ on each of the w unit
+    pieces, lowest power first: piece i is a = t + w/2 − 1 − i for t ∈ [0, 1), in the variable
+    x = 2t − 1. Fitted in the Chebyshev basis; the coefficients of the entire ψ decay fast
+    enough that the power basis loses nothing (degree 13: 7e-15 of max |ψ⁽ᵈ⁾|, all d)."""
+    from numpy.polynomial import chebyshev as C
+
+    beta = math.pi * math.sqrt((w / sigma) ** 2 * (sigma - 0.5) ** 2 - 0.8)
+    x = np.cos(np.pi * (np.arange(4 * degree) + 0.5) / (4 * degree))
+    t = 0.5 * (x + 1.0)
+    coef = np.empty((3, w, degree + 1))
+    for i in range(w):
+        a = t + 0.5 * w - 1 - i
+        for d in range(3):
+            coef[d, i] = C.cheb2poly(C.chebfit(x, _kb(a, w, beta, d), degree))
+    return beta, coef
+
+
+def _window_ft(xi, w, beta, nodes: int = 400):
+    """ψ̂(ξ) = ∫ ψ(a) cos(ξ a) da over |a| ≤ w/2, by Gauss–Legendre quadrature."""
+    x, wt = np.polynomial.legendre.leggauss(nodes)
+    a = 0.5 * w * x
+    psi = _kb(a, w, beta) * wt * 0.5 * w
+    out = np.empty(xi.size)
+    for lo in range(0, xi.size, 4096):
+        out[lo:lo + 4096] = np.cos(np.outer(xi[lo:lo + 4096], a)) @ psi
+    return out
+
+
+def _even_fast_len(n: int) -> int:
+    from scipy.fft import next_fast_len
+
+    n = next_fast_len(n)
+    while n % 2:
+        n = next_fast_len(n + 1)
+    return n
+
+
+class TorusEvaluator:
+    """Value, gradient and Hessian of one band-limited field at arbitrary points, from a grid
+    built once (see the module docstring): the same interface as
+    :class:`saddlestack.hessian.PointEvaluator`, for callers that evaluate the same field many
+    times (Newton refinement).
+
+    Parameters
+    ----------
+    alm : ndarray
+        Coefficients of the field (healpy ordering, µK).
+    w : int
+        Window support in grid points (even). With ``sigma`` = 1.5: w = 16 gives ~1e-13 of
+        max |f|, 5e-12 of max |∇f| and 3e-10 of max |H| on a red (C_ℓ ∝ ℓ⁻²) test field,
+        w = 14 about 40× more (``tests/test_torus.py``).
+    sigma : float
+        Oversampling of the kept grid; memory is about 2 σ² ℓ_max² × 8 bytes (ℓ_max = 3000:
+        0.33 GB at σ = 1.5, 0.59 GB at σ = 2).
+    nthreads : int, optional
+        Threads for the transforms and the interpolation (default: all cores).
+    """
+
+    def __init__(self, alm: np.ndarray, *, w: int = 16, sigma: float = 1.5, degree: int = 13,
+                 nthreads: int | None = None):
+        import ducc0
+        import healpy as hp
+        from scipy import fft
+
+        if w % 2 or w < 4:
+            raise ValueError(f"w must be an even number >= 4, got {w}")
+        self.alm = np.ascontiguousarray(alm, dtype=np.complex128)
+        self.lmax = lmax = hp.Alm.getlmax(self.alm.size)
+        self.nthreads = nt = n_threads(nthreads)
+        self.w = w
+        self._exact = None
+        beta, coef = _window(w, sigma, degree)
+        self._coef = np.ascontiguousarray(coef.transpose(0, 2, 1)[:, ::-1])  # (3, degree + 1, w), Horner order
+        # samples of the doubled circle, both directions (at least 2w, so that the window
+        # never spans the circle at tiny ℓ_max)
+        m = max(2 * lmax + 2, 2 * w)
+        ntheta = m // 2 + 1
+        n = _even_fast_len(int(math.ceil(sigma * m)))
+        self.n = n
+        self.h = 2.0 * math.pi / n
+        band = w // 2 + 2
+        self._band = band
+        inv_ft = 1.0 / _window_ft(np.arange(lmax + 1) * self.h, w, beta)
+        # Clenshaw–Curtis rings θ_j = jπ/(ntheta − 1), j = 0..ntheta − 1 (poles included).
+        f = ducc0.sht.synthesis_2d(alm=self.alm[None], spin=0, lmax=lmax, geometry="CC", ntheta=ntheta,
+                                   nphi=m, nthreads=nt)[0]
+        # Along φ: Fourier coefficients, deconvolved by ψ̂, resampled on n points.
+        c = fft.rfft(f, axis=1, workers=nt)
+        del f
+        c = c[:, :lmax + 1] * (inv_ft * (n / m))
+        rows = fft.irfft(c, n=n, axis=1, workers=nt)  # (ntheta, n)
+        del c
+        # Along θ, column by column: the doubled circle is rows 0..lmax+1 then, going on
+        # past the south pole, rows lmax..1 of the column half a turn away in φ. The column
+        # at φ + π is the same circle run backwards (f(θ, φ + π) = f(−θ, φ)), so only the
+        # first half of the columns are transformed.
+        nrow = n // 2 + 2 * band + 1
+        grid = np.empty((nrow, n))
+        half = n // 2
+        k = np.arange(-band, half + band + 1)
+        fwd, back = k % n, (-k) % n
+        for lo in range(0, half, 1024):
+            hi = min(lo + 1024, half)
+            col = np.concatenate([rows[:, lo:hi], rows[ntheta - 2:0:-1, lo + half:hi + half]], axis=0)
+            a = fft.rfft(col, axis=0, workers=nt)
+            del col
+            a = a[:lmax + 1] * (inv_ft * (n / m))[:, None]
+            full = fft.irfft(a, n=n, axis=0, workers=nt)
+            del a
+            grid[:, lo:hi] = full[fwd]
+            grid[:, lo + half:hi + half] = full[back]
+            del full
+        self._grid = grid
+
+    @property
+    def nbytes(self) -> int:
+        return self._grid.nbytes
+
+    def partials(self, theta, phi, *, second: bool = True) -> np.ndarray:
+        """(f, f_θ, f_φ, f_θθ, f_θφ, f_φφ): the field and its coordinate partial derivatives,
+        shape (6, N) (3 rows with ``second=False``)."""
+        theta = np.ascontiguousarray(np.asarray(theta, np.float64).ravel())
+        phi = np.ascontiguousarray(np.asarray(phi, np.float64).ravel())
+        nder = 3 if second else 2
+        out = np.empty((6 if second else 3, theta.size))
+        if theta.size > 4096:
+            # In order of θ, consecutive points share the grid rows they read (16 rows of a
+            # 74 kB-per-row grid stay in cache): 2.7× faster than in random order.
+            order = np.argsort(theta)
+            tmp = np.empty_like(out)
+            _interpolate(self._grid, self._coef, nder, self.h, self._band, theta[order], phi[order], tmp)
+            out[:, order] = tmp
+        else:
+            _interpolate(self._grid, self._coef, nder, self.h, self._band, theta, phi, out)
+        return out
+
+    def _polar(self, theta):
+        """Points within 1/ℓ_max of a pole, where the 1/sin θ factors would amplify the
+        window's error (Hessian ~5e-7/(θ ℓ_max)² relative): these go to the transform."""
+        polar = np.sin(theta) * self.lmax < 1.0
+        if polar.any() and self._exact is None:
+            from .hessian import PointEvaluator
+
+            self._exact = PointEvaluator(self.alm, nthreads=self.nthreads)
+        return polar
+
+    def __call__(self, theta, phi, *, value: bool = True):
+        """``(value or None, gradient (2, N), hessian (3, N))`` as in ``PointEvaluator``."""
+        theta = np.asarray(theta, np.float64).ravel()
+        phi = np.asarray(phi, np.float64).ravel()
+        p = self.partials(theta, phi)
+        st, ct = np.sin(theta), np.cos(theta)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            grad = np.array([p[1], p[2] / st])
+            hess = np.array([p[3], p[5] / st ** 2 + ct / st * p[1], (p[4] - ct / st * p[2]) / st])
+        polar = self._polar(theta)
+        if polar.any():
+            _, grad[:, polar], hess[:, polar] = self._exact(theta[polar], phi[polar], value=False)
+        return (p[0] if value else None), grad, hess
+
+    def value(self, theta, phi) -> np.ndarray:
+        """f (µK), shape (N,)."""
+        return self.partials(theta, phi, second=False)[0]
+
+    def gradient(self, theta, phi) -> np.ndarray:
+        """(∂_θ f, ∂_φ f / sin θ) in µK/rad, shape (2, N)."""
+        theta = np.asarray(theta, np.float64).ravel()
+        phi = np.asarray(phi, np.float64).ravel()
+        p = self.partials(theta, phi, second=False)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            grad = np.array([p[1], p[2] / np.sin(theta)])
+        polar = self._polar(theta)
+        if polar.any():
+            grad[:, polar] = self._exact.gradient(theta[polar], phi[polar])
+        return grad
+
+    def hessian(self, theta, phi) -> np.ndarray:
+        """(H_θθ, H_φφ, H_θφ) in µK/rad², shape (3, N)."""
+        return self(theta, phi, value=False)[2]
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _pieces(coef, nder, t, out):
+    """ψ, ψ′ (and ψ″ if ``nder`` = 3) on every piece at fraction t ∈ [0, 1): Horner sums in
+    x = 2t − 1, vectorised across the w pieces; ``coef`` (3, degree + 1, w), highest power first."""
+    x = 2.0 * t - 1.0
+    nd = coef.shape[1]
+    w = coef.shape[2]
+    for d in range(nder):
+        for i in range(w):
+            out[d, i] = coef[d, 0, i]
+        for k in range(1, nd):
+            for i in range(w):
+                out[d, i] = out[d, i] * x + coef[d, k, i]
+
+
+@njit(cache=True, parallel=True, fastmath=True)
+def _interpolate(grid, coef, nder, h, band, theta, phi, out):
+    """The sums of the module docstring at each point: ``out`` rows f, f_θ, f_φ and, if
+    ``nder`` = 3, f_θθ, f_θφ, f_φφ (reductions reordered by fastmath: ~1e-16 relative)."""
+    w = coef.shape[2]
+    n = grid.shape[1]
+    inv_h = 1.0 / h
+    npts = theta.size
+    nchunk = min(npts, 256)
+    for c in prange(nchunk):
+        kt = np.empty((3, w))
+        kp = np.empty((3, w))
+        vals = np.empty(w)
+        for p in range(c * npts // nchunk, (c + 1) * npts // nchunk):
+            u = theta[p] * inv_h
+            fu = math.floor(u)
+            _pieces(coef, nder, u - fu, kt)
+            v = phi[p] * inv_h
+            fv = math.floor(v)
+            _pieces(coef, nder, v - fv, kp)
+            r0 = int(fu) - w // 2 + 1 + band
+            c0 = (int(fv) - w // 2 + 1) % n
+            f = ft = fp = ftt = ftp = fpp = 0.0
+            for i in range(w):
+                row = grid[r0 + i]
+                if c0 + w <= n:
+                    for j in range(w):
+                        vals[j] = row[c0 + j]
+                else:
+                    for j in range(w):
+                        vals[j] = row[(c0 + j) % n]
+                s0 = 0.0
+                s1 = 0.0
+                for j in range(w):
+                    s0 += vals[j] * kp[0, j]
+                    s1 += vals[j] * kp[1, j]
+                f += kt[0, i] * s0
+                ft += kt[1, i] * s0
+                fp += kt[0, i] * s1
+                if nder == 3:
+                    s2 = 0.0
+                    for j in range(w):
+                        s2 += vals[j] * kp[2, j]
+                    ftt += kt[2, i] * s0
+                    ftp += kt[1, i] * s1
+                    fpp += kt[0, i] * s2
+            # The window's argument is in grid units: each derivative brings 1/h.
+            out[0, p] = f
+            out[1, p] = ft * inv_h
+            out[2, p] = fp * inv_h
+            if nder == 3:
+                out[3, p] = ftt * inv_h * inv_h
+                out[4, p] = ftp * inv_h * inv_h
+                out[5, p] = fpp * inv_h * inv_h
