@@ -8,6 +8,7 @@ import pytest
 
 import saddlestack as ss
 from saddlestack import birefringence as bf
+from saddlestack import stacking
 from saddlestack.errors import InputError
 
 FWHM = math.radians(10 / 60)
@@ -267,33 +268,42 @@ def test_recovery_and_sign_nside256(scalar_spectra, sky_points):
     assert np.sum((2 * ell + 1) * cl[5] * scalar_spectra.te[:701]) > 0  # anafast order: TT EE BB TE EB TB
 
 
-def test_weighted_stack_is_the_exact_weighted_mean(scalar_spectra):
+@pytest.mark.parametrize("method", ["pixel", "exact"])
+def test_weighted_stack_is_the_exact_weighted_mean(scalar_spectra, method):
     # Brute force: stack every point alone and combine Σ w_i hits_i img_i / Σ w_i hits_i.
     sky = ss.simulate_sky(scalar_spectra, 64, fwhm=math.radians(1.0), rng=2, pol_noise=1.0)
     pts = ss.find_critical_points(sky).select("saddle")[:12]
-    w = np.repeat([1.0, 3.0, 0.5], 4)  # piecewise constant in 3 groups, as the grouping assumes
-    kw = dict(size=20 * DEG, npix=16, fields=("Qr", "Ur"))
-    ws = bf.weighted_stack(sky, pts, w, n_groups=3, **kw)
+    w = np.random.default_rng(4).uniform(0.2, 3.0, len(pts))  # any weights, not only groups
+    w[3] = 0.0  # a zero weight: counted in hits, adds nothing to the images
+    kw = dict(size=20 * DEG, npix=16, fields=("Qr", "Ur"), method=method)
+    ws = bf.weighted_stack(sky, pts, w, **kw)
     num = {f: 0.0 for f in ("Qr", "Ur")}
     den = 0.0
+    hits = 0
     for i in range(len(pts)):
         one = ss.stack(sky, pts[[i]], **kw)
         for f in num:
             num[f] = num[f] + w[i] * one.hits * one[f]
         den = den + w[i] * one.hits
+        hits = hits + one.hits
     for f in num:
         np.testing.assert_allclose(ws[f], np.where(den > 0, num[f] / np.where(den > 0, den, 1), 0),
                                    rtol=1e-10, atol=1e-12)  # the same sums in another order
+    np.testing.assert_array_equal(ws.hits, hits)
+    assert ws.meta["weighted"] is True and ws.n_points == len(pts)
     assert ws.meta["n_eff"] == pytest.approx(w.sum() ** 2 / np.sum(w**2))
     eps = bf.matched_weights(pts)
     assert ws.meta["model_scale"] == pytest.approx(np.sum(w * eps) / w.sum() / eps.mean())
+    # Unit weights give the plain stack to the last bit (x·1.0 is exact).
     plain = ss.stack(sky, pts, **kw)
-    equal = bf.weighted_stack(sky, pts, np.ones(len(pts)), n_groups=4, **kw)
-    np.testing.assert_allclose(equal["Qr"], plain["Qr"], rtol=1e-10, atol=1e-12)
+    equal = ss.stack(sky, pts, weights=np.ones(len(pts)), **kw)
+    np.testing.assert_array_equal(equal["Qr"], plain["Qr"])
     with pytest.raises(InputError, match="one entry per point"):
         bf.weighted_stack(sky, pts, np.ones(3), **kw)
     with pytest.raises(InputError, match="non-negative"):
         bf.weighted_stack(sky, pts, -np.ones(len(pts)), **kw)
+    with pytest.raises(InputError, match="combine"):
+        stacking.combine([ws, plain])
 
 
 def test_cli_birefringence(tmp_path, capsys):

@@ -254,17 +254,21 @@ def _ring_run(theta_r, phi0_r, nphi, phi, geom, ct0, cos_r, half):
 
 
 @njit(cache=True, inline="always")
-def _deposit(acc, b, slots, values):
-    """One sample into bin b of ``acc``: its hit, and each stacked field into its slot."""
-    acc[b, 0] += 1.0
+def _deposit(acc, b, slots, values, pw, weighted):
+    """One sample into bin b of ``acc``: its hit (its weight ``pw``), each stacked field times
+    ``pw`` into its slot and, for a weighted stack, a count into the last slot."""
+    acc[b, 0] += pw
     for f in range(len(values)):
         if slots[f] >= 0:
-            acc[b, slots[f]] += values[f]
+            acc[b, slots[f]] += pw * values[f]
+    if weighted:
+        acc[b, acc.shape[1] - 1] += 1.0
 
 
 @njit(cache=True, inline="always")
-def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot, centre_bins):
-    """Add the pixels of one projected run that fell in the patch to ``acc`` (nbin², nslot).
+def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot, centre_bins, pw, weighted):
+    """Add the pixels of one projected run that fell in the patch to ``acc`` (nbin², nslot),
+    each with the point's weight ``pw`` (1 for an unweighted stack: x·1.0 is exact).
 
     ``run`` = (first pixel along the ring, length, nphi, RING index of the ring's first pixel);
     ``mode`` = (has_mask, accumulate, need_pol, dense); ``centre_rot`` = (cos, sin) of 2·angle,
@@ -301,12 +305,14 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
         if dense and b >= 0:
             # the default fields T, Q, U, Qr, Ur in slots 1..5: no per-field branches
             # (element by element: a row view here would cost a reference count per pixel)
-            acc[b, 0] += 1.0
-            acc[b, 1] += maps[0, pix]
-            acc[b, 2] += w0[k]
-            acc[b, 3] += w1[k]
-            acc[b, 4] += w2[k]
-            acc[b, 5] += w3[k]
+            acc[b, 0] += pw
+            acc[b, 1] += pw * maps[0, pix]
+            acc[b, 2] += pw * w0[k]
+            acc[b, 3] += pw * w1[k]
+            acc[b, 4] += pw * w2[k]
+            acc[b, 5] += pw * w3[k]
+            if weighted:
+                acc[b, 6] += 1.0
             continue
         vq = 0.0
         vu = 0.0
@@ -323,19 +329,19 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
         values = (maps[0, pix] if slots[0] >= 0 else 0.0, vq, vu, vqr, vur,
                   eb[0, pix] if slots[5] >= 0 else 0.0, eb[1, pix] if slots[6] >= 0 else 0.0)
         if b >= 0:
-            _deposit(acc, b, slots, values)
+            _deposit(acc, b, slots, values, pw, weighted)
         else:
             # a pixel centre at the patch centre sits on the corner of the four
             # central bins (even nbin): it goes into all of them, keeping the symmetry
             for by in range(c_lo, c_hi + 1):
                 for bx in range(c_lo, c_hi + 1):
-                    _deposit(acc, by * nbin + bx, slots, values)
+                    _deposit(acc, by * nbin + bx, slots, values, pw, weighted)
     return cnt_in, cnt_use
 
 
 @njit(parallel=True, cache=True, fastmath=_FASTMATH, error_model="numpy")
 def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half, nbin, sign, rcoef,
-                count_only, acc, n_in, n_use):
+                count_only, acc, n_in, n_use, pweight, weighted):
     """Accumulate field sums and pixel counts of every point into per-chunk accumulators.
 
     Parameters
@@ -365,11 +371,16 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
         a tuple so that each length compiles to an unrolled polynomial.
     count_only : bool
         Only fill ``n_in``/``n_use`` (coverage pass).
-    acc : float64 (nchunk, nbin*nbin, nslot)
+    acc : float64 (nchunk, nbin*nbin, nslot [+ 1 if weighted])
         Accumulators, one per chunk of points (run in parallel), added to: [..., 0] pixel
-        counts, [..., slot] field sums. With ``count_only``, shape (nchunk, 1, 1).
+        counts (weighted: Σ weight), [..., slot] field sums (times the weight), and for a
+        weighted stack [..., -1] the pixel counts. With ``count_only``, shape (nchunk, 1, 1).
     n_in, n_use : int64 (npts,)
         Pixels inside each patch, and usable ones among them (overwritten).
+    pweight : float64 (npts,)
+        Weight of each point (all 1.0 when not ``weighted``).
+    weighted : bool
+        Keep the pixel counts in the extra last slot.
     """
     npts = theta0.size
     nchunk = acc.shape[0]
@@ -431,7 +442,7 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
                     else:
                         _project(tc, ts, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx)
                 n_r, u_r = _accumulate_run(acc[c], (jj0, count, nphi, start), bidx, w, maps, eb, usable, slots,
-                                           mode, centre_rot, centre_bins)
+                                           mode, centre_rot, centre_bins, pweight[i], weighted)
                 cnt_in += n_r
                 cnt_use += u_r
             n_in[i] = cnt_in

@@ -644,16 +644,11 @@ def matched_weights(points) -> np.ndarray:
     return eig[:, 0] - eig[:, 1]
 
 
-def weighted_stack(sky, points, weights, *, n_groups: int = 8, rng=None, **stack_kwargs):
-    """Weighted mean stack (µK): each point's samples count with its weight.
-
-    ``saddlestack.stack`` has no ``weights=`` yet; this builds the weighted stack from
-    ``n_groups`` sub-stacks of points grouped by weight quantile, each point getting its
-    group's mean weight w_g. The combination Σ_g w_g hits_g img_g / Σ_g w_g hits_g is the
-    exact weighted mean for these piecewise-constant weights (tested against per-point
-    stacks). ``meta`` gains ``n_eff`` = (Σw)²/Σw², ``weights`` ("quantile groups") and
-    ``model_scale`` = ⟨ε w⟩/⟨w⟩ / ⟨ε⟩ (ε = λ₊ − λ₋), which scales the uniform model of
-    oriented saddles to this stack (exact for saddles, whose mean pattern is ∝ ε).
+def weighted_stack(sky, points, weights, *, rng=None, **stack_kwargs):
+    """Weighted mean stack (µK): :func:`saddlestack.stack` with ``weights=``, each point's
+    samples counting with its weight, plus what the fit needs: ``meta["model_scale"]`` =
+    ⟨ε w⟩/⟨w⟩ / ⟨ε⟩ (ε = λ₊ − λ₋), which scales the uniform model of oriented saddles to this
+    stack (exact for saddles, whose mean pattern is ∝ ε), and ``meta["n_eff"]`` = (Σw)²/Σw².
 
     Parameters
     ----------
@@ -661,49 +656,21 @@ def weighted_stack(sky, points, weights, *, n_groups: int = 8, rng=None, **stack
         As for :func:`saddlestack.stack`.
     weights : array_like (len(points),)
         Non-negative weights, not all zero.
-    n_groups : int
-        Number of weight groups (1..64).
     rng : numpy.random.Generator, int or None
-        Spawned into one stream per group (random orientations).
+        For random orientations.
     **stack_kwargs
         Passed to :func:`saddlestack.stack`.
     """
     from . import stack as _stack
 
+    out = _stack(sky, points, weights=weights, rng=rng, **stack_kwargs)
     w = np.asarray(weights, dtype=np.float64)
-    if w.shape != (len(points),):
-        raise InputError(f"weights must have one entry per point ({len(points)}), got shape {w.shape}")
-    if not np.all(np.isfinite(w)) or np.any(w < 0) or not np.any(w > 0):
-        raise InputError("weights must be finite, non-negative and not all zero")
-    if isinstance(n_groups, bool) or int(n_groups) != n_groups or not 1 <= n_groups <= 64:
-        raise InputError(f"n_groups must be an integer in 1..64, got {n_groups!r}")
-    n_groups = min(int(n_groups), len(points))
-    order = np.argsort(w, kind="stable")
-    groups = np.array_split(order, n_groups)
-    if rng is None or isinstance(rng, (int, np.integer)):
-        root = np.random.SeedSequence(rng)
-    else:
-        root = np.random.SeedSequence(int(np.random.default_rng(rng).integers(2**63)))
-    seeds = root.spawn(n_groups)
     eps = matched_weights(points)
-    subs, group_weights = [], []
-    w_point = np.empty_like(w)
-    for g, idx in enumerate(groups):
-        wg = float(w[idx].mean())
-        w_point[idx] = wg
-        if wg == 0 or idx.size == 0:
-            continue
-        subs.append(_stack(sky, points[np.sort(idx)], rng=np.random.default_rng(seeds[g]), **stack_kwargs))
-        group_weights.append(wg)
-    n_eff = float(w_point.sum() ** 2 / np.sum(w_point**2))
-    scale = float(np.sum(w_point * eps) / w_point.sum() / eps.mean()) if eps.mean() != 0 else 1.0
-    if not any(sub.n_points for sub in subs):
+    scale = float(np.sum(w * eps) / w.sum() / eps.mean()) if eps.mean() != 0 else 1.0
+    if out.n_points == 0:
         raise InputError("no point with a positive weight could be stacked")
-    from .stacking import combine
-
-    return combine(subs, group_weights, meta=dict(n_input=len(points), n_eff=n_eff, model_scale=scale,
-                                                  weights=f"piecewise constant: {n_groups} quantile groups",
-                                                  kind=points.meta.get("selection")))
+    out.meta.update(model_scale=scale, weights="per point", kind=points.meta.get("selection"))
+    return out
 
 
 # -- simulations -----------------------------------------------------------------------------------

@@ -187,6 +187,9 @@ def combine(stacks, weights=None, *, meta: dict | None = None) -> Stack:
     if weights.shape != (len(stacks),) or not np.all(np.isfinite(weights)) or np.any(weights < 0):
         raise InputError(f"weights must be {len(stacks)} finite non-negative numbers, one per stack")
     used = [(st, w) for st, w in zip(stacks, weights) if st.n_points > 0 and w > 0]
+    if any(st.meta.get("weighted") for st, _ in used):
+        raise InputError("combine: a stack made with point weights keeps no per-bin weight sums; "
+                         "stack all its points in one call")
     if not used:
         raise InputError("combine: no stack with points and a positive weight")
     first = used[0][0]
@@ -205,8 +208,8 @@ def combine(stacks, weights=None, *, meta: dict | None = None) -> Stack:
 def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), npix: int = 80,
           orientation: str | None = None, fields=("T", "Q", "U", "Qr", "Ur"), mask=None,
           method: str = "auto", oversample: int = 1, rng=None, radial_sign: int = RADIAL_SIGN,
-          min_patch_usable: float | None = None, progress: bool = False, nthreads: int | None = None,
-          oriented: bool | None = None, min_coverage: float | None = None) -> Stack:
+          min_patch_usable: float | None = None, weights=None, progress: bool = False,
+          nthreads: int | None = None, oriented: bool | None = None, min_coverage: float | None = None) -> Stack:
     """Stack sky patches (µK) around critical points, oriented or not (paper §3.1, App. A).
 
     Parameters
@@ -239,6 +242,11 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
     min_patch_usable : float in [0, 1], optional
         Drop points whose patch has a smaller usable fraction (of the pixels whose centres
         fall in it, or of the samples).
+    weights : array_like (len(points),), optional
+        Non-negative weight of each point: each bin is then Σ_i w_i Σ_pix f / Σ_i w_i n_i (n_i
+        the point's samples in the bin). ``hits`` stays the plain count of samples; ``meta``
+        gains ``weighted`` = True and ``n_eff`` = (Σw)²/Σw² over the points stacked.
+        A weighted stack cannot be :func:`combine`-d (it keeps no per-bin weight sums).
     progress : bool
         tqdm bar over chunks of points.
     nthreads : int, optional
@@ -279,6 +287,7 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
             raise InputError(f"min_patch_usable must be in [0, 1], got {min_patch_usable!r}")
     fingerprint = sky_fingerprint(sky)
     _check_catalogue(points, sky, fingerprint)
+    weights = _check_weights(weights, len(points))
     usable = sky.usable(mask)
 
     # "orientation" is the record; "oriented" (a bool) stays while plots and pipeline read it
@@ -289,6 +298,8 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
             "sky": fingerprint, "nside": sky.nside, "masked": usable is not None,
             "min_patch_usable": min_patch_usable, "n_input": len(points),
             "radial_centre": f"samples within {CENTRE_EPS:g} rad of the centre add Qr = Ur = 0"}
+    if weights is not None:
+        meta["weighted"] = True
     centres = _bin_centres(size, npix)
     if len(points) == 0:
         warnings.warn("stack: the point selection is empty; returning an all-zero stack with n_points=0",
@@ -298,18 +309,23 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
     angle = _angles(points, orientation, rng)
     nth = n_threads(nthreads)
     if method == "pixel":
-        sums, hits, n_used, dropped = _pixel_sums(sky, points, angle, fields, usable, size, npix,
-                                                  radial_sign, min_patch_usable, progress, nth)
+        sums, hits, wsum, used = _pixel_sums(sky, points, angle, fields, usable, size, npix,
+                                             radial_sign, min_patch_usable, progress, nth, weights)
     else:
-        sums, hits, n_used, dropped = _exact_sums(sky, points, angle, fields, usable, size, npix,
-                                                  oversample, radial_sign, min_patch_usable, progress, nth)
+        sums, hits, wsum, used = _exact_sums(sky, points, angle, fields, usable, size, npix,
+                                             oversample, radial_sign, min_patch_usable, progress, nth, weights)
+    n_used = int(used.sum())
+    dropped = len(points) - n_used
     meta["n_dropped"] = dropped
+    if weights is not None:
+        w_used = weights[used]
+        meta["n_eff"] = float(w_used.sum() ** 2 / np.sum(w_used ** 2)) if np.any(w_used > 0) else 0.0
     if n_used == 0:
         warnings.warn(f"stack: all {len(points)} points fall below min_patch_usable={min_patch_usable}; "
                       "returning an all-zero stack with n_points=0", RuntimeWarning, stacklevel=2)
         return _empty(fields, centres, meta)
     with np.errstate(invalid="ignore", divide="ignore"):
-        images = {f: np.where(hits > 0, sums[k] / np.maximum(hits, 1), 0.0) for k, f in enumerate(fields)}
+        images = {f: np.where(wsum > 0, sums[k] / np.where(wsum > 0, wsum, 1.0), 0.0) for k, f in enumerate(fields)}
     out = Stack(images=images, x=centres, y=centres.copy(), hits=hits, n_points=n_used, meta=meta)
     log.info("%r", out)
     return out
@@ -344,6 +360,20 @@ def _check_fields(fields, sky: Sky) -> tuple[str, ...]:
     if pol and not sky.has_polarization:
         raise InputError(f"fields {pol} need polarisation, but this sky is temperature-only (Q = U = 0)")
     return fields
+
+
+def _check_weights(weights, n: int):
+    if weights is None:
+        return None
+    try:
+        w = np.asarray(weights, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("weights must be an array of numbers, one per point") from None
+    if w.shape != (n,):
+        raise InputError(f"weights must have one entry per point ({n}), got shape {w.shape}")
+    if not np.all(np.isfinite(w)) or np.any(w < 0) or (n and not np.any(w > 0)):
+        raise InputError("weights must be finite, non-negative and not all zero")
+    return np.ascontiguousarray(w)
 
 
 def _renamed(value, name, old_value, old_name):
@@ -420,7 +450,7 @@ def _slots(fields) -> np.ndarray:
     return np.array([fields.index(f) + 1 if f in fields else -1 for f in SLOT_ORDER], np.int64)
 
 
-def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable, progress, nth):
+def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable, progress, nth, weights):
     import numba
 
     from ._stack_kernels import asin_ratio_coefficients, pixel_stack, ring_layout
@@ -438,9 +468,11 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
     theta0 = np.ascontiguousarray(points.theta[order], np.float64)
     phi0 = np.ascontiguousarray(points.phi[order], np.float64)
     angle = np.ascontiguousarray(np.asarray(angle)[order], np.float64)
+    weighted = weights is not None
+    pweight = np.ascontiguousarray(weights[order]) if weighted else np.ones(theta0.size)
     npts = theta0.size
     nbin2 = npix * npix
-    nslot = len(fields) + 1
+    nslot = len(fields) + 1 + weighted
     n_in = np.zeros(npts, np.int64)
     n_use = np.zeros(npts, np.int64)
     keep = np.ones(npts, bool)
@@ -452,7 +484,7 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
         cnt_in = np.zeros(sl.stop - sl.start, np.int64)
         cnt_use = np.zeros_like(cnt_in)
         pixel_stack(theta0[sl], phi0[sl], angle[sl], keep[sl], rings, sky.maps, eb, mask, slots,
-                    0.5 * size, npix, float(sign), rcoef, count_only, acc, cnt_in, cnt_use)
+                    0.5 * size, npix, float(sign), rcoef, count_only, acc, cnt_in, cnt_use, pweight[sl], weighted)
         n_in[sl] = cnt_in
         n_use[sl] = cnt_use
 
@@ -476,10 +508,17 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
     finally:
         numba.set_num_threads(old_threads)
     total = acc.sum(axis=0)
-    sums = np.ascontiguousarray(total[:, 1:].T).reshape(len(fields), npix, npix)
-    hits = np.rint(total[:, 0]).astype(np.int64).reshape(npix, npix)
-    n_used = int(keep.sum())
-    return sums, hits, n_used, npts - n_used
+    nf = len(fields)
+    sums = np.ascontiguousarray(total[:, 1:1 + nf].T).reshape(nf, npix, npix)
+    if weighted:
+        hits = np.rint(total[:, -1]).astype(np.int64).reshape(npix, npix)
+        wsum = total[:, 0].reshape(npix, npix)
+    else:
+        hits = np.rint(total[:, 0]).astype(np.int64).reshape(npix, npix)
+        wsum = hits
+    used = np.empty(npts, bool)
+    used[order] = keep
+    return sums, hits, wsum, used
 
 
 # -- exact sampler -------------------------------------------------------------------------------
@@ -533,7 +572,8 @@ def _sample_geometry(theta0, phi0, angle, xs, ys):
     return theta, phi, rot_b, rot_g.real, -rot_g.imag
 
 
-def _exact_sums(sky, points, angle, fields, usable, size, npix, oversample, sign, min_usable, progress, nth):
+def _exact_sums(sky, points, angle, fields, usable, size, npix, oversample, sign, min_usable, progress, nth,
+                weights):
     import ducc0
 
     xs, ys, bins = _sample_offsets(size, npix, oversample)
@@ -545,9 +585,10 @@ def _exact_sums(sky, points, angle, fields, usable, size, npix, oversample, sign
     nbin2 = npix * npix
     sums = np.zeros((len(fields), nbin2))
     hits = np.zeros(nbin2, np.int64)
+    wsum = np.zeros(nbin2)
     npts = len(points)
     per_call = max(1, _EXACT_CHUNK // ns)
-    n_used = 0
+    used = np.zeros(npts, bool)
     bar = _progress(npts, progress)
     try:
         for lo in range(0, npts, per_call):
@@ -563,7 +604,7 @@ def _exact_sums(sky, points, angle, fields, usable, size, npix, oversample, sign
             if min_usable is not None:
                 keep = good.mean(axis=1) >= min_usable
             good &= keep[:, None]
-            n_used += int(keep.sum())
+            used[sl] = keep
             values = {}
             for f in fields:
                 if f in scalar_rows:
@@ -580,9 +621,15 @@ def _exact_sums(sky, points, angle, fields, usable, size, npix, oversample, sign
             gflat = good.ravel()
             bidx = np.broadcast_to(bins, (m, ns)).ravel()[gflat]
             hits += np.bincount(bidx, minlength=nbin2)
+            pw = None if weights is None else np.broadcast_to(weights[sl][:, None], (m, ns)).ravel()[gflat]
+            if pw is not None:
+                wsum += np.bincount(bidx, weights=pw, minlength=nbin2)
             for k, f in enumerate(fields):
-                sums[k] += np.bincount(bidx, weights=np.asarray(values[f]).ravel()[gflat], minlength=nbin2)
+                v = np.asarray(values[f]).ravel()[gflat]
+                sums[k] += np.bincount(bidx, weights=v if pw is None else pw * v, minlength=nbin2)
             bar.update(m)
     finally:
         bar.close()
-    return sums.reshape(len(fields), npix, npix), hits.reshape(npix, npix), n_used, npts - n_used
+    hits = hits.reshape(npix, npix)
+    wsum = hits if weights is None else wsum.reshape(npix, npix)
+    return sums.reshape(len(fields), npix, npix), hits, wsum, used
