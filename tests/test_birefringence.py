@@ -306,6 +306,40 @@ def test_weighted_stack_is_the_exact_weighted_mean(scalar_spectra, method):
         stacking.combine([ws, plain])
 
 
+def _post(mean, kind="saddle", n=10):
+    grid = np.linspace(-0.1, 0.1, 5)
+    return bf.AlphaPosterior(mean=mean, std=0.01, map=mean, grid=grid, log_posterior=np.zeros(5), chi2_min=0.0,
+                             dof=1, n_points=n, kind=kind)
+
+
+def test_combine_alpha_is_the_minimum_variance_combination():
+    # Monte Carlo, independent of the formula: draws of three correlated estimates with a known
+    # covariance, combined with weights from that covariance (n_sims huge: Hartlap ≈ 1). The
+    # combination's empirical scatter matches the predicted σ (20,000 draws: 0.5% standard
+    # error of a standard deviation; bound 3%) and no fixed reweighting does better.
+    rng = np.random.default_rng(3)
+    cov = np.array([[1.0, 0.5, 0.4], [0.5, 2.0, 0.9], [0.4, 0.9, 2.5]]) * 1e-6
+    draws = rng.multivariate_normal(np.full(3, 0.01), cov, 20000)
+    posts = [[_post(d[0]), _post(d[1], "max"), _post(d[2], "min")] for d in draws[:3]]
+    comb = bf.combine_alpha(posts[0], cov, n_sims=10**9)
+    w = np.array(comb.meta["weights"])
+    assert w.sum() == pytest.approx(1.0, abs=1e-12) and comb.kind == "saddle+max+min" and comb.n_points == 30
+    est = draws @ w
+    assert np.std(est) == pytest.approx(comb.std, rel=0.03)
+    assert np.std(est) < np.std(draws[:, 0]) and np.std(est) < np.std(draws.mean(1))
+    assert comb.mean == pytest.approx(draws[0] @ w, abs=1e-15)
+    # Uncorrelated equal variances: the plain mean, σ/√3, and the Hartlap factor (N−K−2)/(N−1)
+    # widens σ by √((N−1)/(N−K−2)).
+    eq = bf.combine_alpha([_post(0.1), _post(0.2), _post(0.3)], np.eye(3) * 4e-4, n_sims=21)
+    assert eq.mean == pytest.approx(0.2) and eq.std == pytest.approx(0.02 / math.sqrt(3) * math.sqrt(20 / 16))
+    with pytest.raises(InputError, match="more than 5 simulations"):
+        bf.combine_alpha(posts[0], cov, n_sims=5)
+    with pytest.raises(InputError, match="3 x 3"):
+        bf.combine_alpha(posts[0], cov[:2, :2], n_sims=100)
+    with pytest.raises(InputError, match="positive definite"):
+        bf.combine_alpha(posts[0], -cov, n_sims=100)
+
+
 def test_cli_birefringence(tmp_path, capsys):
     from saddlestack.cli import main
 
@@ -324,6 +358,26 @@ def test_cli_birefringence(tmp_path, capsys):
     assert main(["birefringence", "--alpha-deg", "0.2", "--pol-noise", "5", "--nsims", "5",
                  "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()  # refused before any output
+
+
+def test_cli_birefringence_with_simulations(tmp_path, capsys):
+    from saddlestack.cli import main
+
+    out = tmp_path / "bir"
+    argv = ["birefringence", "--alpha-deg", "3", "--pol-noise", "5", "--nside", "32", "--fwhm-arcmin", "240",
+            "--size-deg", "12", "--npix", "12", "--n-bins", "2", "--seed", "1", "--nsims", "8", "--out", str(out),
+            "-q"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "joint (α̂ covariance, 8 sims)" in text and "hot + cold (α̂ covariance, 8 sims)" in text
+    assert "saddles (compressed covariance)" in text  # 8 entries would need 11 sims: skipped, with a note
+    assert "joint (compressed covariance) skipped" in text
+    assert len(list((out / "sims").glob("sim-*.npz"))) == 8
+    first = json.loads((out / "birefringence.json").read_text())["fits"]["joint (α̂ covariance, 8 sims)"]
+    # a second run resumes from the files and gives the same joint fit
+    assert main(argv) == 0
+    again = json.loads((out / "birefringence.json").read_text())["fits"]["joint (α̂ covariance, 8 sims)"]
+    assert again["mean_deg"] == first["mean_deg"] and again["std_deg"] == first["std_deg"]
 
 
 @pytest.mark.slow

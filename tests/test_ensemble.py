@@ -169,6 +169,28 @@ def test_real_alpha_fits_are_the_direct_fits(tmp_path):
     assert np.all(np.isfinite(direct))
 
 
+def test_birefringence_reduction_gives_the_alpha_covariance(tmp_path):
+    """birefringence.ensemble_reduction: per-kind α̂ and compressed vectors; the aggregate's
+    alpha_covariance and ensemble.collect against the same numbers read from the files."""
+    from saddlestack import birefringence
+
+    task = replace(TASK, alpha=np.radians(5.0), pol_noise=20.0, kinds=("saddle", "max", "min"),
+                   fields=("Qr", "Ur"), reductions=(birefringence.ensemble_reduction,))
+    n = 7
+    res = ensemble.run(task, ensemble.spawn_seeds(13, n), out_dir=tmp_path, progress=False)
+    hats = np.array([[load(tmp_path, i)[f"alpha/{k}/mean"] for k in task.kinds] for i in range(n)])
+    assert res.alpha_kinds == task.kinds
+    np.testing.assert_allclose(res.alpha_covariance, np.cov(hats, rowvar=False), rtol=1e-10)
+    vectors = ensemble.collect(tmp_path, n)
+    assert vectors.shape == (n, res.covariance.shape[0])
+    np.testing.assert_allclose(res.covariance, np.cov(vectors, rowvar=False), rtol=1e-9, atol=1e-12)
+    # the compressed vector is birefringence.compress of the simulation's own stack
+    _, stacks = task.simulate_and_stack(ensemble.spawn_seeds(13, n)[0])
+    np.testing.assert_allclose(load(tmp_path, 0)["profile/max/compressed"],
+                               birefringence.compress(stacks["max"], n_bins=task.nbins, r_max=0.5 * task.size),
+                               rtol=1e-12)
+
+
 # -- resume, corruption, refusal -----------------------------------------------------------------
 def test_interrupted_cli_run_resumed_equals_uninterrupted(serial, tmp_path):
     """A real `saddlestack ensemble` process is stopped with SIGTERM after 2 simulations;

@@ -48,7 +48,8 @@ from .spectra import Spectra, beam_window
 
 __all__ = ["AlphaPosterior", "SimulatedCovariance", "cl_signal_to_noise", "noise_for_signal_to_noise",
            "alpha_templates", "fit_alpha", "fit_alpha_joint", "compress", "compression_layout",
-           "simulated_covariance", "simulate_vectors", "weighted_stack", "matched_weights"]
+           "simulated_covariance", "simulate_vectors", "weighted_stack", "matched_weights", "combine_alpha",
+           "ensemble_reduction"]
 
 log = logging.getLogger(__name__)
 
@@ -671,6 +672,76 @@ def weighted_stack(sky, points, weights, *, rng=None, **stack_kwargs):
         raise InputError("no point with a positive weight could be stacked")
     out.meta.update(model_scale=scale, weights="per point", kind=points.meta.get("selection"))
     return out
+
+
+def ensemble_reduction(task, sky, stacks) -> dict:
+    """Ensemble reduction (``StackTask(reductions=(birefringence.ensemble_reduction,))``) for the
+    fits: each kind's α̂ posterior mean and σ (``alpha/<kind>/mean``, ``.../std``, as the
+    ``alpha`` reduction) and its compressed vector (:func:`compress` with ``task.nbins`` bins
+    out to half the patch) as ``profile/<kind>/compressed``, so that the runner's covariance is
+    the one :func:`fit_alpha_joint` needs and ``alpha_covariance`` the one of
+    :func:`combine_alpha`."""
+    spec = task.spectra()
+    out = {}
+    for kind, st in stacks.items():
+        post = fit_alpha(st, spec, noise=task.pol_noise)
+        out[f"alpha/{kind}/mean"] = float(post.mean)
+        out[f"alpha/{kind}/std"] = float(post.std)
+        out[f"profile/{kind}/compressed"] = compress(st, n_bins=task.nbins, r_max=0.5 * task.size)
+    return out
+
+
+def combine_alpha(posteriors, covariance, *, n_sims: int, alpha_range=(-math.pi / 4, math.pi / 4)) -> AlphaPosterior:
+    """Joint α from per-kind estimates and their covariance over simulations.
+
+    Each kind's α̂ (its :func:`fit_alpha` posterior mean) compresses that stack to one number;
+    the covariance C of the K numbers over simulated skies (``EnsembleResult.alpha_covariance``:
+    the ensemble runner with the ``alpha`` reduction) holds their cross-correlation, which the
+    diagonal fit treats as zero. The joint estimate is the minimum-variance combination
+    α̂ = 1ᵀPα̂ₖ / 1ᵀP1 with the Hartlap-corrected precision P = (N − K − 2)/(N − 1) C⁻¹, and
+    σ² = 1/1ᵀP1 (a Gaussian posterior). A K = 3 covariance is stable with a few tens of
+    simulations, where the compressed profiles (tens of entries) need hundreds.
+
+    Parameters
+    ----------
+    posteriors : sequence of AlphaPosterior
+        One per kind, in the order of the covariance's rows.
+    covariance : ndarray (K, K)
+        Covariance of the per-kind α̂ over simulations, radians².
+    n_sims : int
+        Simulations behind ``covariance`` (> K + 2).
+    """
+    posts = list(posteriors)
+    k = len(posts)
+    c = np.asarray(covariance, dtype=np.float64)
+    if k < 1 or c.shape != (k, k):
+        raise InputError(f"covariance must be {k} x {k}, one row per posterior; got shape {c.shape}")
+    if not np.all(np.isfinite(c)) or not np.allclose(c, c.T) or np.any(np.linalg.eigvalsh(c) <= 0):
+        raise InputError("covariance must be finite, symmetric and positive definite")
+    n_sims = int(n_sims)
+    if n_sims <= k + 2:
+        raise InputError(f"a {k} x {k} covariance needs more than {k + 2} simulations for its inverse, got {n_sims}")
+    hartlap = (n_sims - k - 2) / (n_sims - 1)
+    prec = hartlap * np.linalg.inv(c)
+    est = np.array([p.mean for p in posts])
+    one = np.ones(k)
+    fisher = float(one @ prec @ one)
+    weights = prec @ one / fisher
+    mean = float(weights @ est)
+    std = 1.0 / math.sqrt(fisher)
+    resid = est - mean
+    lo, hi = _check_range(alpha_range, None)[:2]
+    grid = np.union1d(np.linspace(lo, hi, _COARSE),
+                      np.linspace(max(lo, mean - _FINE_WIDTH * std), min(hi, mean + _FINE_WIDTH * std), _FINE))
+    logp = -0.5 * ((grid - mean) / std) ** 2
+    logp -= logp.max()
+    return AlphaPosterior(mean=mean, std=std, map=float(grid[np.argmax(logp)]), grid=grid, log_posterior=logp,
+                          chi2_min=float(resid @ prec @ resid), dof=k - 1,
+                          n_points=int(sum(p.n_points for p in posts)), kind="+".join(p.kind for p in posts),
+                          meta={"covariance": f"per-kind α̂ over {n_sims} simulations (Hartlap {hartlap:.3f})",
+                                "weights": weights.tolist(), "kinds": [p.kind for p in posts],
+                                "correlation": (c / np.sqrt(np.outer(np.diag(c), np.diag(c)))).tolist(),
+                                "prior": [lo, hi]})
 
 
 # -- simulations -----------------------------------------------------------------------------------

@@ -195,7 +195,11 @@ def _parser() -> argparse.ArgumentParser:
     bir.add_argument("--fwhm-arcmin", type=float, default=10.0, help="Gaussian beam FWHM [arcmin], default 10")
     bir.add_argument("--seed", type=int, default=None, help="sky seed, default 42 (simulations only)")
     bir.add_argument("--nsims", type=int, default=0,
-                     help="simulations for the joint covariance (0: no joint fit with cross-covariance)")
+                     help="simulations (through the ensemble runner, resumable in OUT/sims) for the joint fits "
+                          "with cross-covariance: > 5 for the per-kind α̂ combination, > 8·n-bins + 2 for the "
+                          "compressed profiles (0: none)")
+    bir.add_argument("--local-workers", type=int, default=0,
+                     help="run the --nsims simulations on this many local processes (default: serially)")
     bir.add_argument("--sky", default=None, help="use this sky FITS instead of simulating")
     bir.add_argument("--size-deg", type=float, default=4.0, help="patch side [deg]")
     bir.add_argument("--npix", type=int, default=40, help="stack bins per side")
@@ -582,10 +586,11 @@ def _birefringence(args) -> int:
     _checked(check_patch, size=size, npix=args.npix, nside=nside)
     if not 2 <= args.n_bins <= min(100, args.npix // 2):
         raise InputError(f"--n-bins {args.n_bins}: must be in 2..{min(100, args.npix // 2)} for --npix {args.npix}")
-    n_dim = 8 * args.n_bins
-    if args.nsims and args.nsims <= n_dim + 2:
-        raise InputError(f"--nsims {args.nsims}: the joint covariance has dimension {n_dim} (--n-bins {args.n_bins}) "
-                         f"and needs more than {n_dim + 2} simulations (several times {n_dim} for a stable result)")
+    if args.nsims and args.nsims <= 5:
+        raise InputError(f"--nsims {args.nsims}: the joint fit of three per-kind α̂ needs more than 5 simulations "
+                         "(a few tens for a stable result)")
+    if args.local_workers < 0:
+        raise InputError(f"--local-workers {args.local_workers}: must be >= 0")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
@@ -629,17 +634,33 @@ def _birefringence(args) -> int:
             "neighbour-method extrema": bf.fit_alpha_joint([stacks["nb_max"], stacks["nb_min"]], spec,
                                                            covariance="diagonal", noise=noise)}
     joint = [stacks["saddle"], stacks["max"], stacks["min"]]
+    fits["joint (diagonal, as if independent)"] = bf.fit_alpha_joint(joint, spec, covariance="diagonal", noise=noise)
     if args.nsims:
-        cov = bf.simulated_covariance(spec, n_sims=args.nsims, nside=nside, fwhm=fwhm, pol_noise=noise,
-                                      seed=[seed, 1], lmax=lmax, size=size, npix=args.npix, n_bins=args.n_bins,
-                                      progress=_progress(args))
-        fits["saddles (simulated covariance)"] = bf.fit_alpha_joint([stacks["saddle"]], spec,
-                                                                    covariance=cov.subset([0]))
-        fits["hot + cold (simulated covariance)"] = bf.fit_alpha_joint(joint[1:], spec, covariance=cov.subset([1, 2]))
-        fits["joint (simulated covariance)"] = bf.fit_alpha_joint(joint, spec, covariance=cov)
-    else:
-        fits["joint (diagonal, as if independent)"] = bf.fit_alpha_joint(joint, spec, covariance="diagonal",
-                                                                         noise=noise)
+        from . import ensemble
+
+        t1 = time.perf_counter()
+        task = ensemble.StackTask(nside=nside, fwhm=fwhm, alpha=alpha, pol_noise=noise, lmax=lmax,
+                                  kinds=("saddle", "max", "min"), fields=("Qr", "Ur"), size=size, npix=args.npix,
+                                  nbins=args.n_bins, reductions=(bf.ensemble_reduction,))
+        res = ensemble.run(task, ensemble.spawn_seeds(seed + 1, args.nsims), out_dir=out / "sims",
+                           executor=args.local_workers or None, progress=_progress(args))
+        timings["simulations"] = time.perf_counter() - t1
+        per_kind = [fits["saddles, uniform"], fits["hot spots"], fits["cold spots"]]
+        fits[f"joint (α̂ covariance, {args.nsims} sims)"] = bf.combine_alpha(per_kind, res.alpha_covariance,
+                                                                            n_sims=args.nsims)
+        fits[f"hot + cold (α̂ covariance, {args.nsims} sims)"] = bf.combine_alpha(
+            per_kind[1:], res.alpha_covariance[1:, 1:], n_sims=args.nsims)
+        cov = bf.SimulatedCovariance(vectors=ensemble.collect(out / "sims", args.nsims),
+                                     layout=(("saddle", True), ("max", False), ("min", False)),
+                                     n_bins=args.n_bins, r_max=0.5 * size, meta={"n_sims": args.nsims})
+        for label, idx in (("saddles", [0]), ("hot + cold", [1, 2]), ("joint", [0, 1, 2])):
+            sub = cov.subset(idx)
+            if args.nsims > sub.dim + 2:
+                fits[f"{label} (compressed covariance)"] = bf.fit_alpha_joint([joint[i] for i in idx], spec,
+                                                                             covariance=sub)
+            else:
+                print(f"  note: {label} (compressed covariance) skipped: its {sub.dim} entries need more than "
+                      f"{sub.dim + 2} simulations")
     timings["fits"] = time.perf_counter() - t0
     fisher = {}
     for label, eb in (("Fisher TB", False), ("Fisher TB+EB", True)):

@@ -52,7 +52,7 @@ from ._atomic import atomic_path
 from .errors import InputError
 
 __all__ = ["StackTask", "EnsembleResult", "run", "aggregate", "spawn_seeds", "REDUCTIONS",
-           "profile_reduction", "alpha_reduction", "write_covariance", "FILE_PATTERN"]
+           "profile_reduction", "alpha_reduction", "write_covariance", "collect", "FILE_PATTERN"]
 
 log = logging.getLogger(__name__)
 
@@ -613,6 +613,10 @@ class EnsembleResult:
         Sample covariance (ddof = 1) of the data vector over simulations.
     meta : dict
         version, peak memory per worker (MB), seconds per simulation, computed/reused indices.
+    alpha_covariance : ndarray (K, K) or None
+        Sample covariance (ddof = 1) over simulations of the α̂ of each kind, in the order of
+        :attr:`alpha_kinds` (radians²); None without an α reduction.
+    alpha_kinds : tuple of str
     """
 
     params: dict
@@ -626,6 +630,8 @@ class EnsembleResult:
     vector_mean: np.ndarray
     covariance: np.ndarray
     meta: dict = field(default_factory=dict)
+    alpha_covariance: np.ndarray | None = None
+    alpha_kinds: tuple = ()
 
     @property
     def kinds(self) -> tuple:
@@ -746,6 +752,8 @@ def aggregate(out_dir, *, task=None, seeds=None, n: int | None = None) -> Ensemb
     hits, n_points, peaks, seconds, versions = {}, {}, [], [], set()
     alpha_hits: dict[str, int] = {}
     kinds = params["kinds"]
+    alpha_vec = _Welford(full=True)
+    alpha_kinds = None
     for i in range(n):
         path = out / FILE_PATTERN.format(index=i)
         if not path.exists():
@@ -776,11 +784,15 @@ def aggregate(out_dir, *, task=None, seeds=None, n: int | None = None) -> Ensemb
                 n_points[key[:-9]] = n_points.get(key[:-9], 0) + int(value)
             else:
                 stats.setdefault(key, _Welford()).add(value)
-        for kind in kinds:
+        fitted = tuple(k for k in kinds if f"alpha/{k}/mean" in arrays)
+        for kind in fitted:
             key = f"alpha/{kind}"
-            if f"{key}/mean" in arrays:
-                hit = abs(float(arrays[f"{key}/mean"]) - params["alpha"]) <= float(arrays[f"{key}/std"])
-                alpha_hits[kind] = alpha_hits.get(kind, 0) + int(hit)
+            hit = abs(float(arrays[f"{key}/mean"]) - params["alpha"]) <= float(arrays[f"{key}/std"])
+            alpha_hits[kind] = alpha_hits.get(kind, 0) + int(hit)
+        if alpha_kinds is None:
+            alpha_kinds = fitted
+        if fitted and fitted == alpha_kinds:
+            alpha_vec.add(np.array([float(arrays[f"alpha/{k}/mean"]) for k in fitted]))
         peaks.append(float(arrays.get("_peak_rss_mb", np.nan)))
         seconds.append(float(arrays.get("_seconds", np.nan)))
         del arrays
@@ -791,7 +803,27 @@ def aggregate(out_dir, *, task=None, seeds=None, n: int | None = None) -> Ensemb
     return EnsembleResult(params=params, n_sims=n, mean={k: s.mean for k, s in stats.items()},
                           variance={k: s.variance() for k, s in stats.items()}, hits=hits, n_points=n_points,
                           vector_keys=vector_keys or (), vector_sizes=vector_sizes, vector_mean=vector.mean if d else np.zeros(0),
-                          covariance=vector.variance() if d else np.zeros((0, 0)), meta=meta)
+                          covariance=vector.variance() if d else np.zeros((0, 0)), meta=meta,
+                          alpha_covariance=alpha_vec.variance() if alpha_kinds and n > 1 else None,
+                          alpha_kinds=alpha_kinds or ())
+
+
+def collect(out_dir, n: int, *, prefix: str = "profile/") -> np.ndarray:
+    """The data vectors of simulations 0..n−1 of an ensemble folder, (n, D): the keys that
+    start with ``prefix`` concatenated in file order (checksums verified). For estimators
+    that need the per-simulation vectors (D is small), not only the streamed moments."""
+    out = Path(out_dir)
+    rows = []
+    for i in range(int(n)):
+        path = out / FILE_PATTERN.format(index=i)
+        try:
+            _, arrays = _read_sim(path)
+        except _Corrupt as exc:
+            raise InputError(f"{path}: {exc}; run the ensemble again to recompute it") from None
+        except FileNotFoundError:
+            raise InputError(f"out_dir {out} is missing {path.name}; run the ensemble to complete it") from None
+        rows.append(np.concatenate([arrays[k].ravel() for k in arrays if k.startswith(prefix)]))
+    return np.array(rows)
 
 
 def write_covariance(result: EnsembleResult, path) -> Path:
