@@ -117,6 +117,43 @@ def test_default_refinement(sky, derivs, exact):
     assert grid.meta["refine"] is False and fast.meta["refine"] is True
 
 
+def test_winding_counts_match_the_exhaustive_catalogue(sky, exact):
+    # Two independent counts of the critical points in each pixel of an Nside-4 grid: the
+    # exhaustive Newton search (Euler 2 on this sky) against the winding of the exact ∇f along
+    # the pixel's boundary (Poincaré-Hopf). The windings add up to the sphere's Euler
+    # characteristic; they agree with the catalogue in every pixel but where a root lies
+    # between the curved pixel edge and the polygon's chord (≲ 1e-5 rad at 64 points per side;
+    # on this sky one saddle: ang2pix and the polygon put it on opposite sides), which makes a
+    # ±1 pair of neighbours, net zero.
+    from saddlestack import refine
+    from saddlestack.hessian import field_alm
+    from saddlestack.torus import TorusEvaluator
+
+    ev = TorusEvaluator(field_alm(sky, field="T"))
+    wind = refine.region_indices(ev, 4, per_side=64)
+    assert wind.sum() == 2
+    sign = np.where(exact.kind == "saddle", -1, 1)
+    counts = np.bincount(hp.ang2pix(4, exact.theta, exact.phi), weights=sign, minlength=wind.size)
+    diff = wind - counts
+    assert np.count_nonzero(diff) <= 2 and diff.sum() == 0
+    assert refine._net_groups(4, diff).size == 0
+    bad = np.flatnonzero(diff)
+    if bad.size:
+        assert bad[1] in hp.get_all_neighbours(4, bad[0])
+    # ... and the sub-pixel counts used to localise a disagreement are the same counts
+    some = np.arange(0, 192, 17)
+    np.testing.assert_array_equal(refine.region_indices(ev, 4, per_side=64, pixels=some), wind[some])
+
+
+def test_default_refinement_carries_its_certificate(sky, derivs):
+    # The default's final check: in every coarse pixel the roots' index sum equals the
+    # winding of ∇f (regions_wrong 0), so N_max + N_min - N_saddle = 2 is certified, not hoped.
+    fast = find_critical_points(sky, refine=True, derivs=derivs)
+    last = fast.meta["newton"]["completion"][-1]
+    assert last["regions_wrong"] == 0 and last["euler"] == 2 == fast.euler
+    assert fast.meta["newton"]["windings"]["sum"] == 2
+
+
 def test_mask_and_thresholds(sky, derivs):
     theta, _ = hp.pix2ang(NSIDE, np.arange(hp.nside2npix(NSIDE)))
     mask = np.abs(np.cos(theta)) > 0.2  # a +-11.5 deg Galactic-like cut

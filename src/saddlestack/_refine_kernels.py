@@ -267,3 +267,4 @@ def locate_in_cells(points, candidates, corners, vec, out):
             if k >= 3 and (pos == k or neg == k):
                 out[r] = c
                 break
+

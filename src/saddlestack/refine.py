@@ -28,6 +28,7 @@ them into a :class:`~saddlestack.critical.CriticalPoints` catalogue.
 from __future__ import annotations
 
 import logging
+import math
 from typing import NamedTuple
 
 import healpy as hp
@@ -372,6 +373,150 @@ class _Clock:
         self._last = now
 
 
+def _turns(a, b, ga, gb):
+    """Vectorised :func:`saddlestack._refine_kernels._turn`: angle in (−π, π] from the
+    parallel transport of tangent vector ga along the great circle a → b to gb (about b)."""
+    axis = np.cross(a, b)
+    s = np.linalg.norm(axis, axis=-1)
+    c = np.einsum("...i,...i->...", a, b)
+    unit = axis / np.where(s > 0, s, 1.0)[..., None]
+    ad = np.einsum("...i,...i->...", unit, ga)
+    v = (ga * c[..., None] + np.cross(unit, ga) * s[..., None] + unit * (ad * (1.0 - c))[..., None])
+    v = np.where((s > 0)[..., None], v, ga)
+    cr = np.cross(v, gb)
+    return np.arctan2(np.einsum("...i,...i->...", b, cr), np.einsum("...i,...i->...", v, gb))
+
+
+def _tangent(ev, vec):
+    """∇f at unit vectors ``vec`` (n, 3) as 3-d tangent vectors (only its direction is used:
+    no exact transform near the poles, and a point on a pole is read 1e-9 rad from it)."""
+    theta, phi = hp.vec2ang(vec)
+    theta = np.clip(theta, 1e-9, math.pi - 1e-9)
+    g = ev.gradient(theta, phi, exact_poles=False) if hasattr(ev, "partials") else ev.gradient(theta, phi)
+    ct, st, cp, sp = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
+    return np.stack([g[0] * ct * cp - g[1] * sp, g[0] * ct * sp + g[1] * cp, -g[0] * st], -1)
+
+
+def region_indices(ev, nside_low: int, *, per_side: int, pixels=None, max_turn: float = math.pi / 4,
+                   max_depth: int = 12) -> np.ndarray:
+    """Index sum of the critical points inside every pixel of a coarse HEALPix grid (RING),
+    from the winding of the exact ∇f along its boundary: (Σ turns + enclosed area) / 2π
+    (Poincaré–Hopf on a disc, with the holonomy of parallel transport). The boundary is the
+    geodesic polygon through ``per_side`` points per side (``healpy.boundaries``); a segment
+    along which ∇f turns by more than ``max_turn`` is halved, recursively, so that the count
+    stays right when a critical point lies close to the boundary (it is wrong only for one
+    within ~2⁻¹² of a segment of it). The enclosed area is the polygon's own. ``pixels``: only
+    these coarse pixels (RING), in that order."""
+    pixels = np.arange(12 * nside_low * nside_low) if pixels is None else np.atleast_1d(np.asarray(pixels, np.int64))
+    npix_low = pixels.size
+    pts = np.ascontiguousarray(np.transpose(hp.boundaries(nside_low, pixels, step=per_side).reshape(npix_low, 3, -1),
+                                            (0, 2, 1)))  # (npix_low, 4 per_side, 3)
+    k = pts.shape[1]
+    grads = _tangent(ev, pts.reshape(-1, 3)).reshape(pts.shape)
+    region = np.repeat(np.arange(npix_low), k)
+    a = pts.reshape(-1, 3)
+    b = np.roll(pts, -1, axis=1).reshape(-1, 3)
+    ga = grads.reshape(-1, 3)
+    gb = np.roll(grads, -1, axis=1).reshape(-1, 3)
+    total = np.zeros(npix_low)
+    for depth in range(max_depth + 1):
+        t = _turns(a, b, ga, gb)
+        split = (np.abs(t) > max_turn) & (depth < max_depth)
+        np.add.at(total, region[~split], t[~split])
+        if not split.any():
+            break
+        a, b, ga, gb, region = a[split], b[split], ga[split], gb[split], region[split]
+        m = a + b
+        m /= np.linalg.norm(m, axis=1)[:, None]
+        gm = _tangent(ev, m)
+        a, b = np.concatenate([a, m]), np.concatenate([m, b])
+        ga, gb = np.concatenate([ga, gm]), np.concatenate([gm, gb])
+        region = np.concatenate([region, region])
+    # signed area of each polygon: fan of triangles from its first vertex
+    p0 = pts[:, :1, :]
+    p1, p2 = pts[:, 1:-1, :], pts[:, 2:, :]
+    triple = np.einsum("rki,rki->rk", np.broadcast_to(p0, p1.shape), np.cross(p1, p2))
+    dots = (1.0 + np.einsum("rki,rki->rk", np.broadcast_to(p0, p1.shape), p1)
+            + np.einsum("rki,rki->rk", p1, p2) + np.einsum("rki,rki->rk", p2, np.broadcast_to(p0, p2.shape)))
+    area = (2.0 * np.arctan2(triple, dots)).sum(1)
+    w = np.rint((total + area) / (2.0 * math.pi)).astype(np.int64)
+    return np.where(area < 0, -w, w)
+
+
+def _region_counts(nside_low, pixels, theta, phi, sign):
+    """Index sum of the roots in each of the coarse pixels ``pixels`` (RING)."""
+    where = hp.ang2pix(nside_low, theta, phi)
+    order = np.argsort(pixels)
+    k = np.clip(np.searchsorted(pixels, where, sorter=order), 0, pixels.size - 1)
+    hit = pixels[order[k]] == where
+    out = np.zeros(pixels.size, np.int64)
+    np.add.at(out, order[k[hit]], sign[hit])
+    return out
+
+
+def _net_groups(nside_low, diff):
+    """Coarse pixels whose (winding − roots) ``diff`` is not zero, grouped with their
+    disagreeing neighbours; returns the pixels of the groups whose net is not zero. A root
+    within the sagitta of a boundary segment (~1e-7 rad) is counted by ``ang2pix`` in one
+    pixel and by the winding polygon in the next: a ±1 pair of neighbours, net zero."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    bad = np.flatnonzero(diff)
+    if not bad.size:
+        return bad
+    nb = hp.get_all_neighbours(nside_low, bad).T  # (n, 8)
+    pos = {int(p): i for i, p in enumerate(bad)}
+    rows, cols = [], []
+    for i, row in enumerate(nb):
+        for p in row:
+            j = pos.get(int(p))
+            if j is not None:
+                rows.append(i)
+                cols.append(j)
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(bad.size, bad.size))
+    _, label = connected_components(graph, directed=False)
+    net = np.bincount(label, weights=diff[bad])
+    return bad[net[label] != 0]
+
+
+def _localise(ev, nside, nside_low, bad, theta, phi, sign, *, samples_per_pixel: int = 4):
+    """The smallest nested sub-pixels (down to 4 × 4 pixels of ``nside``) of the coarse pixels
+    ``bad`` in which the roots' index sum still disagrees with the winding of ∇f; returns
+    (nside of each, RING pixel). Where no child disagrees (a root on a child's edge) the
+    parent is kept."""
+    out = []
+    cur, level = np.asarray(bad, np.int64), nside_low
+    while cur.size and level * 4 < nside:
+        child_level = 2 * level
+        kids = hp.nest2ring(child_level, (hp.ring2nest(level, cur)[:, None] * 4 + np.arange(4)).ravel())
+        wind = region_indices(ev, child_level, per_side=max(8, samples_per_pixel * nside // child_level),
+                              pixels=kids)
+        wrong = (wind != _region_counts(child_level, kids, theta, phi, sign)).reshape(-1, 4)
+        stuck = ~wrong.any(axis=1)
+        out += [(level, int(p)) for p in cur[stuck]]
+        cur, level = kids[wrong.ravel()], child_level
+    out += [(level, int(p)) for p in cur]
+    return out
+
+
+def _pairs_midpoints(theta, phi, sign, radius):
+    """Midpoints of the pairs of roots of the same index sign closer than ``radius`` (chord):
+    between two maxima on a ridge lies a saddle, between two saddles an extremum."""
+    from scipy.spatial import cKDTree
+
+    vec = hp.ang2vec(theta, phi)
+    pairs = cKDTree(vec).query_pairs(radius, output_type="ndarray")
+    if not len(pairs):
+        return np.zeros(0), np.zeros(0)
+    pairs = pairs[sign[pairs[:, 0]] == sign[pairs[:, 1]]]
+    out = []
+    for f in (0.5, 1 / 3, 2 / 3):
+        m = f * vec[pairs[:, 0]] + (1 - f) * vec[pairs[:, 1]]
+        out.append(m / np.linalg.norm(m, axis=1)[:, None])
+    return hp.vec2ang(np.concatenate(out)) if out else (np.zeros(0), np.zeros(0))
+
+
 def cell_mismatch(cells: Cells, theta, phi, hessian) -> np.ndarray:
     """Per cell, its Poincaré–Hopf index less the sum of the indices (+1 extremum, −1 saddle)
     of the roots that lie in it: zero everywhere for a complete catalogue whose cells'
@@ -431,7 +576,7 @@ LATTICE = (-0.375, -0.125, 0.125, 0.375)
 
 def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6, claim: float = 0.8,
                   soft_ratio: float = 0.2, soft_reach: float = 2.0, tol: float = 1e-9,
-                  exhaustive: bool = False, evaluator: str = "torus", rounds: int = 3) -> Roots:
+                  exhaustive: bool = False, evaluator: str = "torus", rounds: int = 2) -> Roots:
     """Exact zeros of ∇f over the whole sky, for the field with coefficients ``alm`` (µK) and
     its grid derivatives ``derivs``; returns :class:`Roots` (positions in radians).
 
@@ -504,11 +649,16 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
         search = []
         for r in range(rounds + 1):
             mismatch = cell_mismatch(cells, theta, phi, h)
-            bad, label, net = mismatched_regions(cells, mismatch)
+            bad = np.flatnonzero(mismatch)
+            record = {"round": r, "roots": int(theta.size), "euler": _euler(h), "cells_mismatched": int(bad.size)}
+            if r > 0:
+                # A region of disagreeing cells whose net disagreement is zero is explained by
+                # roots that the grid assigns to the next cell; the others are searched again.
+                _, label, net = mismatched_regions(cells, mismatch)
+                cand = bad[net[label] != 0]
+                record["regions_net_mismatch"] = int(np.count_nonzero(net))
             clock(f"check_{r}")
-            record = {"round": r, "roots": int(theta.size), "euler": _euler(h),
-                      "cells_mismatched": int(bad.size), "regions_net_mismatch": int(np.count_nonzero(net))}
-            if r == rounds or not bad.size or (r > 0 and record["euler"] == 2):
+            if r == rounds or not bad.size or (r > 0 and (record["euler"] == 2 or not cand.size)):
                 search.append(record)
                 break
             if r == 0:
@@ -516,7 +666,6 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
                 offsets = [(0.0, 0.0)]
                 step, iters = 0.3, 30
             else:
-                cand = bad[net[label] != 0]
                 offsets = [(a, b) for a in LATTICE for b in LATTICE]
                 step, iters = 0.15, 60
             corners = cells.corners[cand]
@@ -541,6 +690,54 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
                 if r > 0:
                     break
         stats["search"] = search
+        # Global check: in every pixel of a coarse grid (64 × 64 pixels of this one), the roots'
+        # index sum must equal the winding of the exact ∇f around its boundary. Where it does
+        # not, localise by the same count on nested sub-pixels and search densely there.
+        nside_low = max(1, nside // 64)
+        per_side = max(16, 2 * nside // nside_low)
+        wind = region_indices(ev, nside_low, per_side=per_side)
+        clock("windings")
+        allpix = np.arange(wind.size)
+        completion = []
+        for r in range(rounds):
+            sign = np.sign(h[0] * h[1] - h[2] ** 2).astype(np.int64)
+            diff = wind - _region_counts(nside_low, allpix, theta, phi, sign)
+            bad = _net_groups(nside_low, diff)
+            record = {"round": r, "roots": int(theta.size), "euler": int(sign.sum()), "regions_wrong": int(bad.size),
+                      "regions_boundary_pairs": int(np.count_nonzero(diff)) - int(bad.size)}
+            if not bad.size:
+                completion.append(record)
+                break
+            leaves = _localise(ev, nside, nside_low, bad, theta, phi, sign)
+            pix = []
+            for level, p in leaves:
+                f = (nside // level) ** 2
+                pix.append(hp.nest2ring(nside, hp.ring2nest(level, p) * f + np.arange(f)))
+            pix = np.unique(np.concatenate(pix))
+            nb = hp.get_all_neighbours(nside, pix).ravel()
+            pix = np.unique(np.concatenate([pix, nb[nb >= 0]]))
+            fine_lattice = (np.arange(8) - 3.5) / 8
+            st, sp = _pixel_seeds(nside, pix, pixsize, [(a, b) for a in fine_lattice for b in fine_lattice])
+            inside = np.isin(hp.ang2pix(nside, theta, phi), pix)
+            mt, mp = _pairs_midpoints(theta[inside], phi[inside], sign[inside], pixsize)
+            st, sp = np.concatenate([st, mt]), np.concatenate([sp, mp])
+            t2, p2, g2, h2, _ = newton(ev, st, sp, max_step=0.05 * pixsize, max_travel=3 * pixsize, tol=tol,
+                                       max_iter=100, dedupe_nside=fine,
+                                       full_iters=None if full_iters is None else 99)
+            theta, phi = np.concatenate([theta, t2]), np.concatenate([phi, p2])
+            g, h = np.concatenate([g, g2], axis=1), np.concatenate([h, h2], axis=1)
+            keep = _merge(theta, phi, 1e-3 * pixsize)
+            theta, phi, g, h = theta[keep], phi[keep], g[:, keep], h[:, keep]
+            record.update(leaves=len(leaves), pixels=int(pix.size), seeds=int(st.size), new=int(theta.size - record["roots"]))
+            completion.append(record)
+            clock(f"complete_{r}")
+        else:
+            sign = np.sign(h[0] * h[1] - h[2] ** 2).astype(np.int64)
+            completion.append({"round": rounds, "roots": int(theta.size), "euler": int(sign.sum()),
+                               "regions_wrong": int(_net_groups(
+                                   nside_low, wind - _region_counts(nside_low, allpix, theta, phi, sign)).size)})
+        stats["completion"] = completion
+        stats["windings"] = {"nside": nside_low, "per_side": per_side, "sum": int(wind.sum())}
     keep = _merge(theta, phi, 1e-3 * pixsize)
     theta, phi = theta[keep], phi[keep]
     stats["seconds"] = clock.times

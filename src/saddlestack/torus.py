@@ -223,13 +223,16 @@ class TorusEvaluator:
         """f (µK), shape (N,)."""
         return self.partials(theta, phi, second=False)[0]
 
-    def gradient(self, theta, phi) -> np.ndarray:
-        """(∂_θ f, ∂_φ f / sin θ) in µK/rad, shape (2, N)."""
+    def gradient(self, theta, phi, *, exact_poles: bool = True) -> np.ndarray:
+        """(∂_θ f, ∂_φ f / sin θ) in µK/rad, shape (2, N). ``exact_poles=False`` skips the
+        transform near the poles (relative error there ~1e-9/(θ ℓ_max), ample for a direction)."""
         theta = np.asarray(theta, np.float64).ravel()
         phi = np.asarray(phi, np.float64).ravel()
         p = self.partials(theta, phi, second=False)
         with np.errstate(divide="ignore", invalid="ignore"):
             grad = np.array([p[1], p[2] / np.sin(theta)])
+        if not exact_poles:
+            return grad
         polar = self._polar(theta)
         if polar.any():
             grad[:, polar] = self._exact.gradient(theta[polar], phi[polar])
