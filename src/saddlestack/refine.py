@@ -93,8 +93,8 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
     tol : float
         Converged when the Newton step is shorter than this, radians.
     dedupe_nside : int, optional
-        After each iteration, active points sharing a pixel of this (fine) HEALPix grid are
-        heading for the same root: only one is kept.
+        After each iteration, active points sharing a pixel of this (fine) HEALPix grid and
+        the sign of det H are heading for the same root: only one is kept.
     full_iters : int, optional
         Evaluate the Hessian only in the first ``full_iters`` iterations; later iterations
         reuse each point's last Hessian (a chord step) and evaluate only the gradient, which
@@ -147,8 +147,12 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
         active[idx[status != ACTIVE]] = False
         per_iter.append(int(np.count_nonzero(status == CONVERGED)))
         if dedupe_nside is not None:
+            # one point per fine pixel and Hessian sign: a saddle and an extremum closer
+            # than a fine pixel are both kept
             still = np.flatnonzero(active)
-            fine = hp.ang2pix(dedupe_nside, theta[still], phi[still])
+            fine = hp.ang2pix(dedupe_nside, theta[still], phi[still]).astype(np.int64)
+            hs = hess[:, still]
+            fine = 2 * fine + (hs[0] * hs[1] - hs[2] ** 2 > 0)
             _, first = np.unique(fine, return_index=True)
             dup = np.ones(still.size, bool)
             dup[first] = False
@@ -262,8 +266,11 @@ def locate(cells: Cells, theta, phi) -> np.ndarray:
     return out
 
 
-def _merge(theta, phi, radius):
-    """Indices of unique points: one per cluster of points closer than ``radius`` (chord)."""
+def _merge(theta, phi, radius, hessian=None):
+    """Indices of unique points: one per cluster of points closer than ``radius`` (chord) and,
+    given their Hessians, of the same index sign: a saddle and an extremum are two roots
+    however close (a pair 2.7e-4 pixel apart was found at Nside 1024), while one root reached
+    from several seeds is found to within ~``tol``."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -272,6 +279,9 @@ def _merge(theta, phi, radius):
     if n == 0:
         return np.arange(0)
     pairs = cKDTree(hp.ang2vec(theta, phi)).query_pairs(radius, output_type="ndarray")
+    if hessian is not None and pairs.size:
+        sign = np.sign(hessian[0] * hessian[1] - hessian[2] ** 2)
+        pairs = pairs[sign[pairs[:, 0]] == sign[pairs[:, 1]]]
     if pairs.size == 0:
         return np.arange(n)
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
@@ -569,6 +579,9 @@ def _euler(hessian) -> int:
     return int(np.count_nonzero(det > 0) - np.count_nonzero(det < 0))
 
 
+#: Roots closer than this (pixels) with the same index sign are one root found twice.
+MERGE_RADIUS = 1e-4
+
 #: Offsets (pixels) of the 4 × 4 lattice of seeds in each pixel of a region whose roots
 #: disagree with its Poincaré–Hopf index (a 3 × 3 lattice left Euler 1 at Nside 256, 30′).
 LATTICE = (-0.375, -0.125, 0.125, 0.375)
@@ -639,7 +652,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
                                          max_travel=1.5 * pixsize, tol=tol, max_iter=max_iter,
                                          dedupe_nside=fine, full_iters=full_iters)
         clock("newton")
-        keep = _merge(theta, phi, 1e-3 * pixsize)
+        keep = _merge(theta, phi, MERGE_RADIUS * pixsize, h)
         theta, phi, g, h = theta[keep], phi[keep], g[:, keep], h[:, keep]
         clock("merge")
         # Check against the cells: where the roots found disagree with the Poincaré–Hopf
@@ -682,7 +695,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
             search.append(record)
             theta, phi = np.concatenate([theta, t2]), np.concatenate([phi, p2])
             g, h = np.concatenate([g, g2], axis=1), np.concatenate([h, h2], axis=1)
-            keep = _merge(theta, phi, 1e-3 * pixsize)
+            keep = _merge(theta, phi, MERGE_RADIUS * pixsize, h)
             theta, phi, g, h = theta[keep], phi[keep], g[:, keep], h[:, keep]
             clock(f"merge_{r}")
             if theta.size == record["roots"]:
@@ -726,7 +739,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
                                        full_iters=None if full_iters is None else 99)
             theta, phi = np.concatenate([theta, t2]), np.concatenate([phi, p2])
             g, h = np.concatenate([g, g2], axis=1), np.concatenate([h, h2], axis=1)
-            keep = _merge(theta, phi, 1e-3 * pixsize)
+            keep = _merge(theta, phi, MERGE_RADIUS * pixsize, h)
             theta, phi, g, h = theta[keep], phi[keep], g[:, keep], h[:, keep]
             record.update(leaves=len(leaves), pixels=int(pix.size), seeds=int(st.size), new=int(theta.size - record["roots"]))
             completion.append(record)
@@ -738,7 +751,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
                                    nside_low, wind - _region_counts(nside_low, allpix, theta, phi, sign)).size)})
         stats["completion"] = completion
         stats["windings"] = {"nside": nside_low, "per_side": per_side, "sum": int(wind.sum())}
-    keep = _merge(theta, phi, 1e-3 * pixsize)
+    keep = _merge(theta, phi, MERGE_RADIUS * pixsize, h)
     theta, phi = theta[keep], phi[keep]
     stats["seconds"] = clock.times
     log.info("refined: %d seeds -> %d exact roots (%d iterations)", stats["seeds"], theta.size, stats["iterations"])
