@@ -661,7 +661,7 @@ def _birefringence(args) -> int:
             else:
                 print(f"  note: {label} (compressed covariance) skipped: its {sub.dim} entries need more than "
                       f"{sub.dim + 2} simulations")
-    timings["fits"] = time.perf_counter() - t0
+    timings["fits"] = time.perf_counter() - t0 - timings.get("simulations", 0.0)
     fisher = {}
     for label, eb in (("Fisher TB", False), ("Fisher TB+EB", True)):
         sn = bf.cl_signal_to_noise(spec, alpha, pol_noise=noise, fwhm=fwhm, lmax=min(lmax, spec.lmax),

@@ -16,7 +16,11 @@ single minimum of |∇f|²). Refinement therefore does not start from those mini
    one-step estimates of its corner pixels, so no isolated critical point goes unseeded.
 4. Seeds are de-duplicated on a fine sub-pixel grid, then Newton-iterated on the sphere,
    with δ evaluated exactly from the a_ℓm at arbitrary points
-   (:class:`saddlestack.torus.TorusEvaluator`: one transform, then a window sum per point). Points that
+   (:class:`saddlestack.torus.TorusEvaluator`: one transform, then a window sum per point).
+5. *Checks*: the roots are counted in the cells (re-searching where they disagree with the
+   cell indices) and finally in every pixel of an Nside/64 grid against the winding of the
+   exact ∇f around it (:func:`region_indices`), which certifies N_max + N_min − N_saddle = 2
+   (``stats["completion"]``; docs/theory.md). Points that
    do not converge within ``max_travel`` pixels of their seed are dropped, and roots reached
    from several seeds are merged.
 
