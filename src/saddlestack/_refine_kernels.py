@@ -268,3 +268,12 @@ def locate_in_cells(points, candidates, corners, vec, out):
                 out[r] = c
                 break
 
+
+
+@njit(cache=True, parallel=True)
+def pair_turns(vec, gvec, out):
+    """:func:`_turn` from row k to row n + k of ``vec``/``gvec`` (2n, 3), for k < n: the turns
+    of ∇f along n independent segments (the windings of :func:`saddlestack.refine.region_indices`)."""
+    n = out.size
+    for k in prange(n):
+        out[k] = _turn(vec, gvec, k, n + k)

@@ -39,7 +39,7 @@ import healpy as hp
 import numpy as np
 
 from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_indices, classify_seeds, locate_in_cells, move_points,
-                              newton_update, tangent_gradients)
+                              newton_update, pair_turns, tangent_gradients)
 from .hessian import Derivatives, PointEvaluator
 
 __all__ = ["Roots", "Cells", "refine_points", "newton", "move", "poincare_hopf"]
@@ -388,17 +388,10 @@ class _Clock:
 
 
 def _turns(a, b, ga, gb):
-    """Vectorised :func:`saddlestack._refine_kernels._turn`: angle in (−π, π] from the
-    parallel transport of tangent vector ga along the great circle a → b to gb (about b)."""
-    axis = np.cross(a, b)
-    s = np.linalg.norm(axis, axis=-1)
-    c = np.einsum("...i,...i->...", a, b)
-    unit = axis / np.where(s > 0, s, 1.0)[..., None]
-    ad = np.einsum("...i,...i->...", unit, ga)
-    v = (ga * c[..., None] + np.cross(unit, ga) * s[..., None] + unit * (ad * (1.0 - c))[..., None])
-    v = np.where((s > 0)[..., None], v, ga)
-    cr = np.cross(v, gb)
-    return np.arctan2(np.einsum("...i,...i->...", b, cr), np.einsum("...i,...i->...", v, gb))
+    """Turn of ∇f along each segment a → b (the kernels' :func:`_turn`, one segment per row)."""
+    out = np.empty(a.shape[0])
+    pair_turns(np.ascontiguousarray(np.concatenate([a, b])), np.ascontiguousarray(np.concatenate([ga, gb])), out)
+    return out
 
 
 def _tangent(ev, vec):
@@ -521,14 +514,12 @@ def _pairs_midpoints(theta, phi, sign, radius):
 
     vec = hp.ang2vec(theta, phi)
     pairs = cKDTree(vec).query_pairs(radius, output_type="ndarray")
+    if len(pairs):
+        pairs = pairs[sign[pairs[:, 0]] == sign[pairs[:, 1]]]
     if not len(pairs):
         return np.zeros(0), np.zeros(0)
-    pairs = pairs[sign[pairs[:, 0]] == sign[pairs[:, 1]]]
-    out = []
-    for f in (0.5, 1 / 3, 2 / 3):
-        m = f * vec[pairs[:, 0]] + (1 - f) * vec[pairs[:, 1]]
-        out.append(m / np.linalg.norm(m, axis=1)[:, None])
-    return hp.vec2ang(np.concatenate(out)) if out else (np.zeros(0), np.zeros(0))
+    m = np.concatenate([f * vec[pairs[:, 0]] + (1 - f) * vec[pairs[:, 1]] for f in (0.5, 1 / 3, 2 / 3)])
+    return hp.vec2ang(m / np.linalg.norm(m, axis=1)[:, None])
 
 
 def cell_mismatch(cells: Cells, theta, phi, hessian) -> np.ndarray:
