@@ -42,7 +42,7 @@ def main():
             sel = sel[(sel.nu >= cut.get("nu_min", -np.inf)) & (sel.nu <= cut.get("nu_max", np.inf))]
             kw = dict(size=size, npix=a.npix)
             if kind != "saddle":
-                kw.update(oriented=False, orientation="random", rng=seed)
+                kw.update(orientation="random", rng=seed)
             st = ss.stack(sky, sel, **kw)
             reg = region_of(sel)
             regions = [ss.stack(sky, sel[reg == r], **kw) for r in np.unique(reg)]
