@@ -216,7 +216,7 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
         recovered; the catalogue is checked against the winding of ∇f around every pixel of
         an Nside/64 grid, which certifies N_max + N_min − N_saddle = 2 on a full sky
         (``meta["newton"]["completion"]``; docs/theory.md). ``"exhaustive"`` seeds every
-        pixel: 10–50× slower, and not complete either.
+        pixel: 10–35× slower, and not complete either.
     mask : ndarray of bool (npix,), optional
         True = usable. A point is kept only if its pixel and all its neighbours are usable.
     nu_min, nu_max : float, optional

@@ -569,6 +569,20 @@ def _pixel_seeds(nside, pix, pixsize, offsets):
     return np.concatenate(out_t), np.concatenate(out_p)
 
 
+def _with_neighbours(nside, pix):
+    """``pix`` and every pixel next to one of them (RING, sorted, unique)."""
+    nb = hp.get_all_neighbours(nside, pix).ravel()
+    return np.unique(np.concatenate([pix, nb[nb >= 0]]))
+
+
+def _add_roots(old, new, radius):
+    """Concatenate two (θ, φ, grad, hessian) sets of roots and merge the duplicates."""
+    theta, phi = np.concatenate([old[0], new[0]]), np.concatenate([old[1], new[1]])
+    g, h = np.concatenate([old[2], new[2]], axis=1), np.concatenate([old[3], new[3]], axis=1)
+    keep = _merge(theta, phi, radius, h)
+    return theta[keep], phi[keep], g[:, keep], h[:, keep]
+
+
 def _euler(hessian) -> int:
     det = hessian[0] * hessian[1] - hessian[2] ** 2
     return int(np.count_nonzero(det > 0) - np.count_nonzero(det < 0))
@@ -593,16 +607,17 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
     roots disagree with its index are searched again from their centres, and the regions
     whose net disagreement is not zero (:func:`mismatched_regions`) from a 4 × 4 lattice in
     each pixel and its neighbours, for up to ``rounds`` rounds or until
-    N_max + N_min − N_saddle = 2. What is guaranteed: every cell of non-zero index is seeded,
-    and every region where the catalogue and the indices disagree is searched densely.
-    What is measured, not guaranteed: Euler characteristic 2 and ≥ 99.9% of the exhaustive
-    search's points on the skies of ``tests/test_critical.py`` and the issue's skies
-    (docs/theory.md gives the numbers); ``stats["search"]`` records each round (roots, Euler
-    characteristic, cells and regions that disagree). A saddle–extremum pair closer than
-    ~0.3 pixel inside one cell leaves no trace in the indices and can still be missed.
+    N_max + N_min − N_saddle = 2 (``stats["search"]``). Last, the certificate: in every pixel
+    of an Nside/64 grid the roots' index sum must equal the winding of ∇f around it
+    (:func:`region_indices`); disagreements are localised on nested sub-pixels and searched
+    densely, for up to ``rounds`` rounds (``stats["completion"]``). What is guaranteed: when
+    the last round has ``regions_wrong`` 0, N_max + N_min − N_saddle = 2 exactly. What is
+    measured, not guaranteed: ≥ 99.9% of the exhaustive search's points on the issue's skies
+    (docs/theory.md); a saddle–extremum pair inside one coarse pixel leaves its winding
+    unchanged and can still be missed.
 
     ``exhaustive=True`` seeds Newton from every pixel centre and four points around it
-    (trust region 0.3 pixel, up to 30 iterations): 10–20× slower, and not complete either
+    (trust region 0.3 pixel, up to 30 iterations): 10–35× slower, and not complete either
     (Euler 3 at Nside 256, 30′, seed 3: it misses a saddle the default finds).
 
     ``evaluator="torus"`` (default) evaluates f and its derivatives at the iterates with
@@ -679,8 +694,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
             corners = cells.corners[cand]
             pix = np.unique(corners[corners >= 0])
             if r > 0:
-                nb = hp.get_all_neighbours(nside, pix).ravel()
-                pix = np.unique(np.concatenate([pix, nb[nb >= 0]]))
+                pix = _with_neighbours(nside, pix)
             st, sp = _pixel_seeds(nside, pix, pixsize, offsets)
             t2, p2, g2, h2, s2 = newton(ev, st, sp, max_step=step * pixsize, max_travel=3 * pixsize, tol=tol,
                                         max_iter=iters, dedupe_nside=fine,
@@ -688,10 +702,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
             clock(f"search_{r}")
             record.update(pixels=int(pix.size), seeds=int(st.size), converged=int(t2.size))
             search.append(record)
-            theta, phi = np.concatenate([theta, t2]), np.concatenate([phi, p2])
-            g, h = np.concatenate([g, g2], axis=1), np.concatenate([h, h2], axis=1)
-            keep = _merge(theta, phi, MERGE_RADIUS * pixsize, h)
-            theta, phi, g, h = theta[keep], phi[keep], g[:, keep], h[:, keep]
+            theta, phi, g, h = _add_roots((theta, phi, g, h), (t2, p2, g2, h2), MERGE_RADIUS * pixsize)
             clock(f"merge_{r}")
             if theta.size == record["roots"]:
                 search[-1]["new"] = 0
@@ -707,43 +718,31 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
         clock("windings")
         allpix = np.arange(wind.size)
         completion = []
-        for r in range(rounds):
+        for r in range(rounds + 1):
             sign = np.sign(h[0] * h[1] - h[2] ** 2).astype(np.int64)
             diff = wind - _region_counts(nside_low, allpix, theta, phi, sign)
             bad = _net_groups(nside_low, diff)
             record = {"round": r, "roots": int(theta.size), "euler": int(sign.sum()), "regions_wrong": int(bad.size),
                       "regions_boundary_pairs": int(np.count_nonzero(diff)) - int(bad.size)}
-            if not bad.size:
-                completion.append(record)
+            completion.append(record)
+            if not bad.size or r == rounds:
                 break
             leaves = _localise(ev, nside, nside_low, bad, theta, phi, sign)
             pix = []
             for level, p in leaves:
                 f = (nside // level) ** 2
                 pix.append(hp.nest2ring(nside, hp.ring2nest(level, p) * f + np.arange(f)))
-            pix = np.unique(np.concatenate(pix))
-            nb = hp.get_all_neighbours(nside, pix).ravel()
-            pix = np.unique(np.concatenate([pix, nb[nb >= 0]]))
+            pix = _with_neighbours(nside, np.unique(np.concatenate(pix)))
             fine_lattice = (np.arange(8) - 3.5) / 8
             st, sp = _pixel_seeds(nside, pix, pixsize, [(a, b) for a in fine_lattice for b in fine_lattice])
             inside = np.isin(hp.ang2pix(nside, theta, phi), pix)
             mt, mp = _pairs_midpoints(theta[inside], phi[inside], sign[inside], pixsize)
             st, sp = np.concatenate([st, mt]), np.concatenate([sp, mp])
-            t2, p2, g2, h2, _ = newton(ev, st, sp, max_step=0.05 * pixsize, max_travel=3 * pixsize, tol=tol,
-                                       max_iter=100, dedupe_nside=fine,
-                                       full_iters=None if full_iters is None else 99)
-            theta, phi = np.concatenate([theta, t2]), np.concatenate([phi, p2])
-            g, h = np.concatenate([g, g2], axis=1), np.concatenate([h, h2], axis=1)
-            keep = _merge(theta, phi, MERGE_RADIUS * pixsize, h)
-            theta, phi, g, h = theta[keep], phi[keep], g[:, keep], h[:, keep]
+            found = newton(ev, st, sp, max_step=0.05 * pixsize, max_travel=3 * pixsize, tol=tol, max_iter=100,
+                           dedupe_nside=fine, full_iters=None if full_iters is None else 99)[:4]
+            theta, phi, g, h = _add_roots((theta, phi, g, h), found, MERGE_RADIUS * pixsize)
             record.update(leaves=len(leaves), pixels=int(pix.size), seeds=int(st.size), new=int(theta.size - record["roots"]))
-            completion.append(record)
             clock(f"complete_{r}")
-        else:
-            sign = np.sign(h[0] * h[1] - h[2] ** 2).astype(np.int64)
-            completion.append({"round": rounds, "roots": int(theta.size), "euler": int(sign.sum()),
-                               "regions_wrong": int(_net_groups(
-                                   nside_low, wind - _region_counts(nside_low, allpix, theta, phi, sign)).size)})
         stats["completion"] = completion
         stats["windings"] = {"nside": nside_low, "per_side": per_side, "sum": int(wind.sum())}
     keep = _merge(theta, phi, MERGE_RADIUS * pixsize, h)
