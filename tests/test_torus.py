@@ -17,19 +17,39 @@ def _points(n, rng):
     return theta, phi
 
 
+def _red_alm(lmax, rng):
+    """Gaussian a_ℓm of C_ℓ = (ℓ + 10)⁻², from ``rng`` (healpy's synalm draws from numpy's
+    global state, which made this test's field, and its worst error, change from run to run)."""
+    cl = 1.0 / (np.arange(lmax + 1) + 10.0) ** 2
+    ell, m = hp.Alm.getlm(lmax)
+    alm = (rng.standard_normal(ell.size) + 1j * rng.standard_normal(ell.size)) * np.sqrt(cl[ell] / 2)
+    alm[m == 0] = alm[m == 0].real * np.sqrt(2)
+    return alm
+
+
 @pytest.mark.parametrize("lmax", [2, 40, 200])
 def test_matches_the_nonuniform_transform(lmax):
     rng = np.random.default_rng(lmax)
-    # A red spectrum (C_l ∝ l⁻²) puts the derivatives' weight at the band limit: the hard case.
-    alm = hp.synalm(1.0 / (np.arange(lmax + 1) + 10.0) ** 2, lmax=lmax)
+    # A red spectrum (C_ℓ ∝ ℓ⁻²) puts the derivatives' weight at the band limit: the hard case.
+    alm = _red_alm(lmax, rng)
     theta, phi = _points(5000, rng)
+    # and points crowding the poles, down to the hand-over to the transform (sin θ ℓ_max = 1)
+    near = np.minimum(np.exp(rng.uniform(0, np.log(300), 2000)) / max(lmax, 1), 1.0)
+    theta = np.concatenate([theta, near, np.pi - near])
+    phi = np.concatenate([phi, rng.uniform(0, 2 * np.pi, 4000)])
     v0, g0, h0 = PointEvaluator(alm, epsilon=1e-13)(theta, phi)
     v1, g1, h1 = TorusEvaluator(alm)(theta, phi)
-    # Measured (w = 16, σ = 1.5) at lmax 128: 1.4e-13, 5.5e-12 and 2.1e-10 of the maximum;
-    # the bounds leave a factor ~10 for other lmax and random fields.
+    # Measured (w = 16, σ = 1.5), relative to the maxima, over ℓ_max 200–3000: the value
+    # 1e-13; the gradient 1e-11 + 1.1e-12 / sin θ and the Hessian 1e-8 + 3e-11 / sin²θ
+    # (the 1/sin θ of the covariant derivatives amplify the window's absolute error of the
+    # φ partials near the poles). The bounds leave a factor ~3 to 10.
+    sin = np.sin(theta)
     assert np.abs(v1 - v0).max() < 1e-12 * np.abs(v0).max()
-    assert np.abs(g1 - g0).max() < 1e-10 * np.abs(g0).max()
-    assert np.abs(h1 - h0).max() < 3e-9 * np.abs(h0).max()
+    assert np.all(np.abs(g1 - g0).max(axis=0) < (1e-10 + 3e-12 / sin) * np.abs(g0).max())
+    assert np.all(np.abs(h1 - h0).max(axis=0) < (3e-8 + 1e-10 / sin ** 2) * np.abs(h0).max())
+    # away from the poles the old, tight bound
+    far = sin > 0.2
+    assert np.abs(h1 - h0)[:, far].max() < 3e-9 * np.abs(h0).max()
     ev = TorusEvaluator(alm)
     np.testing.assert_array_equal(ev.gradient(theta, phi), ev(theta, phi)[1])
     np.testing.assert_array_equal(ev.value(theta[:10], phi[:10]), ev(theta[:10], phi[:10])[0])

@@ -81,7 +81,8 @@ def move(theta, phi, d_theta, d_phi):
 
 
 def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 1e-9, max_iter: int = 6,
-           dedupe_nside: int | None = None, full_iters: int | None = None, nthreads=None):
+           dedupe_nside: int | None = None, full_iters: int | None = None, patience: int | None = None,
+           nthreads=None):
     """Newton-iterate points to zeros of ∇f on the sphere.
 
     Parameters
@@ -104,6 +105,10 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
         reuse each point's last Hessian (a chord step) and evaluate only the gradient, which
         costs about 40% of a full evaluation. Near a root H changes by O(step), so the chord
         step still converges fast once the steps are small.
+    patience : int, optional
+        Abandon a point whose |∇f| has not halved in this many iterations (``stats["stalled"]``):
+        a point cycling in a trust region, far from any root, would otherwise iterate to
+        ``max_iter``. Newton's convergence near a root halves |∇f| at every step.
 
     Returns
     -------
@@ -129,12 +134,17 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
     grad = np.zeros((2, n))
     hess = np.zeros((3, n))
     hess_at = start.copy() if full_iters is not None else None  # where each H was last evaluated
+    best = np.full(n, np.inf)  # smallest |∇f|² so far (patience)
+    improved_at = np.zeros(n, np.int64)
+    stalled = 0
     per_iter = []
+    active_per_iter = []
     iterations = 0
     for iterations in range(1, max_iter + 1):
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
+        active_per_iter.append(int(idx.size))
         if full_iters is None or iterations <= full_iters:
             _, g, h = ev(theta[idx], phi[idx], value=False)
             hess[:, idx] = h
@@ -146,6 +156,14 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
         grad[:, idx] = g
         status = np.empty(idx.size, np.int8)
         newton_update(theta, phi, idx, g, h, start, tol, max_step, max_travel, status)
+        if patience is not None:
+            g2 = g[0] ** 2 + g[1] ** 2
+            better = g2 < 0.25 * best[idx]
+            best[idx[better]] = g2[better]
+            improved_at[idx[better]] = iterations
+            stall = (status == ACTIVE) & (iterations - improved_at[idx] >= patience)
+            status[stall] = LOST
+            stalled += int(stall.sum())
         converged[idx[status == CONVERGED]] = True
         lost[idx[status == LOST]] = True
         active[idx[status != ACTIVE]] = False
@@ -165,6 +183,7 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
            if full_iters is not None else np.zeros(0))
     stats = {"iterations": iterations, "seeds": n, "lost": int(lost.sum()),
              "unconverged": int((~converged & ~lost).sum()), "converged_per_iteration": per_iter,
+             "active_per_iteration": active_per_iter, "stalled": stalled,
              "hessian_lag_max": float(lag.max()) if lag.size else 0.0,
              "n_hessian_lagged": int(np.count_nonzero(lag > 0))}
     return theta[converged], phi[converged], grad[:, converged], hess[:, converged], stats
@@ -595,6 +614,10 @@ MERGE_RADIUS = 1e-4
 #: disagree with its Poincaré–Hopf index (a 3 × 3 lattice left Euler 1 at Nside 256, 30′).
 LATTICE = (-0.375, -0.125, 0.125, 0.375)
 
+#: Iterations without |∇f| halving after which a search seed is abandoned (:func:`newton`'s
+#: ``patience``); None: never.
+SEARCH_PATIENCE = 12
+
 
 def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6, claim: float = 0.8,
                   soft_ratio: float = 0.2, soft_reach: float = 2.0, tol: float = 1e-9,
@@ -622,7 +645,8 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
 
     ``evaluator="torus"`` (default) evaluates f and its derivatives at the iterates with
     :class:`saddlestack.torus.TorusEvaluator` (one transform, then a 16 × 16 window sum per
-    point and iteration; ~1e-10 relative); ``"nufft"`` with
+    point and iteration; gradient ~1e-11, Hessian ~1e-8 relative, worse within a degree of
+    the poles: see :mod:`saddlestack.torus`); ``"nufft"`` with
     :class:`saddlestack.hessian.PointEvaluator` (``ducc0.sht.synthesis_general``: three
     transforms per iteration), whose last iteration then reuses the previous Hessian (the
     points converging in it report H from < 0.01 pixel before the root). Values, gradients
@@ -697,7 +721,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
                 pix = _with_neighbours(nside, pix)
             st, sp = _pixel_seeds(nside, pix, pixsize, offsets)
             t2, p2, g2, h2, s2 = newton(ev, st, sp, max_step=step * pixsize, max_travel=3 * pixsize, tol=tol,
-                                        max_iter=iters, dedupe_nside=fine,
+                                        max_iter=iters, dedupe_nside=fine, patience=SEARCH_PATIENCE,
                                         full_iters=None if full_iters is None else iters - 1)
             clock(f"search_{r}")
             record.update(pixels=int(pix.size), seeds=int(st.size), converged=int(t2.size))
@@ -739,7 +763,8 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
             mt, mp = _pairs_midpoints(theta[inside], phi[inside], sign[inside], pixsize)
             st, sp = np.concatenate([st, mt]), np.concatenate([sp, mp])
             found = newton(ev, st, sp, max_step=0.05 * pixsize, max_travel=3 * pixsize, tol=tol, max_iter=100,
-                           dedupe_nside=fine, full_iters=None if full_iters is None else 99)[:4]
+                           dedupe_nside=fine, patience=SEARCH_PATIENCE,
+                           full_iters=None if full_iters is None else 99)[:4]
             theta, phi, g, h = _add_roots((theta, phi, g, h), found, MERGE_RADIUS * pixsize)
             record.update(leaves=len(leaves), pixels=int(pix.size), seeds=int(st.size), new=int(theta.size - record["roots"]))
             clock(f"complete_{r}")

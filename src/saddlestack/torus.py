@@ -23,7 +23,11 @@ derivatives:
     H_θθ = f_θθ,   H_φφ = f_φφ / sin²θ + cot θ f_θ,   H_θφ = (f_θφ − cot θ f_φ) / sin θ,
 
 the same quantities as :class:`saddlestack.hessian.PointEvaluator` (which stays the reference).
-The 1/sin θ factors amplify the interpolation error only within about 10⁻³ pixel of a pole.
+The 1/sin θ factors amplify the window's (constant, absolute) error of the φ partials towards
+the poles: measured over ℓ_max 200–3000 (``tests/test_torus.py``), relative to the maxima, the
+gradient is good to 1e-11 + 1.1e-12/sin θ and the Hessian to 1e-8 + 3e-11/sin²θ. At ℓ_max 3000
+that is 2e-9 and 1e-4 one pixel (Nside 1024) from a pole, 1e-7 for the Hessian 1° away; the
+roots Newton finds depend only on the gradient.
 """
 from __future__ import annotations
 
@@ -108,8 +112,8 @@ class TorusEvaluator:
         Coefficients of the field (healpy ordering, µK).
     w : int
         Window support in grid points (even). With ``sigma`` = 1.5: w = 16 gives ~1e-13 of
-        max |f|, 5e-12 of max |∇f| and 3e-10 of max |H| on a red (C_ℓ ∝ ℓ⁻²) test field,
-        w = 14 about 40× more (``tests/test_torus.py``).
+        max |f|, 5e-12 of max |∇f| and 3e-10 of max |H| on a red (C_ℓ ∝ ℓ⁻²) test field away
+        from the poles (near them see the module docstring), w = 14 about 40× more.
     sigma : float
         Oversampling of the kept grid; memory is about 2 σ² ℓ_max² × 8 bytes (ℓ_max = 3000:
         0.33 GB at σ = 1.5, 0.59 GB at σ = 2).
@@ -197,7 +201,8 @@ class TorusEvaluator:
 
     def _polar(self, theta):
         """Points within 1/ℓ_max of a pole, where the 1/sin θ factors would amplify the
-        window's error (Hessian ~5e-7/(θ ℓ_max)² relative): these go to the transform."""
+        window's error most (Hessian ~3e-11/sin²θ relative, 3e-4 at sin θ ℓ_max = 1 and
+        ℓ_max 3000): these go to the transform."""
         polar = np.sin(theta) * self.lmax < 1.0
         if polar.any() and self._exact is None:
             from .hessian import PointEvaluator
@@ -225,7 +230,7 @@ class TorusEvaluator:
 
     def gradient(self, theta, phi, *, exact_poles: bool = True) -> np.ndarray:
         """(∂_θ f, ∂_φ f / sin θ) in µK/rad, shape (2, N). ``exact_poles=False`` skips the
-        transform near the poles (relative error there ~1e-9/(θ ℓ_max), ample for a direction)."""
+        transform near the poles (relative error ~1e-12/sin θ, ample for a direction)."""
         theta = np.asarray(theta, np.float64).ravel()
         phi = np.asarray(phi, np.float64).ravel()
         p = self.partials(theta, phi, second=False)
