@@ -67,6 +67,10 @@ class RingLayout(NamedTuple):
     trig: np.ndarray    #: int64 (nring,): offset of each ring's rows in ``cos``, ``sin``
     cos: np.ndarray     #: float64 (ntab,): cos(2πj/nphi), j < nphi, for every distinct nphi
     sin: np.ndarray     #: float64 (ntab,): sin(2πj/nphi), likewise
+    sin_theta: np.ndarray  #: float64 (nring,): sin θ of each ring
+    cos_theta: np.ndarray  #: float64 (nring,): cos θ of each ring
+    cos_phi0: np.ndarray   #: float64 (nring,): cos φ₀ of each ring
+    sin_phi0: np.ndarray   #: float64 (nring,): sin φ₀ of each ring
 
 
 @functools.lru_cache(maxsize=2)
@@ -80,11 +84,13 @@ def ring_layout(nside: int) -> RingLayout:
     offsets = np.concatenate([[0], np.cumsum(distinct)[:-1]])
     j = np.arange(int(distinct.sum())) - np.repeat(offsets, distinct)
     ang = 2.0 * np.pi * j / np.repeat(distinct, distinct)
-    return RingLayout(theta=np.ascontiguousarray(info["theta"], np.float64),
-                      phi0=np.ascontiguousarray(info["phi0"], np.float64), nphi=nphi,
+    theta = np.ascontiguousarray(info["theta"], np.float64)
+    phi0 = np.ascontiguousarray(info["phi0"], np.float64)
+    return RingLayout(theta=theta, phi0=phi0, nphi=nphi,
                       start=np.ascontiguousarray(info["ringstart"], np.int64),
                       trig=offsets[np.searchsorted(distinct, nphi)].astype(np.int64),
-                      cos=np.cos(ang), sin=np.sin(ang))
+                      cos=np.cos(ang), sin=np.sin(ang), sin_theta=np.sin(theta), cos_theta=np.cos(theta),
+                      cos_phi0=np.cos(phi0), sin_phi0=np.sin(phi0))
 
 
 def asin_ratio_coefficients(s2_max: float, tol: float = 1e-17) -> tuple:
@@ -215,8 +221,8 @@ def _slab_hull(pc, qc, rc, h, delta):
 
 
 @njit(cache=True, inline="always")
-def _ring_run(theta_r, phi0_r, nphi, phi, geom, ct0, cos_r, half):
-    """First pixel (index along the ring at θ_r, φ₀_r) and length of the run that can hold patch pixels; length 0: none.
+def _ring_run(ct_r, phi0_r, nphi, phi, geom, ct0, cos_r, half):
+    """First pixel (index along the ring at cos θ_r = ``ct_r``, φ₀_r) and length of the run that can hold patch pixels; length 0: none.
 
     The bounding disc (cos ϖ >= ``cos_r``) meets the ring in |Δφ| <= δ; the slabs
     |n·x̂|, |n·ŷ| <= half cut that down (:func:`_slab_hull`). One pixel of margin each side
@@ -229,7 +235,7 @@ def _ring_run(theta_r, phi0_r, nphi, phi, geom, ct0, cos_r, half):
     if denom < 1e-300:
         full = True
     else:
-        cmin = (cos_r - ct0 * math.cos(theta_r)) / denom
+        cmin = (cos_r - ct0 * ct_r) / denom
         if cmin <= -1.0:
             full = True
         elif cmin < 1.0:
@@ -395,7 +401,7 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
     centre_bins = (c_hi - 1 if nbin % 2 == 0 else c_hi, c_hi, nbin)
     qrow = maps[1]
     urow = maps[2]
-    ring_theta, ring_phi0, ring_nphi, ring_start, ring_trig, tc, ts = rings
+    ring_theta, ring_phi0, ring_nphi, ring_start, ring_trig, tc, ts, ring_st, ring_ct, ring_cp, ring_sp = rings
     maxn = ring_nphi.max()
     for c in prange(nchunk):
         # scratch for one ring run; rows padded off multiples of 4 KiB (avoids 4K aliasing stalls)
@@ -407,6 +413,8 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
             th0 = theta0[i]
             st0 = math.sin(th0)
             ct0 = math.cos(th0)
+            cp0 = math.cos(phi0[i])
+            sp0 = math.sin(phi0[i])
             ca = math.cos(angle[i])
             sa = math.sin(angle[i])
             centre_rot = (ca * ca - sa * sa, 2.0 * ca * sa)
@@ -416,15 +424,17 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
             r0 = np.searchsorted(ring_theta, th0 - radius - 1e-12)
             r1 = np.searchsorted(ring_theta, th0 + radius + 1e-12, side="right")
             for r in range(r0, min(r1, ring_theta.size)):
-                st = math.sin(ring_theta[r])
-                ct = math.cos(ring_theta[r])
+                st = ring_st[r]
+                ct = ring_ct[r]
                 # Δφ = φ_j − φ_point = 2πj/nphi + phase: table rows rotated by the phase
-                phase = ring_phi0[r] - phi0[i]
+                # (phase = φ₀_ring − φ_point: its cos, sin by the difference formulas)
+                cph = ring_cp[r] * cp0 + ring_sp[r] * sp0
+                sph = ring_sp[r] * cp0 - ring_cp[r] * sp0
                 # n·e_θ(p₀) = a1 cos Δφ − a2, A = −p₀·e_θ(n) = a1 − a2 cos Δφ,
                 # n·e_φ(p₀) = st sin Δφ, B = −p₀·e_φ(n) = st0 sin Δφ
-                geom = (math.cos(phase), math.sin(phase), st * ct0, ct * st0, st, st0, ca, sa)
+                geom = (cph, sph, st * ct0, ct * st0, st, st0, ca, sa)
                 nphi = ring_nphi[r]
-                jj0, count = _ring_run(ring_theta[r], ring_phi0[r], nphi, phi0[i], geom, ct0, cos_r, half)
+                jj0, count = _ring_run(ct, ring_phi0[r], nphi, phi0[i], geom, ct0, cos_r, half)
                 if count == 0:
                     continue
                 first = min(count, nphi - jj0)
