@@ -312,6 +312,44 @@ class _Timer:
         self.current = None
 
 
+class _Background:
+    """Writes off the critical path: each job runs in its own thread (file I/O and astropy's
+    encoding release the GIL for most of their time); :meth:`wait` joins them all, raising the
+    first error, and records each job's own duration in ``timings[name + "_background"]``."""
+
+    def __init__(self, timer: "_Timer"):
+        self.timer = timer
+        self.jobs: list = []
+
+    def submit(self, name: str, fn, *args) -> None:
+        import threading
+
+        box: dict = {}
+
+        def work():
+            t0 = time.perf_counter()
+            try:
+                fn(*args)
+            except BaseException as exc:  # re-raised by wait()
+                box["error"] = exc
+            box["seconds"] = time.perf_counter() - t0
+
+        thread = threading.Thread(target=work, name=f"saddlestack-{name}", daemon=False)
+        thread.start()
+        self.jobs.append((name, thread, box))
+
+    def wait(self) -> None:
+        jobs, self.jobs = self.jobs, []
+        error = None
+        for name, thread, box in jobs:
+            with self.timer(name):  # the time the run waits for it
+                thread.join()
+            self.timer.timings[f"{name}_background"] = box.get("seconds", 0.0)
+            error = error or box.get("error")
+        if error is not None:
+            raise error
+
+
 class _RunFolder:
     """The output folder of one run, made only after the configuration was validated.
 
@@ -344,7 +382,7 @@ class _RunFolder:
             tmp.write_text(text + "\n")
 
 
-def _get_sky(config: RunConfig, out: Path, timer: _Timer):
+def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Background | None = None):
     """The sky (with a_ℓm: stored, or from :func:`saddlestack.sims.analyse`), the spectra for
     the theory (a file's: the fiducial spectra of its mode, rotated by its birefringence angle)
     and a provenance dict (the analysis record, a unit warning)."""
@@ -360,8 +398,11 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer):
         with timer("simulate"):
             sky = simulate_sky(spec, config.nside, fwhm=config.fwhm, rng=config.seed, lmax=lmax, alpha=config.alpha,
                                pol_noise=config.pol_noise)
-        with timer("write_sky"):
-            write_sky(sky, out / "sky.fits")
+        if background is None:
+            with timer("write_sky"):
+                write_sky(sky, out / "sky.fits")
+        else:  # the seed reproduces the sky: the later steps need not wait for its file
+            background.submit("write_sky", write_sky, sky, out / "sky.fits")
         return sky, (spec.rotated(config.alpha) if config.alpha else spec), provenance
     lmax, _ = config.band_limit()
     if config.map is not None:
@@ -528,15 +569,20 @@ def run_pipeline(config: RunConfig) -> dict:
     folder = _RunFolder(config.out)
     out = folder.open()
     timer = _Timer()
+    background = _Background(timer)
     try:
-        summary = _run_steps(config, out, timer)
+        summary = _run_steps(config, out, timer, background)
         with timer("report"):
             from .report import write_run_report
 
             write_run_report(summary, out)
     except BaseException as exc:
         exc.step = timer.current
-        folder.fail(timer.current, exc)
+        try:  # let a background write finish (atomically) before the folder is marked
+            background.wait()
+        except BaseException:
+            pass
+        folder.fail(exc.step, exc)
         raise
     summary["outputs"] = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
     with atomic_path(out / "summary.json") as tmp:  # again, now listing every output (itself included)
@@ -544,7 +590,7 @@ def run_pipeline(config: RunConfig) -> dict:
     return summary
 
 
-def _run_steps(config: RunConfig, out: Path, timer: _Timer) -> dict:
+def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Background | None = None) -> dict:
     from .critical import find_critical_points
     from .hessian import derivatives
     from .plots import plot_stack
@@ -552,7 +598,7 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer) -> dict:
     from .theory import SPOT_THRESHOLDS
     from .theory.compare import region_of
 
-    sky, spec, provenance = _get_sky(config, out, timer)
+    sky, spec, provenance = _get_sky(config, out, timer, background)
     lmax, lmax_why = config.band_limit()
     if config.field == "E" and not sky.has_polarization:
         raise InputError("field='E' needs a sky with polarisation")
@@ -616,6 +662,8 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer) -> dict:
         summary_sky = sky_summary(sky)
         theory, theory_figures = _theory(config, sky, summary_sky["rms_uK"], spec, stacks, regions, out)
     figures += theory_figures
+    if background is not None:
+        background.wait()  # the sky file, written while the steps above ran
 
     config_dict = {k: v for k, v in asdict(config).items() if k != "sky_info"}
     summary = {
