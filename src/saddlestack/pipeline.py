@@ -479,20 +479,20 @@ def _completeness(points, usable) -> str | None:
             "and their profile chi2/dof above 1 measures that, not the model")
 
 
-def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, regions: dict, out: Path) -> tuple[dict, list]:
+def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, regions: dict, out: Path, jobs) -> dict:
     """Model stacks, their χ² (compressed profiles, jackknife covariance; and the images with
     the diagonal σ²/hits), the Q m = 0 profile and the Fourier–Bessel spectra.
 
     The model is :func:`saddlestack.theory.compare_stack` of each stack of exact critical points;
     the neighbour-method hot/cold spots (paper App. A) are not the critical points the theory
-    describes and are not compared. ``rms`` is the sky's map rms (µK).
+    describes and are not compared. ``rms`` is the sky's map rms (µK). The figures go to
+    ``jobs`` (:class:`saddlestack._figures.FigureJobs`).
     """
     from . import fourier_bessel as fb
-    from .plots import plot_fb_power, plot_profiles, plot_stack_comparison
     from .theory import SPOT_THRESHOLDS, compare_stack
     from .theory.compare import compare_profiles
 
-    results, figures = {}, []
+    results = {}
     for kind, st in stacks.items():
         if kind.endswith("-neighbour"):
             results[kind] = {"not_compared": "neighbour-method extrema (pixels above/below their 8 neighbours) are "
@@ -510,17 +510,16 @@ def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, regions:
             results[kind]["profiles"] = prof.as_dict()
         except InputError as exc:  # too few regions with points (a small unmasked patch)
             results[kind]["profiles"] = {"not_compared": str(exc)}
-        figures.append(plot_stack_comparison(st, model, out / f"stack-{kind}-model.png",
-                                             fields=[f for f in (config.field, "Qr", "Ur") if f in st.fields]).name)
+        jobs.submit("plot_stack_comparison", st, model, out / f"stack-{kind}-model.png",
+                    fields=[f for f in (config.field, "Qr", "Ur") if f in st.fields])
         if kind != "saddle":
             continue
         half = 0.5 * st.size
         if "Q" in st.fields:  # paper Figure 5: the m = 0 part of Q on saddles
             r, q0 = fb.radial_profile(st["Q"], st.x, st.y, 20)
             _, q0_model = fb.radial_profile(model["Q"], st.x, st.y, 20)
-            figures.append(plot_profiles(r, {"stack": q0, "theory": q0_model},
-                                         out / "profile-saddle-Q-m0.png",
-                                         ylabel="Q, m = 0 [µK]", title=f"Q m = 0 profile, {st.n_points} saddles").name)
+            jobs.submit("plot_profiles", r, {"stack": q0, "theory": q0_model}, out / "profile-saddle-Q-m0.png",
+                        ylabel="Q, m = 0 [µK]", title=f"Q m = 0 profile, {st.n_points} saddles")
             results[kind]["Q_m0_profile"] = {"r_deg": np.degrees(r).tolist(), "stack_uK": q0.tolist(),
                                              "theory_uK": q0_model.tolist()}
         spectra = {}  # paper Figure 3: <|P_nm|^2>_n against m
@@ -535,8 +534,8 @@ def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, regions:
             spectra[label] = (coef.m, power)
             results[kind].setdefault("fb_power_by_m", {})[label] = dict(zip(map(int, coef.m), map(float, power)))
         if spectra:
-            figures.append(plot_fb_power(spectra, out / "fb-power-saddle.png").name)
-    return results, figures
+            jobs.submit("plot_fb_power", spectra, out / "fb-power-saddle.png", n_points=st.n_points)
+    return results
 
 
 def _readable(summary: dict) -> dict:
@@ -566,12 +565,17 @@ def run_pipeline(config: RunConfig) -> dict:
     names the step and the error, and the exception propagates (its ``step`` attribute
     names the step).
     """
+    from ._figures import FigureJobs
+    from .threads import n_threads
+
     folder = _RunFolder(config.out)
     out = folder.open()
     timer = _Timer()
     background = _Background(timer)
+    # figures in worker processes, started now: they import matplotlib while the steps run
+    jobs = FigureJobs(2 if n_threads() >= 2 else 1)
     try:
-        summary = _run_steps(config, out, timer, background)
+        summary = _run_steps(config, out, timer, background, jobs)
         with timer("report"):
             from .report import write_run_report
 
@@ -584,16 +588,17 @@ def run_pipeline(config: RunConfig) -> dict:
             pass
         folder.fail(exc.step, exc)
         raise
+    finally:
+        jobs.close()
     summary["outputs"] = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
     with atomic_path(out / "summary.json") as tmp:  # again, now listing every output (itself included)
         tmp.write_text(json.dumps(summary, indent=2, default=str, allow_nan=False))
     return summary
 
 
-def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Background | None = None) -> dict:
+def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Background, jobs) -> dict:
     from .critical import find_critical_points
     from .hessian import derivatives
-    from .plots import plot_stack
     from .stacking import combine, stack
     from .theory import SPOT_THRESHOLDS
     from .theory.compare import region_of
@@ -648,20 +653,19 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
                                    **(dict(kw, rng=np.random.default_rng((config.seed, int(r)))) if "rng" in kw else kw))
                              for r in np.unique(reg)]  # random orientations: one stream per region
             stacks[kind] = combine(regions[kind], meta={"n_input": len(pts)}) if regions[kind] else stack(sky, pts, **common, **kw)
-    figures = []
     with timer("write_stacks_and_figures"):
         for kind, st in stacks.items():
             st.save(out / f"stack-{kind}.fits")
             label = {"saddle": "saddles (oriented)", "max": "maxima, ν > 0 (un-oriented)",
                      "min": "minima, ν < 0 (un-oriented)", "max-neighbour": "hot spots (neighbour method), ν > 0",
                      "min-neighbour": "cold spots (neighbour method), ν < 0"}[kind]
-            figures.append(plot_stack(st, out / f"stack-{kind}.png",
-                                      title=f"{config.field} {label}: {st.n_points} points").name)
+            jobs.submit("plot_stack", st, out / f"stack-{kind}.png", title=f"{config.field} {label}: {st.n_points} points")
 
     with timer("theory"):
         summary_sky = sky_summary(sky)
-        theory, theory_figures = _theory(config, sky, summary_sky["rms_uK"], spec, stacks, regions, out)
-    figures += theory_figures
+        theory = _theory(config, sky, summary_sky["rms_uK"], spec, stacks, regions, out, jobs)
+    with timer("figures"):  # the wait for the worker processes
+        figures = jobs.names()
     if background is not None:
         background.wait()  # the sky file, written while the steps above ran
 

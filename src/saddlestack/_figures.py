@@ -1,0 +1,66 @@
+"""Figures rendered off the main process: a run's PNGs in parallel with its other work.
+
+matplotlib spends most of a figure in Python (text layout for the constrained layout, ticks),
+so threads would serialise on the GIL; worker processes do not. :class:`FigureJobs` sends each
+``plots`` call (its arguments are small: 80 × 80 images and their metadata) to a pool of
+``spawn`` workers, started early so that they have imported matplotlib by the time the first
+figure is ready, and gives back the written paths in submission order. With one worker it
+draws in this process, as before.
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import os
+from pathlib import Path
+
+__all__ = ["FigureJobs"]
+
+
+def _init() -> None:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    from . import plots  # noqa: F401  (imports matplotlib once, before the first job)
+
+
+def _draw(name: str, args: tuple, kwargs: dict) -> Path:
+    from . import plots
+
+    return getattr(plots, name)(*args, **kwargs)
+
+
+class FigureJobs:
+    """Queue of ``saddlestack.plots`` calls that write a file (``path`` given).
+
+    Parameters
+    ----------
+    workers : int
+        Worker processes (0 or 1: draw in this process at :meth:`submit`).
+    """
+
+    def __init__(self, workers: int):
+        self.pool = None
+        self.jobs: list = []
+        if workers > 1:
+            import multiprocessing
+
+            self.pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                               initializer=_init)
+            self.pool.submit(_init)  # start the workers now
+
+    def submit(self, name: str, *args, **kwargs) -> None:
+        """``plots.<name>(*args, **kwargs)``, which must write and return a path."""
+        if self.pool is None:
+            self.jobs.append(_draw(name, args, kwargs))
+        else:
+            self.jobs.append(self.pool.submit(_draw, name, args, kwargs))
+
+    def names(self) -> list[str]:
+        """File names of every figure submitted so far, in order (waits for them; a failed
+        figure raises its error here)."""
+        out = [(j.result() if isinstance(j, cf.Future) else j).name for j in self.jobs]
+        self.jobs = []
+        return out
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
