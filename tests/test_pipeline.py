@@ -189,3 +189,64 @@ def test_jackknife_covariance_matches_delete_one_stacks(scalar_spectra):
     # the same sums in another order: 1e-9 of the largest variance
     np.testing.assert_allclose(comp.covariance, cov, rtol=0, atol=1e-9 * np.abs(cov).max())
     assert comp.n_regions == k
+
+
+def test_simulated_covariance_of_the_profiles(scalar_spectra, tmp_path):
+    """``covariance_sims``: the profiles' covariance is the sample covariance of the same data
+    vector on simulated skies stacked the same way (stacked again here, independently of the
+    ensemble runner), and a second run reuses the simulations."""
+    from saddlestack import ensemble
+    from saddlestack.pipeline import RunConfig, run_pipeline
+
+    kw = dict(nside=32, fwhm=np.radians(3.0), lmax=64, size=np.radians(20), npix=16, nbins=4, seed=5)
+    config = RunConfig(out=str(tmp_path / "run"), covariance_sims=8, **kw)
+    summary = run_pipeline(config)
+    prof = summary["theory"]["saddle"]["profiles"]
+    assert prof["n_sims"] == 8 and "simulated" in prof["covariance"]
+    assert "n_regions" in summary["theory"]["saddle"]["profiles_jackknife"]
+    # the simulations' saddle profiles, by hand: each seed's sky, refined saddles, one stack
+    rows = []
+    spec = ss.camb_spectra("scalar", lmax=64)  # the simulations' own (CAMB's lensed C_ℓ move ~1e-3 with lmax)
+    for seed in ensemble.spawn_seeds(5, 8):
+        sky_seed = np.random.SeedSequence(seed.entropy, spawn_key=tuple(seed.spawn_key) + (0,))  # its first child
+        sky = ss.simulate_sky(spec, 32, fwhm=np.radians(3.0), rng=np.random.default_rng(sky_seed), lmax=64)
+        pts = ss.find_critical_points(sky, refine=True).select("saddle")
+        st = ss.stack(sky, pts, size=np.radians(20), npix=16)
+        rows.append(np.concatenate(list(stack_profiles(st.images, st.x, st.y, kind="saddle", nbins=4).values())))
+    cov = np.cov(np.array(rows), rowvar=False)
+    data = summary["theory"]["saddle"]["profiles"]
+    name = "T_m2c"
+    i = list(data["data_uK"]).index(name)
+    sl = slice(4 * i, 4 * i + 4)
+    r = np.array(data["data_uK"][name]) - np.array(data["model_uK"][name])
+    chi2 = (8 - 4 - 2) / (8 - 1) * r @ np.linalg.solve(cov[sl, sl], r)
+    # the same numbers through another route: 1e-8 relative
+    assert data["profiles"][name]["chi2"] == pytest.approx(chi2, rel=1e-8)
+    again = run_pipeline(RunConfig(out=str(tmp_path / "run"), covariance_sims=8, **kw))
+    assert again["provenance"]["covariance_sims"]["reused"] == 8
+    with pytest.raises(ss.InputError, match="covariance_sims"):
+        RunConfig(out=str(tmp_path / "x"), covariance_sims=6, **kw)  # 4 bins need more than 6
+
+
+def test_hartlap_corrected_chi2_has_mean_dof():
+    """With the Hartlap factor, the χ² of a vector drawn independently of N simulations has
+    expectation p: 2000 trials, N = 20, p = 6 (the factor alone moves the mean by 40%)."""
+    from saddlestack.theory.compare import _compare_with
+
+    rng = np.random.default_rng(3)
+    p, n, trials = 6, 20, 2000
+    a = rng.normal(size=(p, p))
+    true = a @ a.T + p * np.eye(p)
+    chol = np.linalg.cholesky(true)
+
+    class _St:
+        size = 0.1
+
+    chi2 = []
+    for _ in range(trials):
+        sims = rng.normal(size=(n, p)) @ chol.T
+        d = rng.normal(size=p) @ chol.T
+        res = _compare_with({"x": d}, {"x": np.zeros(p)}, (np.cov(sims, rowvar=False), n), _St, p, {})
+        chi2.append(res.chi2["x"])
+    # E = p; the scatter of the mean over 2000 trials is ~ sqrt(2p)·1.5/√2000 ≈ 0.12
+    assert abs(np.mean(chi2) - p) < 0.4

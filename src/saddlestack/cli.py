@@ -33,7 +33,8 @@ OPTIONS = {"fwhm": ("--fwhm-arcmin", ARCMIN, "arcmin"), "alpha": ("--alpha-deg",
            "native_fwhm": ("--native-fwhm-arcmin", ARCMIN, "arcmin"), "map_fwhm": ("--fwhm-arcmin", ARCMIN, "arcmin"),
            "mask_margin": ("--mask-margin-arcmin", ARCMIN, "arcmin"),
            "min_patch_usable": ("--min-patch-usable", 1.0, ""), "nbins": ("--nbins", 1.0, ""),
-           "mode": ("--mode", 1.0, ""), "field": ("--field", 1.0, "")}
+           "mode": ("--mode", 1.0, ""), "field": ("--field", 1.0, ""),
+           "covariance_sims": ("--covariance-sims", 1.0, ""), "workers": ("--local-workers", 1.0, "")}
 #: Options of ``run`` that describe a simulation (refused together with --sky or --map; with --map,
 #: --fwhm-arcmin is the beam to re-smooth to).
 SIMULATION_OPTIONS = {"mode": "--mode", "nside": "--nside", "fwhm_arcmin": "--fwhm-arcmin", "seed": "--seed",
@@ -154,6 +155,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--npix", type=int, default=80, help="stack bins per side")
     run.add_argument("--nbins", type=int, default=None,
                      help="radial bins of the profiles compared with theory (default min(8, npix/2))")
+    run.add_argument("--covariance-sims", type=int, default=None, metavar="N",
+                     help="compare the profiles with theory through their covariance over N simulated skies of "
+                          "the same settings (written to OUT/sims, resumable) instead of the jackknife")
+    run.add_argument("--local-workers", type=int, default=0, metavar="K",
+                     help="with --covariance-sims: simulate in K worker processes (default: in this process)")
 
     ens = command("ensemble", help="an ensemble of simulated skies: mean stacks, covariance (serial, processes or Dask)")
     ens.add_argument("--nsims", type=int, default=200, help="simulations (indices 0..nsims-1)")
@@ -357,7 +363,7 @@ def _run(args) -> int:
                       native_fwhm=PLANCK_NATIVE_FWHM if args.native_fwhm_arcmin is None else args.native_fwhm_arcmin / ARCMIN,
                       map_fwhm=given("fwhm_arcmin", None, ARCMIN) if is_map else None,
                       mask_margin=given("mask_margin_arcmin", None, ARCMIN), min_patch_usable=args.min_patch_usable,
-                      nbins=args.nbins)
+                      nbins=args.nbins, covariance_sims=args.covariance_sims, workers=args.local_workers)
     summary = run_pipeline(config)
     sky, pts, band = summary["sky"], summary["points"], summary["band_limit"]
     print(f"saddlestack run -> {config.out}/")
@@ -398,8 +404,11 @@ def _run(args) -> int:
                             and name != "joint" else ""))
         print(f"  profiles/theory on {kind} ({res['images_diagonal']['model']} sky), χ²/dof ± its scatter: "
               + ", ".join(parts))
-    print("  (χ² of the compressed profiles, covariance from a jackknife over sky regions: it knows the bins are "
-          "correlated; summary.json also has the per-bin image χ² with the diagonal σ²/hits, which does not)")
+    sims = summary["provenance"].get("covariance_sims")
+    how = (f"covariance over {sims['n_sims']} simulated skies (OUT/sims; the jackknife's are in summary.json)"
+           if sims else "covariance from a jackknife over sky regions")
+    print(f"  (χ² of the compressed profiles, {how}: it knows the bins are correlated; summary.json also has "
+          "the per-bin image χ² with the diagonal σ²/hits, which does not)")
     print("  timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in summary["timings_s"].items()))
     print("  outputs: " + ", ".join(summary["outputs"]))
     return 0

@@ -96,6 +96,20 @@ def profile_reduction(task: "StackTask", sky, stacks: dict) -> dict:
     return out
 
 
+def run_profile_reduction(task: "StackTask", sky, stacks: dict) -> dict:
+    """The data vector of ``saddlestack run``'s profile χ² (µK): for every stack,
+    :func:`saddlestack.theory.compare.stack_profiles` with ``task.nbins`` bins, under keys
+    ``profile/<kind>/<name>`` in the order that function returns. With ``spots=True`` in the
+    task these are the run's own selections, so their covariance is that of the run's profiles."""
+    from .theory.compare import stack_profiles
+
+    out = {}
+    for kind, st in stacks.items():
+        for name, v in stack_profiles(st.images, st.x, st.y, kind=kind, point_field="T", nbins=task.nbins).items():
+            out[f"profile/{kind}/{name}"] = v
+    return out
+
+
 def alpha_reduction(task: "StackTask", sky, stacks: dict) -> dict:
     """α̂ (radians) of every stack: the place where :mod:`saddlestack.birefringence` plugs in.
 
@@ -130,7 +144,8 @@ def _birefringence():
 #: ``f(task, sky, stacks: dict kind -> Stack) -> dict key -> array`` (module-level functions,
 #: so that workers can import them). Keys starting with ``profile/`` form the data vector,
 #: ``alpha/<kind>/mean`` and ``alpha/<kind>/std`` the α̂ distribution; every key is averaged.
-REDUCTIONS: dict[str, Callable] = {"profiles": profile_reduction, "alpha": alpha_reduction}
+REDUCTIONS: dict[str, Callable] = {"profiles": profile_reduction, "alpha": alpha_reduction,
+                                   "run_profiles": run_profile_reduction}
 
 
 # -- the task ------------------------------------------------------------------------------------
@@ -168,6 +183,10 @@ class StackTask:
         Radial bins of the compressed profiles.
     reductions : tuple
         Names in :data:`REDUCTIONS` or picklable callables (see there).
+    spots : bool
+        Stack only the maxima above and minima below the thresholds of
+        :data:`saddlestack.theory.SPOT_THRESHOLDS` (ν > 0, ν < 0), as ``saddlestack run`` does;
+        False (default) stacks them all.
     """
 
     mode: str = "scalar"
@@ -183,6 +202,7 @@ class StackTask:
     refine: bool = True
     nbins: int = 15
     reductions: tuple = ("profiles",)
+    spots: bool = False
 
     def __post_init__(self):
         from .errors import check_choice
@@ -214,7 +234,8 @@ class StackTask:
         for name, value in (("nside", nside), ("fwhm", float(self.fwhm)), ("alpha", float(self.alpha)),
                             ("pol_noise", float(self.pol_noise)), ("lmax", lmax), ("kinds", kinds),
                             ("fields", fields), ("size", float(self.size)), ("npix", int(self.npix)),
-                            ("refine", bool(self.refine)), ("nbins", int(self.nbins)), ("reductions", reductions)):
+                            ("refine", bool(self.refine)), ("nbins", int(self.nbins)), ("reductions", reductions),
+                            ("spots", bool(self.spots))):
             object.__setattr__(self, name, value)
 
     def params(self) -> dict:
@@ -249,7 +270,13 @@ class StackTask:
             kw = {}
             if kind != "saddle":
                 kw = dict(orientation="random", rng=np.random.default_rng(_child(orient_seed, k)))
-            stacks[kind] = stack(sky, points.select(kind), size=self.size, npix=self.npix, fields=self.fields, **kw)
+            pts = points.select(kind)
+            if self.spots and kind != "saddle":
+                from .theory import SPOT_THRESHOLDS
+
+                cut = SPOT_THRESHOLDS[kind]
+                pts = pts[(pts.nu >= cut.get("nu_min", -np.inf)) & (pts.nu <= cut.get("nu_max", np.inf))]
+            stacks[kind] = stack(sky, pts, size=self.size, npix=self.npix, fields=self.fields, **kw)
         return sky, stacks
 
     def __call__(self, seed) -> dict[str, np.ndarray]:

@@ -60,6 +60,8 @@ LIMITS = {
     "mask_margin": (0.0, math.radians(5.0)),
     "min_patch_usable": (0.0, 1.0),
     "nbins": (3, 40),
+    "covariance_sims": (4, 100000),
+    "workers": (0, 256),
 }
 UNITS = ("K_CMB", "mK_CMB", "uK_CMB")
 WHAT = {"nside": "the HEALPix Nside", "fwhm": "the beam FWHM", "alpha": "the birefringence angle",
@@ -68,7 +70,9 @@ WHAT = {"nside": "the HEALPix Nside", "fwhm": "the beam FWHM", "alpha": "the bir
         "mode": "the mode", "field": "the field", "map": "the map file", "mask": "the mask file",
         "unit": "the map unit", "native_fwhm": "the native beam FWHM of the map",
         "map_fwhm": "the target beam FWHM", "mask_margin": "the mask margin",
-        "min_patch_usable": "the usable fraction of a patch", "nbins": "the radial bins of the profiles"}
+        "min_patch_usable": "the usable fraction of a patch", "nbins": "the radial bins of the profiles",
+        "covariance_sims": "the simulations for the profiles' covariance",
+        "workers": "the worker processes for the simulations"}
 #: A patch must span at least this many map pixels (healpy.nside2resol) per side.
 MIN_PATCH_PIXELS = 4
 
@@ -193,6 +197,8 @@ class RunConfig:
     mask_margin: float | None = None
     min_patch_usable: float | None = None
     nbins: int | None = None
+    covariance_sims: int | None = None
+    workers: int = 0
     sky_info: SkyFileInfo | MapFileInfo | None = dataclasses.field(default=None, init=False, repr=False,
                                                                    compare=False)
 
@@ -206,6 +212,13 @@ class RunConfig:
                 _in_range(name, getattr(self, name), *LIMITS[name])
         if self.nbins is not None:
             _in_range("nbins", self.nbins, *LIMITS["nbins"], integer=True)
+        _in_range("workers", self.workers, *LIMITS["workers"], integer=True)
+        if self.covariance_sims is not None:
+            _in_range("covariance_sims", self.covariance_sims, *LIMITS["covariance_sims"], integer=True)
+            if self.sky is not None or self.map is not None or self.field != "T":
+                raise ConfigError("covariance_sims", self.covariance_sims,
+                                  message="simulated covariances are made for the simulated sky of T critical "
+                                          "points only (not yet for a sky file, a map or field E)")
         if self.map is None:
             for name, default in (("unit", None), ("map_fwhm", None), ("native_fwhm", PLANCK_NATIVE_FWHM)):
                 if getattr(self, name) != default:
@@ -244,12 +257,21 @@ class RunConfig:
         check_patch(self.patch_size, self.npix, nside)
         if self.nbins is not None and self.nbins > self.npix // 2:
             raise ConfigError("nbins", self.nbins, hi=self.npix // 2, why=f" (half the {self.npix} bins per side)")
+        if self.covariance_sims is not None and self.covariance_sims < self.profile_bins + 3:
+            raise ConfigError("covariance_sims", self.covariance_sims, lo=self.profile_bins + 3,
+                              why=f" (a covariance of {self.profile_bins}-bin profiles needs more than "
+                                  f"{self.profile_bins + 2} simulations)")
         out = Path(self.out)
         if out.exists() and not out.is_dir():
             raise ConfigError("out", self.out, message="exists and is not a folder")
         parent = next(p for p in (out, *out.parents) if p.exists()) if not out.exists() else out
         if not os.access(parent, os.W_OK):
             raise ConfigError("out", self.out, message=f"cannot be written ({parent} is read-only)")
+
+    @property
+    def profile_bins(self) -> int:
+        """Radial bins of the compared profiles: ``nbins``, or min(8, npix/2)."""
+        return self.nbins if self.nbins is not None else min(8, self.npix // 2)
 
     @property
     def patch_size(self) -> float:
@@ -479,14 +501,17 @@ def _completeness(points, usable) -> str | None:
             "and their profile chi2/dof above 1 measures that, not the model")
 
 
-def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, regions: dict, out: Path, jobs) -> dict:
+def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, regions: dict, out: Path, jobs,
+            simulated: dict | None = None) -> dict:
     """Model stacks, their χ² (compressed profiles, jackknife covariance; and the images with
     the diagonal σ²/hits), the Q m = 0 profile and the Fourier–Bessel spectra.
 
     The model is :func:`saddlestack.theory.compare_stack` of each stack of exact critical points;
     the neighbour-method hot/cold spots (paper App. A) are not the critical points the theory
     describes and are not compared. ``rms`` is the sky's map rms (µK). The figures go to
-    ``jobs`` (:class:`saddlestack._figures.FigureJobs`).
+    ``jobs`` (:class:`saddlestack._figures.FigureJobs`). ``simulated`` (kind -> (N, D) profile
+    vectors of simulated skies, :func:`_simulated_profiles`) replaces the jackknife covariance
+    of the profiles; the jackknife result is then kept as ``profiles_jackknife``.
     """
     from . import fourier_bessel as fb
     from .theory import SPOT_THRESHOLDS, compare_stack
@@ -505,8 +530,11 @@ def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, regions:
         model = analysis.model
         results[kind] = {"images_diagonal": analysis.as_dict()}
         try:
-            nbins = config.nbins if config.nbins is not None else min(8, config.npix // 2)
+            nbins = config.profile_bins
             prof = compare_profiles(st, model, regions[kind], nbins=nbins)
+            if simulated is not None and kind in simulated:
+                results[kind]["profiles_jackknife"] = prof.as_dict()
+                prof = compare_profiles(st, model, None, nbins=nbins, simulated=simulated[kind])
             results[kind]["profiles"] = prof.as_dict()
         except InputError as exc:  # too few regions with points (a small unmasked patch)
             results[kind]["profiles"] = {"not_compared": str(exc)}
@@ -536,6 +564,29 @@ def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, regions:
         if spectra:
             jobs.submit("plot_fb_power", spectra, out / "fb-power-saddle.png", n_points=st.n_points)
     return results
+
+
+def _simulated_profiles(config: RunConfig, fields) -> tuple[dict, dict]:
+    """The run's profile data vectors on ``config.covariance_sims`` simulated skies of its own
+    settings (saddles, and maxima ν > 0 and minima ν < 0 as stacked here), through the
+    ensemble runner in ``OUT/sims`` (resumable; ``config.workers`` processes). Returns
+    kind -> (N, D) arrays and a provenance dict."""
+    from . import ensemble
+
+    lmax, _ = config.band_limit()
+    task = ensemble.StackTask(mode=config.mode, nside=config.nside, fwhm=config.fwhm, alpha=config.alpha,
+                              pol_noise=config.pol_noise, lmax=lmax, kinds=("saddle", "max", "min"),
+                              fields=tuple(fields), size=config.patch_size, npix=config.npix, refine=config.refine,
+                              nbins=config.profile_bins, reductions=("run_profiles",), spots=True)
+    folder = Path(config.out) / "sims"
+    seeds = ensemble.spawn_seeds(config.seed, config.covariance_sims)
+    result = ensemble.run(task, seeds, executor=config.workers or None, out_dir=folder, progress=config.progress)
+    vectors = {kind: ensemble.collect(folder, config.covariance_sims, prefix=f"profile/{kind}/")
+               for kind in task.kinds}
+    info = {"n_sims": config.covariance_sims, "folder": "sims", "root_seed": config.seed,
+            "computed": len(result.meta.get("computed", [])), "reused": len(result.meta.get("reused", [])),
+            "what": "the same settings as this run's sky, other seeds (SeedSequence(seed).spawn(n))"}
+    return vectors, info
 
 
 def _readable(summary: dict) -> dict:
@@ -661,9 +712,14 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
                      "min-neighbour": "cold spots (neighbour method), ν < 0"}[kind]
             jobs.submit("plot_stack", st, out / f"stack-{kind}.png", title=f"{config.field} {label}: {st.n_points} points")
 
+    simulated = None
+    if config.covariance_sims:
+        with timer("covariance_sims"):
+            simulated, sims_info = _simulated_profiles(config, fields)
+        provenance["covariance_sims"] = sims_info
     with timer("theory"):
         summary_sky = sky_summary(sky)
-        theory = _theory(config, sky, summary_sky["rms_uK"], spec, stacks, regions, out, jobs)
+        theory = _theory(config, sky, summary_sky["rms_uK"], spec, stacks, regions, out, jobs, simulated)
     with timer("figures"):  # the wait for the worker processes
         figures = jobs.names()
     if background is not None:

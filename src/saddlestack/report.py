@@ -226,8 +226,8 @@ def _fit_row(kind, model, name, r, covariance):
 
 
 def _theory_rows(theory: dict) -> list:
-    """One row per compared quantity: the radial profiles of the azimuthal modes (jackknife
-    covariance) first, then the images with the diagonal covariance; stacks that are not
+    """One row per compared quantity: the radial profiles of the azimuthal modes (simulated
+    covariance when the run made one, and the jackknife) first, then the images with the diagonal covariance; stacks that are not
     compared (neighbour-method spots) say why."""
     rows = []
     for kind, res in theory.items():
@@ -236,10 +236,13 @@ def _theory_rows(theory: dict) -> list:
             continue
         images = res.get("images_diagonal", {})
         model = images.get("model", res.get("model", ""))
-        prof = res.get("profiles", {})
-        for name, r in prof.get("profiles", {}).items():
-            if isinstance(r, dict) and "amplitude" in r:
-                rows.append(_fit_row(kind, model, name, r, f"jackknife ({prof.get('n_regions', '?')} regions)"))
+        for key in ("profiles", "profiles_jackknife"):
+            prof = res.get(key, {})
+            how = (f"{prof['n_sims']} simulations" if "n_sims" in prof
+                   else f"jackknife ({prof.get('n_regions', '?')} regions)")
+            for name, r in prof.get("profiles", {}).items():
+                if isinstance(r, dict) and "amplitude" in r:
+                    rows.append(_fit_row(kind, model, name, r, how))
         for name, r in images.items():
             if isinstance(r, dict) and "amplitude" in r:
                 rows.append(_fit_row(kind, model, name, r, "diagonal σ²/hits"))

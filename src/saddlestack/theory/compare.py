@@ -426,7 +426,8 @@ def stack_profiles(images, x, y, *, kind: str, point_field: str = "T", nbins: in
 
 @dataclass(frozen=True)
 class ProfileComparison:
-    """χ² of a stack's compressed profiles against its model, with a jackknife covariance.
+    """χ² of a stack's compressed profiles against its model, with a jackknife covariance or
+    one from simulations (``meta["covariance"]``).
 
     Attributes
     ----------
@@ -435,12 +436,12 @@ class ProfileComparison:
     data, model : dict name -> ndarray (nbins,)
         Profiles of the stack and the model (µK).
     chi2, dof, p_value, amplitude, amplitude_error : dict name -> float
-        Per profile, with the Hartlap-corrected inverse of its jackknife covariance; ``"joint"``
-        is all profiles together (when the regions outnumber its length + 2).
+        Per profile, with the Hartlap-corrected inverse of its covariance; ``"joint"`` is all
+        profiles together (when the regions or simulations outnumber its length + 2).
     covariance : ndarray (D, D)
-        Jackknife covariance of the concatenated profiles (µK²).
+        Covariance of the concatenated profiles (µK²).
     n_regions : int
-        Jackknife regions with points (delete-one).
+        Jackknife regions with points (delete-one), or the number of simulations.
     """
 
     r: np.ndarray
@@ -462,9 +463,14 @@ class ProfileComparison:
                    "chi2_per_dof_scatter": math.sqrt(2.0 / self.dof[k]), "p_value": self.p_value[k],
                    "amplitude": self.amplitude[k], "amplitude_error": self.amplitude_error[k]}
                for k in self.chi2}
-        return {"covariance": f"jackknife over {self.n_regions} sky regions (HEALPix Nside "
-                              f"{self.meta.get('jackknife_nside')}), Hartlap-corrected inverse",
-                "n_regions": self.n_regions, "profiles": per, "r_deg": np.degrees(self.r).tolist(),
+        if self.meta.get("covariance") == "simulations":
+            how = {"covariance": f"{self.n_regions} simulated skies, Hartlap-corrected inverse",
+                   "n_sims": self.n_regions}
+        else:
+            how = {"covariance": f"jackknife over {self.n_regions} sky regions (HEALPix Nside "
+                                 f"{self.meta.get('jackknife_nside')}), Hartlap-corrected inverse",
+                   "n_regions": self.n_regions}
+        return {**how, "profiles": per, "r_deg": np.degrees(self.r).tolist(),
                 "data_uK": {k: v.tolist() for k, v in self.data.items()},
                 "model_uK": {k: v.tolist() for k, v in self.model.items()}}
 
@@ -477,8 +483,9 @@ def region_of(points, nside: int = JACKKNIFE_NSIDE) -> np.ndarray:
 
 
 def compare_profiles(stack, model, region_stacks, *, nbins: int = 8,
-                     jackknife_nside: int = JACKKNIFE_NSIDE) -> ProfileComparison:
-    """Compare the compressed profiles of ``stack`` with those of ``model``, jackknife covariance.
+                     jackknife_nside: int = JACKKNIFE_NSIDE, simulated=None) -> ProfileComparison:
+    """Compare the compressed profiles of ``stack`` with those of ``model``, with a jackknife
+    covariance or one from simulations.
 
     Parameters
     ----------
@@ -495,22 +502,31 @@ def compare_profiles(stack, model, region_stacks, *, nbins: int = 8,
         region (ℓ ≲ 6 for Nside-2 regions).
     nbins : int
         Radial bins per profile.
+    simulated : ndarray (N, D), optional
+        The same concatenated profiles (:func:`stack_profiles`, in its order) of N simulated
+        skies stacked the same way (e.g. ``saddlestack.ensemble`` with the ``run_profiles``
+        reduction). Their sample covariance replaces the jackknife (``region_stacks`` is then
+        not used); the Hartlap factor (N − p − 2)/(N − 1) corrects its inverse.
 
     Returns
     -------
     ProfileComparison
     """
     check_conventions(stack, model, stack.fields)
-    regions = [s for s in region_stacks if s.n_points > 0]
-    k = len(regions)
-    if k < nbins + 3:
-        raise InputError(f"a jackknife covariance of {nbins}-bin profiles needs more than {nbins + 2} regions "
-                         f"with points, got {k}")
     meta = stack.meta
     kind, point_field = meta.get("kind"), meta.get("catalogue_field") or "T"
     opts = dict(kind=kind, point_field=point_field, nbins=nbins)
     data = stack_profiles(stack.images, stack.x, stack.y, **opts)
     theory = stack_profiles(model.images, stack.x, stack.y, **opts)
+    if simulated is not None:
+        return _compare_with(data, theory, _simulated_covariance(simulated, data, nbins), stack, nbins,
+                             meta={"covariance": "simulations", "n_sims": int(np.shape(simulated)[0]),
+                                   "nbins": nbins, "kind": kind})
+    regions = [s for s in region_stacks if s.n_points > 0]
+    k = len(regions)
+    if k < nbins + 3:
+        raise InputError(f"a jackknife covariance of {nbins}-bin profiles needs more than {nbins + 2} regions "
+                         f"with points, got {k}")
     sums = {f: sum(s[f] * s.hits for s in regions) for f in stack.fields}
     hits = sum(s.hits for s in regions)
     vectors = []
@@ -522,6 +538,30 @@ def compare_profiles(stack, model, region_stacks, *, nbins: int = 8,
         vectors.append(np.concatenate([prof[n] for n in data]))
     vectors = np.array(vectors)
     cov = (k - 1) / k * ((vectors - vectors.mean(0)).T @ (vectors - vectors.mean(0)))
+    return _compare_with(data, theory, (cov, k), stack, nbins,
+                         meta={"covariance": "jackknife", "jackknife_nside": jackknife_nside, "nbins": nbins,
+                               "kind": kind})
+
+
+def _simulated_covariance(simulated, data: dict, nbins: int):
+    sims = np.asarray(simulated, dtype=float)
+    d = sum(v.size for v in data.values())
+    if sims.ndim != 2 or sims.shape[1] != d:
+        raise InputError(f"simulated profiles of shape {sims.shape}: expected (n_sims, {d}), the "
+                         f"{len(data)} profiles of {nbins} bins ({', '.join(data)})")
+    n = sims.shape[0]
+    if n < nbins + 3:
+        raise InputError(f"a simulated covariance of {nbins}-bin profiles needs more than {nbins + 2} "
+                         f"simulations, got {n}")
+    if not np.all(np.isfinite(sims)):
+        raise InputError("simulated profiles hold NaN or inf values")
+    return np.cov(sims, rowvar=False, ddof=1), n
+
+
+def _compare_with(data, theory, cov_k, stack, nbins, meta) -> ProfileComparison:
+    """χ², p-values and amplitudes of each profile and of all together (when the k samples
+    behind ``cov`` outnumber its length + 2), with the Hartlap-corrected inverse."""
+    cov, k = cov_k
     d_all = np.concatenate([data[n] for n in data])
     m_all = np.concatenate([theory[n] for n in data])
     blocks = {n: slice(i * nbins, (i + 1) * nbins) for i, n in enumerate(data)}
@@ -541,5 +581,4 @@ def compare_profiles(stack, model, region_stacks, *, nbins: int = 8,
         out["amplitude"][name] = float(m @ prec @ d) / fisher if fisher > 9 else math.nan
         out["amplitude_error"][name] = 1.0 / math.sqrt(fisher) if fisher > 9 else math.nan
     r_centres = (np.arange(nbins) + 0.5) * (0.5 * stack.size) / nbins
-    return ProfileComparison(r=r_centres, data=data, model=theory, covariance=cov, n_regions=k,
-                             meta={"jackknife_nside": jackknife_nside, "nbins": nbins, "kind": kind}, **out)
+    return ProfileComparison(r=r_centres, data=data, model=theory, covariance=cov, n_regions=k, meta=meta, **out)
