@@ -286,12 +286,14 @@ def write_run_report(summary: dict, out_dir) -> Path:
         Table(("stack", "points", "peak |value| [µK]"), stack_rows, "Stacks")))]
     theory_rows = _theory_rows(summary.get("theory", {}))
     if theory_rows:
+        sims = summary.get("provenance", {}).get("covariance_sims")
+        how = (f"a covariance over {sims['n_sims']} simulated skies of the same settings (and, below them, "
+               "a jackknife over sky regions)" if sims else "a jackknife covariance over sky regions")
         sections.append(Section("Stacks against theory", anchor="theory", paragraphs=(
             "Amplitude A of each stack against its model (stack = A × model) and χ²/dof. The radial "
-            "profiles of the azimuthal modes that carry the signal use a jackknife covariance over sky "
-            "regions (Hartlap-corrected), which knows that neighbouring bins are correlated: their χ²/dof "
-            "should be 1 within the stated scatter. The whole images use the paper's diagonal covariance "
-            "σ²/hits, which treats the beam-correlated bins as independent: those χ²/dof are indicative.",),
+            f"profiles of the azimuthal modes that carry the signal use {how} (Hartlap-corrected), which "
+            "knows that neighbouring bins are correlated: their χ²/dof should be 1 within the stated scatter. "
+            "The whole images use the paper's diagonal covariance σ²/hits, which treats the beam-correlated bins as independent: those χ²/dof are indicative.",),
             tables=(Table(("points", "model", "quantity", "covariance", "amplitude", "χ²/dof"), theory_rows),)))
     figures, missing = [], []
     for name in summary.get("figures", []):
