@@ -101,7 +101,7 @@ BUDGET = [
     ("critical points", ("critical_points",), 10.0),
     ("writing the points", ("write_points",), None),
     ("stacks", ("stacks",), 10.0),
-    ("theory, FB, chi2, figures, summary", ("write_stacks_and_figures", "theory"), 2.0),
+    ("theory, FB, chi2, figures, summary", ("write_stacks_and_figures", "theory", "figures"), 2.0),
 ]
 
 
@@ -147,13 +147,16 @@ def table(title, wall, summary, peak, args, base=None):
             note = (f"its 4 ducc0 syntheses {syn:.2f} s; derivatives() alone {der:.2f} s -> "
                     f"{der / syn:.2f}x wall, {der_cpu / syn_cpu:.2f}x CPU; healpy successive "
                     f"alm2map_der1 {base['healpy_derivatives'][0]:.2f} s -> {base['healpy_derivatives'][0] / v:.1f}x slower")
+        if label == "writing the sky" and "write_sky_background" in t:
+            note = (f"the wait for it; written in a background thread in {t['write_sky_background']:.2f} s while "
+                    "the next steps ran")
         if base and label == "stacks":
             n = sum(s["n_points"] for s in summary["stacks"].values())
             extra = base["interp_per_point"][0] * n
             note = (f"get_interp_val loop {1e3 * base['interp_per_point'][0]:.1f} ms/point x {n} points "
                     f"= {extra:.0f} s (from {base['interp_sample']}) -> {extra / v:.0f}x slower")
         print(f"{label:38s} {v:8.2f} {tgt:>8s}  {note}")
-    other = sorted(set(t) - {s for _, steps, _ in BUDGET for s in steps})
+    other = sorted(set(t) - {s for _, steps, _ in BUDGET for s in steps} - {"write_sky_background"})
     for s in other:
         print(f"{s:38s} {t[s]:8.2f}")
     total_target = {1024: "<= 30", 2048: "<= 180"}.get(args.nside, "")
