@@ -97,9 +97,12 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
         A point further than this (chord, radians) from its start is abandoned.
     tol : float
         Converged when the Newton step is shorter than this, radians.
-    dedupe_nside : int, optional
+    dedupe_nside : int or sequence of int, optional
         After each iteration, active points sharing a pixel of this (fine) HEALPix grid and
-        the sign of det H are heading for the same root: only one is kept.
+        the sign of det H are heading for the same root: only one is kept. A sequence gives
+        the grid of each iteration in turn (its last entry for the rest): coarser cells in the
+        first iterations drop earlier the seeds that a Newton step has already brought
+        together.
     full_iters : int, optional
         Evaluate the Hessian only in the first ``full_iters`` iterations; later iterations
         reuse each point's last Hessian (a chord step) and evaluate only the gradient, which
@@ -172,7 +175,8 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
             # one point per fine pixel and Hessian sign: a saddle and an extremum closer
             # than a fine pixel are both kept
             still = np.flatnonzero(active)
-            fine = hp.ang2pix(dedupe_nside, theta[still], phi[still]).astype(np.int64)
+            grid = dedupe_nside if np.ndim(dedupe_nside) == 0 else dedupe_nside[min(iterations, len(dedupe_nside)) - 1]
+            fine = hp.ang2pix(int(grid), theta[still], phi[still]).astype(np.int64)
             hs = hess[:, still]
             fine = 2 * fine + (hs[0] * hs[1] - hs[2] ** 2 > 0)
             _, first = np.unique(fine, return_index=True)
@@ -610,6 +614,16 @@ def _euler(hessian) -> int:
 #: Roots closer than this (pixels) with the same index sign are one root found twice.
 MERGE_RADIUS = 1e-4
 
+#: Dedupe cells of the first pass's iterations 1, 2, …, as fractions of a pixel (then ``fine``);
+#: None: the fine grid throughout.
+FIRST_PASS_DEDUPE = (16, 64, 256)
+
+
+def _first_pass_dedupe(nside, fine):
+    if not FIRST_PASS_DEDUPE:
+        return fine
+    return [min(fine, nside * k) for k in FIRST_PASS_DEDUPE] + [fine]
+
 #: Offsets (pixels) of the 4 × 4 lattice of seeds in each pixel of a region whose roots
 #: disagree with its Poincaré–Hopf index (a 3 × 3 lattice left Euler 1 at Nside 256, 30′).
 LATTICE = (-0.375, -0.125, 0.125, 0.375)
@@ -684,7 +698,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
         clock("cell_seeds")
         theta, phi, g, h, stats = newton(ev, seed_t, seed_p, max_step=0.5 * pixsize,
                                          max_travel=1.5 * pixsize, tol=tol, max_iter=max_iter,
-                                         dedupe_nside=fine, full_iters=full_iters)
+                                         dedupe_nside=_first_pass_dedupe(nside, fine), full_iters=full_iters)
         clock("newton")
         keep = _merge(theta, phi, MERGE_RADIUS * pixsize, h)
         theta, phi, g, h = theta[keep], phi[keep], g[:, keep], h[:, keep]
