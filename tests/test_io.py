@@ -582,3 +582,15 @@ def test_unknown_unit(pr3, tmp_path):
     path = write_pr3(tmp_path / "rj.fits", pr3["maps_k_nest"], pr3["tmask"], pr3["pmask"], unit="K_RJ")
     with pytest.raises(InputError, match="unknown unit 'K_RJ' for column I_STOKES"):
         read_planck(path)
+
+
+def test_bad_pixels_is_healpys_mask_bad_or_not_finite():
+    """bad_pixels against healpy.mask_bad (its definition of UNSEEN) on values at and beside
+    its tolerance, NaN and inf."""
+    from saddlestack.errors import bad_pixels
+
+    u = hp.UNSEEN
+    values = np.array([0.0, 1e30, u, u * (1 + 0.99e-5), u * (1 - 0.99e-5), u * (1 + 1.01e-5), u * (1 - 1.01e-5),
+                       np.nan, np.inf, -np.inf, -1.6e30])
+    maps = np.stack([values, values[::-1]])
+    np.testing.assert_array_equal(bad_pixels(maps), hp.mask_bad(maps) | ~np.isfinite(maps))
