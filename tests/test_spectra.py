@@ -207,3 +207,27 @@ def test_bad_spectra_and_rotation(scalar_spectra):
         scalar_spectra.rotated(np.nan)
     with pytest.raises(ss.InputError, match="corrupt|does not exist"):
         ss.Spectra.load("/nonexistent/spectra.npz")
+
+
+def test_camb_noise_below_the_floor_is_clipped_and_real_negatives_are_not():
+    """CAMB's tensor TT dips below zero by ~1e-12 of its peak near ℓ 2780 (lmax 3009): such
+    values become 0; a negative value above CAMB_NOISE_FLOOR of the peak is still refused."""
+    cl = np.zeros((10, 4))
+    cl[:, 0] = np.linspace(10.0, 1.0, 10)
+    cl[7, 0] = -1e-11
+    cl[3, 1], cl[5, 1] = 1.0, -1e-12
+    cl[4, 3] = -5.0  # TE may be negative
+    out = spectra_mod._clip_camb_noise(cl, "tensor")
+    assert out[7, 0] == 0.0 and out[5, 1] == 0.0 and out[4, 3] == -5.0
+    np.testing.assert_array_equal(np.delete(out[:, 0], 7), np.delete(cl[:, 0], 7))
+    cl[7, 0] = -1e-6  # 1e-7 of the peak: not noise
+    bad = spectra_mod._clip_camb_noise(cl, "tensor")
+    with pytest.raises(ss.InputError, match="non-negative"):
+        ss.Spectra(ell=np.arange(10), tt=bad[:, 0], ee=bad[:, 1], bb=bad[:, 2], te=bad[:, 3], mode="tensor")
+
+
+def test_tensor_spectra_at_the_papers_lmax(tmp_path):
+    """The full-resolution reproduce needs tensor C_ℓ to lmax 3009, where CAMB's TT has the
+    dips above (3 s of CAMB)."""
+    spec = ss.camb_spectra("tensor", lmax=3009, cache_path=tmp_path)
+    assert spec.tt.min() >= 0 and spec.tt[2] > 1e3 * spec.tt[3000] > 0

@@ -333,7 +333,7 @@ def camb_spectra(mode: str = "scalar", *, lmax: int = 3000, lensed: bool = True,
             return spec
         except InputError as exc:
             log.warning("recomputing corrupt spectra cache entry %s (%s)", path, exc)
-    cl = _run_camb(mode, lmax, lensed, cosmo)
+    cl = _clip_camb_noise(_run_camb(mode, lmax, lensed, cosmo), mode)
     spec = Spectra(ell=np.arange(lmax + 1), tt=cl[:, 0], ee=cl[:, 1], bb=cl[:, 2], te=cl[:, 3],
                    mode=mode, lensed=lensed, params=dict(cosmo, camb=_camb_version()))
     if cache:
@@ -342,6 +342,29 @@ def camb_spectra(mode: str = "scalar", *, lmax: int = 3000, lensed: bool = True,
         except OSError as exc:  # a read-only cache must not stop the science
             log.warning("could not write spectra cache %s: %s", path, exc)
     return spec
+
+
+#: CAMB auto-spectra above this fraction of their peak that are negative are an error; below it,
+#: numerical noise (tensor TT dips to −3e-11 µK², 6e-13 of its peak, at ℓ ≈ 2775–2790 for lmax 3009).
+CAMB_NOISE_FLOOR = 1e-9
+
+
+def _clip_camb_noise(cl: np.ndarray, mode: str) -> np.ndarray:
+    """Set to zero the negative TT, EE, BB values of CAMB's output whose size is below
+    :data:`CAMB_NOISE_FLOOR` of the spectrum's peak (interpolation noise where a spectrum has
+    decayed by ten orders of magnitude); larger negative values are left for
+    :class:`Spectra` to refuse."""
+    cl = np.array(cl, dtype=float)
+    for k, name in enumerate(("TT", "EE", "BB")):
+        col = cl[:, k]
+        peak = float(np.max(np.abs(col))) if col.size else 0.0
+        tiny = (col < 0) & (np.abs(col) <= CAMB_NOISE_FLOOR * peak)
+        if tiny.any():
+            log.info("CAMB %s %s: %d negative values of at most %.1e of the peak (at l = %d..%d) set to 0",
+                     mode, name, int(tiny.sum()), float(np.abs(col[tiny]).max() / peak),
+                     int(np.flatnonzero(tiny)[0]), int(np.flatnonzero(tiny)[-1]))
+            col[tiny] = 0.0
+    return cl
 
 
 def _camb_version() -> str:
