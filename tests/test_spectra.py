@@ -216,9 +216,10 @@ def test_camb_noise_below_the_floor_is_clipped_and_real_negatives_are_not():
     cl[:, 0] = np.linspace(10.0, 1.0, 10)
     cl[7, 0] = -1e-11
     cl[3, 1], cl[5, 1] = 1.0, -1e-12
-    cl[4, 3] = -5.0  # TE may be negative
+    cl[4, 3] = -2.0  # TE may be negative
+    cl[9, 3] = 1e-12  # TE noise where EE = 0: clipped to 0
     out = spectra_mod._clip_camb_noise(cl, "tensor")
-    assert out[7, 0] == 0.0 and out[5, 1] == 0.0 and out[4, 3] == -5.0
+    assert out[7, 0] == 0.0 and out[5, 1] == 0.0 and out[4, 3] == -2.0 and out[9, 3] == 0.0
     np.testing.assert_array_equal(np.delete(out[:, 0], 7), np.delete(cl[:, 0], 7))
     cl[7, 0] = -1e-6  # 1e-7 of the peak: not noise
     bad = spectra_mod._clip_camb_noise(cl, "tensor")
@@ -231,3 +232,5 @@ def test_tensor_spectra_at_the_papers_lmax(tmp_path):
     dips above (3 s of CAMB)."""
     spec = ss.camb_spectra("tensor", lmax=3009, cache_path=tmp_path)
     assert spec.tt.min() >= 0 and spec.tt[2] > 1e3 * spec.tt[3000] > 0
+    # and TE inside ±sqrt(TT EE), as simulate_sky requires (CAMB's TE noise broke it at l 2756)
+    assert np.all(spec.te ** 2 <= spec.tt * spec.ee)

@@ -352,8 +352,8 @@ CAMB_NOISE_FLOOR = 1e-9
 def _clip_camb_noise(cl: np.ndarray, mode: str) -> np.ndarray:
     """Set to zero the negative TT, EE, BB values of CAMB's output whose size is below
     :data:`CAMB_NOISE_FLOOR` of the spectrum's peak (interpolation noise where a spectrum has
-    decayed by ten orders of magnitude); larger negative values are left for
-    :class:`Spectra` to refuse."""
+    decayed by ten orders of magnitude), and clip to ±√(TT EE) the TE values beyond it that are
+    as small; larger violations are left for :class:`Spectra` and the simulations to refuse."""
     cl = np.array(cl, dtype=float)
     for k, name in enumerate(("TT", "EE", "BB")):
         col = cl[:, k]
@@ -364,6 +364,15 @@ def _clip_camb_noise(cl: np.ndarray, mode: str) -> np.ndarray:
                      mode, name, int(tiny.sum()), float(np.abs(col[tiny]).max() / peak),
                      int(np.flatnonzero(tiny)[0]), int(np.flatnonzero(tiny)[-1]))
             col[tiny] = 0.0
+    # TE² <= TT·EE (a positive-definite T, E covariance), where TE is noise at the same level
+    te, bound = cl[:, 3], np.sqrt(np.clip(cl[:, 0] * cl[:, 1], 0.0, None))
+    peak = float(np.max(np.abs(te))) if te.size else 0.0
+    over = (np.abs(te) > bound) & (np.abs(te) <= CAMB_NOISE_FLOOR * peak)
+    if over.any():
+        log.info("CAMB %s TE: %d values of at most %.1e of the peak outside ±sqrt(TT EE) (at l = %d..%d) "
+                 "clipped to it", mode, int(over.sum()), float(np.abs(te[over]).max() / peak),
+                 int(np.flatnonzero(over)[0]), int(np.flatnonzero(over)[-1]))
+        te[over] = np.sign(te[over]) * bound[over] * (1.0 - 1e-12)  # inside, after rounding
     return cl
 
 
