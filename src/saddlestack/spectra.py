@@ -54,7 +54,7 @@ FIDUCIAL_PARAMS: dict[str, float] = {
     "TCMB": 2.7255,
 }
 DEFAULT_R = 0.1
-_CACHE_FORMAT = 1
+_CACHE_FORMAT = 2  # 2: CAMB noise clipped (_clip_camb_noise)
 
 
 @dataclass(frozen=True, eq=False)
