@@ -335,9 +335,11 @@ class _Timer:
 
 
 class _Background:
-    """Writes off the critical path: each job runs in its own thread (file I/O and astropy's
-    encoding release the GIL for most of their time); :meth:`wait` joins them all, raising the
-    first error, and records each job's own duration in ``timings[name + "_background"]``."""
+    """Writes off the critical path: each job runs in its own thread; :meth:`wait` joins them
+    all, raising the first error, and records each job's own duration in
+    ``timings[name + "_background"]``. It takes a core from the steps it overlaps: at Nside
+    1024 the sky's write takes 5.3 s beside the derivatives (2.7 s alone) and slows them by
+    1.4 s, a net 1.3 s off the run."""
 
     def __init__(self, timer: "_Timer"):
         self.timer = timer
@@ -404,7 +406,7 @@ class _RunFolder:
             tmp.write_text(text + "\n")
 
 
-def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Background | None = None):
+def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Background):
     """The sky (with a_ℓm: stored, or from :func:`saddlestack.sims.analyse`), the spectra for
     the theory (a file's: the fiducial spectra of its mode, rotated by its birefringence angle)
     and a provenance dict (the analysis record, a unit warning)."""
@@ -420,11 +422,8 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
         with timer("simulate"):
             sky = simulate_sky(spec, config.nside, fwhm=config.fwhm, rng=config.seed, lmax=lmax, alpha=config.alpha,
                                pol_noise=config.pol_noise)
-        if background is None:
-            with timer("write_sky"):
-                write_sky(sky, out / "sky.fits")
-        else:  # the seed reproduces the sky: the later steps need not wait for its file
-            background.submit("write_sky", write_sky, sky, out / "sky.fits")
+        # the seed reproduces the sky: the later steps need not wait for its file
+        background.submit("write_sky", write_sky, sky, out / "sky.fits")
         return sky, (spec.rotated(config.alpha) if config.alpha else spec), provenance
     lmax, _ = config.band_limit()
     if config.map is not None:
@@ -648,6 +647,8 @@ def run_pipeline(config: RunConfig) -> dict:
 
 
 def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Background, jobs) -> dict:
+    """The steps of :func:`run_pipeline`; files written in ``background`` threads, figures drawn
+    by ``jobs`` (:class:`saddlestack._figures.FigureJobs`)."""
     from .critical import find_critical_points
     from .hessian import derivatives
     from .stacking import combine, stack
@@ -722,8 +723,7 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
         theory = _theory(config, sky, summary_sky["rms_uK"], spec, stacks, regions, out, jobs, simulated)
     with timer("figures"):  # the wait for the worker processes
         figures = jobs.names()
-    if background is not None:
-        background.wait()  # the sky file, written while the steps above ran
+    background.wait()  # the sky file, written while the steps above ran
 
     config_dict = {k: v for k, v in asdict(config).items() if k != "sky_info"}
     summary = {
