@@ -711,7 +711,8 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
             label = {"saddle": "saddles (oriented)", "max": "maxima, ν > 0 (un-oriented)",
                      "min": "minima, ν < 0 (un-oriented)", "max-neighbour": "hot spots (neighbour method), ν > 0",
                      "min-neighbour": "cold spots (neighbour method), ν < 0"}[kind]
-            jobs.submit("plot_stack", st, out / f"stack-{kind}.png", title=f"{config.field} {label}: {st.n_points} points")
+            jobs.submit("plot_stack", st, out / f"stack-{kind}.png",
+                        title=f"{config.field} {label}: {st.n_points} points")
 
     simulated = None
     if config.covariance_sims:

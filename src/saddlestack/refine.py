@@ -624,6 +624,7 @@ def _first_pass_dedupe(nside, fine):
         return fine
     return [min(fine, nside * k) for k in FIRST_PASS_DEDUPE] + [fine]
 
+
 #: Offsets (pixels) of the 4 × 4 lattice of seeds in each pixel of a region whose roots
 #: disagree with its Poincaré–Hopf index (a 3 × 3 lattice left Euler 1 at Nside 256, 30′).
 LATTICE = (-0.375, -0.125, 0.125, 0.375)

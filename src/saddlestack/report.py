@@ -227,8 +227,8 @@ def _fit_row(kind, model, name, r, covariance):
 
 def _theory_rows(theory: dict) -> list:
     """One row per compared quantity: the radial profiles of the azimuthal modes (simulated
-    covariance when the run made one, and the jackknife) first, then the images with the diagonal covariance; stacks that are not
-    compared (neighbour-method spots) say why."""
+    covariance when the run made one, and the jackknife) first, then the images with the
+    diagonal covariance; stacks that are not compared (neighbour-method spots) say why."""
     rows = []
     for kind, res in theory.items():
         if "not_compared" in res:
