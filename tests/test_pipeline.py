@@ -222,8 +222,13 @@ def test_simulated_covariance_of_the_profiles(scalar_spectra, tmp_path):
     chi2 = (8 - 4 - 2) / (8 - 1) * r @ np.linalg.solve(cov[sl, sl], r)
     # the same numbers through another route: 1e-8 relative
     assert data["profiles"][name]["chi2"] == pytest.approx(chi2, rel=1e-8)
-    again = run_pipeline(RunConfig(out=str(tmp_path / "run"), covariance_sims=8, **kw))
-    assert again["provenance"]["covariance_sims"]["reused"] == 8
+    # a second run's simulations step reuses the files (the step alone: a whole run costs ~6 s more)
+    from saddlestack.pipeline import STACK_FIELDS, _simulated_profiles
+
+    again, info = _simulated_profiles(config, STACK_FIELDS)
+    assert info["reused"] == 8 and info["computed"] == 0
+    np.testing.assert_array_equal(again["saddle"], ensemble.collect(tmp_path / "run" / "sims", 8,
+                                                                    prefix="profile/saddle/"))
     with pytest.raises(ss.InputError, match="covariance_sims"):
         RunConfig(out=str(tmp_path / "x"), covariance_sims=6, **kw)  # 4 bins need more than 6
 

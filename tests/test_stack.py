@@ -1029,3 +1029,22 @@ def test_module_and_function_names():
     module = importlib.import_module("saddlestack.stacking")
     assert isinstance(module, types.ModuleType) and module.stack is ss.stack and module.Stack is ss.Stack
     assert callable(ss.stack) and not isinstance(ss.stack, types.ModuleType)
+
+
+def test_padding_the_radial_polynomial_changes_no_bit(sky, saddles, monkeypatch):
+    """asin_ratio_coefficients pads its tuple with leading zeros (one kernel compilation per
+    length bucket): a 4° stack with 7 coefficients and with the same 7 padded to 14 are equal
+    bit for bit (Horner with leading zeros adds exact zeros)."""
+    import functools
+
+    from saddlestack import _stack_kernels
+
+    size = np.radians(4.0)
+    plain = ss.stack(sky, saddles, size=size, npix=16)
+    padded = functools.partial(_stack_kernels.asin_ratio_coefficients, multiple=14)
+    assert len(padded(math.sin(math.sqrt(0.5) * size) ** 2)) == 14
+    monkeypatch.setattr(_stack_kernels, "asin_ratio_coefficients", padded)
+    again = ss.stack(sky, saddles, size=size, npix=16)
+    for f in plain.fields:
+        np.testing.assert_array_equal(again[f], plain[f])
+    np.testing.assert_array_equal(again.hits, plain.hits)

@@ -93,11 +93,14 @@ def ring_layout(nside: int) -> RingLayout:
                       cos_phi0=np.cos(phi0), sin_phi0=np.sin(phi0))
 
 
-def asin_ratio_coefficients(s2_max: float, tol: float = 1e-17) -> tuple:
+def asin_ratio_coefficients(s2_max: float, tol: float = 1e-17, multiple: int = 7) -> tuple:
     """Taylor coefficients of asin(s)/s = Σ c_k s^{2k}, highest order first, as a tuple.
 
     Enough terms for a truncation error below ``tol`` at s² <= ``s2_max``; the terms fall
     like s^{2k}/k^{3/2}, so a 4° patch (ϖ <= 2.83°) needs 7 and a 20° patch (ϖ <= 14.2°) 14.
+    Leading zeros pad the tuple to a multiple of ``multiple``: the kernel compiles once per
+    tuple length (18 s each on a cold cache), and Horner's rule gives bit-identical results
+    with the zeros (0·s² + 0 is exactly 0), so patches of 4° to 20° share two compilations.
     """
     coef = []
     c = 1.0  # C(2k, k) / 4^k
@@ -108,7 +111,8 @@ def asin_ratio_coefficients(s2_max: float, tol: float = 1e-17) -> tuple:
             break
         c *= (2 * k + 1) / (2 * k + 2)
         k += 1
-    return tuple(coef[::-1])
+    pad = -len(coef) % max(int(multiple), 1)
+    return (0.0,) * pad + tuple(coef[::-1])
 
 
 # -- projection of one ring run -------------------------------------------------------------------
