@@ -699,8 +699,10 @@ def _sections(cfg, res, out, Figure, Section, Table, fmt) -> list:
                "quadrupole about the centre; the tensor features are larger, so its patch is 20° instead of 4°.",
                "Rows: " + "; ".join(f"{m} ({fmt(modes[m]['counts']['saddle'])} saddles): "
                                     f"{fit_text(modes[m]['fit'])}" for m in MODES)
-               + ". Amplitudes are stack/model with the diagonal σ²/hits covariance (indicative). Rods: polarisation "
-                 "of the stacked Q, U.", wide=True),
+               + ". Amplitudes are stack/model with the diagonal σ²/hits covariance (indicative: it treats the "
+                 "beam-correlated bins as independent and ignores the sky's own sample variance, which dominates "
+                 "the tensor row — one smooth sky seen through overlapping 20° patches — so its χ²/dof far above 1 "
+                 "does not test the model). Rods: polarisation of the stacked Q, U.", wide=True),
         Figure("Figure 3: Fourier–Bessel power", png("fig3-fourier-bessel.png"),
                "⟨|P_nm|²⟩_n and ⟨|P_nm|²⟩_m of the T, Q + iU and Qr + iUr scalar saddle stacks: T and Qr + iUr have only "
                "m = ±2; Q + iU = (Qr + iUr) e^{2iψ} has m = 0 and 4.",
