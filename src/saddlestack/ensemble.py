@@ -270,12 +270,12 @@ class StackTask:
             kw = {}
             if kind != "saddle":
                 kw = dict(orientation="random", rng=np.random.default_rng(_child(orient_seed, k)))
-            pts = points.select(kind)
             if self.spots and kind != "saddle":
-                from .theory import SPOT_THRESHOLDS
+                from .theory import select_spots
 
-                cut = SPOT_THRESHOLDS[kind]
-                pts = pts[(pts.nu >= cut.get("nu_min", -np.inf)) & (pts.nu <= cut.get("nu_max", np.inf))]
+                pts = select_spots(points, kind)
+            else:
+                pts = points.select(kind)
             stacks[kind] = stack(sky, pts, size=self.size, npix=self.npix, fields=self.fields, **kw)
         return sky, stacks
 

@@ -652,7 +652,7 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
     from .critical import find_critical_points
     from .hessian import derivatives
     from .stacking import combine, stack
-    from .theory import SPOT_THRESHOLDS
+    from .theory import select_spots
     from .theory.compare import region_of
 
     sky, spec, provenance = _get_sky(config, out, timer, background)
@@ -684,14 +684,11 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
                   progress=config.progress)
     unoriented = dict(orientation="random", rng=config.seed)
 
-    def spots(pts, kind):  # paper App. A: maxima (minima) above (below) nu = 0
-        pts = pts.select(kind)
-        cut = SPOT_THRESHOLDS[kind]
-        return pts[(pts.nu >= cut.get("nu_min", -np.inf)) & (pts.nu <= cut.get("nu_max", np.inf))]
-
-    selections = {"saddle": (points.select("saddle"), {}), "max": (spots(points, "max"), unoriented),
-                  "min": (spots(points, "min"), unoriented), "max-neighbour": (spots(hot_cold, "max"), unoriented),
-                  "min-neighbour": (spots(hot_cold, "min"), unoriented)}
+    # paper App. A: maxima (minima) above (below) ν = 0
+    selections = {"saddle": (points.select("saddle"), {}), "max": (select_spots(points, "max"), unoriented),
+                  "min": (select_spots(points, "min"), unoriented),
+                  "max-neighbour": (select_spots(hot_cold, "max"), unoriented),
+                  "min-neighbour": (select_spots(hot_cold, "min"), unoriented)}
     stacks, regions = {}, {}
     with timer("stacks"):
         for kind, (pts, kw) in selections.items():

@@ -208,7 +208,7 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
     from .sims import simulate_sky
     from .spectra import camb_spectra, default_lmax
     from .stacking import stack
-    from .theory import SPOT_THRESHOLDS, compare_stack, point_counts, profile_biases
+    from .theory import SPOT_THRESHOLDS, compare_stack, point_counts, profile_biases, select_spots
 
     if planck is not None and not Path(planck).is_file():
         raise InputError(f"--planck {planck}: no such file")
@@ -316,13 +316,11 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
         e_ana = compare_stack(e_stack, spectra["scalar"], sky)
         spots, spot_fits = {}, {}
         for kind, label in (("max", "hot spots ν > 0"), ("min", "cold spots ν < 0")):
-            cut = SPOT_THRESHOLDS[kind]
-            p = scalar["neighbour"].select(kind)
-            keep = (p.nu >= cut.get("nu_min", -np.inf)) & (p.nu <= cut.get("nu_max", np.inf))
-            spots[label] = stack(sky, p[keep], size=size4, npix=cfg.npix, fields=FIELDS,
-                                 orientation="random", rng=cfg.seed, progress=progress)
+            spots[label] = stack(sky, select_spots(scalar["neighbour"], kind), size=size4, npix=cfg.npix,
+                                 fields=FIELDS, orientation="random", rng=cfg.seed, progress=progress)
             save_stack(spots[label], f"stack-{kind}-scalar.fits")
-            spot_fits[kind] = _fit_summary(compare_stack(spots[label], spectra["scalar"], sky, **cut))
+            spot_fits[kind] = _fit_summary(compare_stack(spots[label], spectra["scalar"], sky,
+                                                           **SPOT_THRESHOLDS[kind]))
     res["E_saddles"] = {"counts": scalar["e_pts"].counts(), "fit": _fit_summary(e_ana)}
     res["spots"] = {"fit": spot_fits, "n_points": {k: v.n_points for k, v in spots.items()}}
     with timer("figures_E_and_spots"):

@@ -8,6 +8,7 @@
 Derivations and the places where the paper is wrong: ``docs/theory.md``.
 """
 from .compare import (FLAT_MAX_SIZE, PIXEL_BIN_AVERAGE, SPOT_T_RADIUS, SPOT_T_RING, SPOT_THRESHOLDS,
+                      select_spots,
                       Comparison, StackComparison, check_conventions, compare, compare_stack,
                       simulation_covariance)
 from .points import (KINDS, HessianMoments, PointStatistics, det_weight, hessian_moments,
@@ -19,5 +20,5 @@ __all__ = ["KINDS", "HessianMoments", "PointStatistics", "hessian_moments", "poi
            "kac_rice_integral", "det_weight",
            "PROFILE_FIELDS", "ProfileBiases", "profile_biases", "saddle_profile", "extremum_profile",
            "ModelStack", "model_stack", "Comparison", "compare", "check_conventions",
-           "simulation_covariance", "StackComparison", "compare_stack", "SPOT_THRESHOLDS",
+           "simulation_covariance", "StackComparison", "compare_stack", "SPOT_THRESHOLDS", "select_spots",
            "FLAT_MAX_SIZE", "PIXEL_BIN_AVERAGE", "SPOT_T_RADIUS", "SPOT_T_RING"]

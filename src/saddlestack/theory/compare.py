@@ -35,11 +35,19 @@ from .points import KINDS
 from .profiles import ModelStack, model_stack
 
 __all__ = ["Comparison", "compare", "check_conventions", "simulation_covariance", "StackComparison", "compare_stack",
-           "SPOT_THRESHOLDS", "FLAT_MAX_SIZE", "PIXEL_BIN_AVERAGE", "SPOT_T_RADIUS", "SPOT_T_RING",
+           "SPOT_THRESHOLDS", "select_spots", "FLAT_MAX_SIZE", "PIXEL_BIN_AVERAGE", "SPOT_T_RADIUS", "SPOT_T_RING",
            "stack_profiles", "ProfileComparison", "compare_profiles", "region_of", "PROFILE_MODES", "JACKKNIFE_NSIDE"]
 
 #: Paper App. A: hot spots are maxima with ν > 0, cold spots minima with ν < 0.
 SPOT_THRESHOLDS = {"max": {"nu_min": 0.0}, "min": {"nu_max": 0.0}}
+
+
+def select_spots(points, kind: str):
+    """The ``kind`` ("max" or "min") points of a catalogue within :data:`SPOT_THRESHOLDS`:
+    hot spots (maxima with ν > 0) or cold spots (minima with ν < 0), paper App. A."""
+    pts = points.select(kind)
+    cut = SPOT_THRESHOLDS[kind]
+    return pts[(pts.nu >= cut.get("nu_min", -np.inf)) & (pts.nu <= cut.get("nu_max", np.inf))]
 #: Patches up to this side (radians, 5°) use the flat-sky kernels; 20° tensor stacks the curved.
 FLAT_MAX_SIZE = math.radians(5.0)
 #: Sub-bins per side of the model of a pixel-sampler stack (bin averages): 5² leave < 0.05 %
