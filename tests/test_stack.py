@@ -997,12 +997,12 @@ def test_pixel_sampler_brute_force_sizes_poles_seam(sky, size_deg):
     assert_stack_close(got, ref, field_rms(sky), 1e-11, what=f"pixel vs brute force, {size_deg} deg")
 
 
-@pytest.mark.parametrize("fields", [FIELDS, ("Ur", "T", "Qr")])
+@pytest.mark.parametrize("fields", [FIELDS, ("Qr", "Ur"), ("Ur", "T", "Qr")])
 @pytest.mark.parametrize("sign", [1, -1])
 def test_radial_stokes_of_both_samplers_follow_the_convention(sky, sign, fields):
     """Q_r, U_r of both samplers equal :func:`conventions.radial_stokes` applied by the brute
-    force to its own patch-frame Q, U at each sample's ψ, for both signs and for both paths
-    of the pixel kernel (the default fields, and any other set). The kernel and the exact
+    force to its own patch-frame Q, U at each sample's ψ, for both signs and for the three
+    paths of the pixel kernel (the default fields, Qr and Ur alone, any other set). The kernel and the exact
     sampler compile or call :func:`conventions.radial_rotation` itself, not a copy."""
     from saddlestack import _stack_kernels
 

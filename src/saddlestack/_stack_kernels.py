@@ -142,11 +142,13 @@ def _bin(xx, yy, grid, rcoef):
     ux = (ratio * xx + half) * inv_dx
     uy = (ratio * yy + half) * inv_dx
     inside = (ux >= 0.0) & (uy >= 0.0) & (ux < fnbin) & (uy < fnbin)
-    ix = int(min(max(ux, 0.0), fnbin - 1.0))
-    iy = int(min(max(uy, 0.0), fnbin - 1.0))
-    b = iy * nbin + ix
-    b = b if inside else -1
-    return -2 if s2 <= eps2 else b
+    # int32 (not int64) bins: AVX2 converts four doubles to int32 in one instruction, so the
+    # pass stays vectorised (with int64 it converts one element at a time: 1.5x slower)
+    ix = np.int32(min(max(ux, 0.0), fnbin - 1.0))
+    iy = np.int32(min(max(uy, 0.0), fnbin - 1.0))
+    b = iy * np.int32(nbin) + ix
+    b = b if inside else np.int32(-1)
+    return np.int32(-2) if s2 <= eps2 else b
 
 
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
@@ -187,14 +189,14 @@ def _project_stokes(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, 
 
 # -- the run of one ring, and its accumulation ----------------------------------------------------
 @njit(cache=True, inline="always")
-def _slab_hull(pc, qc, rc, h, delta):
-    """Hull [u0, u1] of the Δφ in [−δ, δ] where |P cos Δφ + Q sin Δφ + R| <= h (empty: u0 > u1).
+def _slab_hull(m, alpha, rc, h, delta):
+    """Hull [u0, u1] of the Δφ in [−δ, δ] where |m cos(Δφ − α) + R| <= h (empty: u0 > u1).
 
     The slab |n·x̂| <= h contains the patch's |x| <= h (|n·x̂| = |x| sin ϖ / ϖ), so the hull
     is a superset of the ring pixels the patch can hold. A conservative 1e-12 widening
-    keeps rounding on the safe side.
+    keeps rounding on the safe side. ``m``, ``alpha``: amplitude and phase of the slab's
+    P cos Δφ + Q sin Δφ (:func:`_slab_phases`: the phase is the same on every ring).
     """
-    m = math.hypot(pc, qc)
     if m < 1e-300:
         return (-delta, delta) if abs(rc) <= h else (1.0, -1.0)
     lo = (-h - rc) / m - 1e-12
@@ -203,7 +205,6 @@ def _slab_hull(pc, qc, rc, h, delta):
         return 1.0, -1.0
     if lo <= -1.0 and hi >= 1.0:
         return -delta, delta
-    alpha = math.atan2(qc, pc)
     c_near = math.acos(min(hi, 1.0))   # |Δφ − α| >= c_near ...
     c_far = math.acos(max(lo, -1.0))   # ... and <= c_far
     u0 = 1e300
@@ -225,14 +226,22 @@ def _slab_hull(pc, qc, rc, h, delta):
 
 
 @njit(cache=True, inline="always")
-def _ring_run(ct_r, phi0_r, nphi, phi, geom, ct0, cos_r, half):
+def _slab_phases(ct0, ca, sa):
+    """Per-point constants of the slabs: on the ring of sin θ = st, n·x̂ = st·mx cos(Δφ − αx) − ca ct st0
+    and n·ŷ = st·my cos(Δφ − αy) + sa ct st0. Returns (mx, αx, my, αy), the same on every ring."""
+    return (math.hypot(ca * ct0, sa), math.atan2(sa, ca * ct0),
+            math.hypot(sa * ct0, ca), math.atan2(ca, -sa * ct0))
+
+
+@njit(cache=True, inline="always")
+def _ring_run(ct_r, phi0_r, nphi, phi, geom, ct0, cos_r, half, phases):
     """First pixel (index along the ring at cos θ_r = ``ct_r``, φ₀_r) and length of the run that can hold patch pixels; length 0: none.
 
     The bounding disc (cos ϖ >= ``cos_r``) meets the ring in |Δφ| <= δ; the slabs
     |n·x̂|, |n·ŷ| <= half cut that down (:func:`_slab_hull`). One pixel of margin each side
     against rounding: the exact test is per pixel.
     """
-    _, _, a1, a2, st, st0, ca, sa = geom
+    _, _, _, a2, st, st0, ca, sa = geom
     denom = st0 * st
     full = False
     delta = 0.0
@@ -245,9 +254,10 @@ def _ring_run(ct_r, phi0_r, nphi, phi, geom, ct0, cos_r, half):
         elif cmin < 1.0:
             delta = math.acos(cmin)
     u_max = math.pi if full else delta
-    # X = n·x̂ = ca a1 cos Δφ + sa st sin Δφ − ca a2; Y = n·ŷ likewise
-    x0, x1 = _slab_hull(ca * a1, sa * st, -ca * a2, half, u_max)
-    y0, y1 = _slab_hull(-sa * a1, ca * st, sa * a2, half, u_max)
+    # X = n·x̂ = ca a1 cos Δφ + sa st sin Δφ − ca a2 = st mx cos(Δφ − αx) − ca a2; Y likewise
+    mx, ax, my, ay = phases
+    x0, x1 = _slab_hull(st * mx, ax, -ca * a2, half, u_max)
+    y0, y1 = _slab_hull(st * my, ay, sa * a2, half, u_max)
     u_lo = max(x0, y0)
     u_hi = min(x1, y1)
     if u_lo > u_hi:
@@ -281,7 +291,7 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
     each with the point's weight ``pw`` (1 for an unweighted stack: x·1.0 is exact).
 
     ``run`` = (first pixel along the ring, length, nphi, RING index of the ring's first pixel);
-    ``mode`` = (has_mask, accumulate, need_pol, dense); ``centre_rot`` = (cos, sin) of 2·angle,
+    ``mode`` = (has_mask, accumulate, need_pol, dense: the fast path, see :func:`pixel_stack`); ``centre_rot`` = (cos, sin) of 2·angle,
     the patch rotation at the centre; ``centre_bins`` = (lowest, highest) central bin per axis,
     and nbin. Returns the pixels inside the patch and the usable ones among them.
     """
@@ -312,9 +322,10 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
         cnt_use += 1
         if not accumulate:
             continue
-        if dense and b >= 0:
-            # the default fields T, Q, U, Qr, Ur in slots 1..5: no per-field branches
-            # (element by element: a row view here would cost a reference count per pixel)
+        if dense == 1 and b >= 0:
+            # the default fields T, Q, U, Qr, Ur in slots 1..5: constant slots, no per-field
+            # branches (element by element: a row view here would cost a reference count per
+            # pixel; variable slot indices made this loop 1.7x slower)
             acc[b, 0] += pw
             acc[b, 1] += pw * maps[0, pix]
             acc[b, 2] += pw * w0[k]
@@ -323,6 +334,14 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
             acc[b, 5] += pw * w3[k]
             if weighted:
                 acc[b, 6] += 1.0
+            continue
+        if dense == 2 and b >= 0:
+            # Qr, Ur alone in slots 1, 2 (the birefringence stacks): likewise
+            acc[b, 0] += pw
+            acc[b, 1] += pw * w2[k]
+            acc[b, 2] += pw * w3[k]
+            if weighted:
+                acc[b, 3] += 1.0
             continue
         vq = 0.0
         vu = 0.0
@@ -399,8 +418,14 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
     grid = (half, nbin / (2.0 * half), nbin, CENTRE_EPS * CENTRE_EPS)
     s_q, s_u, s_qr, s_ur = slots[1], slots[2], slots[3], slots[4]
     need_pol = (s_q >= 0 or s_u >= 0 or s_qr >= 0 or s_ur >= 0) and not count_only
-    dense = (slots[0] == 1 and s_q == 2 and s_u == 3 and s_qr == 4 and s_ur == 5 and slots[5] < 0
-             and slots[6] < 0 and need_pol)
+    # accumulation fast paths (:func:`_accumulate_run`): 1 = T, Q, U, Qr, Ur in slots 1..5,
+    # 2 = Qr, Ur alone in slots 1, 2; 0 = the general path
+    no_eb = slots[5] < 0 and slots[6] < 0 and need_pol
+    dense = 0
+    if no_eb and slots[0] == 1 and s_q == 2 and s_u == 3 and s_qr == 4 and s_ur == 5:
+        dense = 1
+    elif no_eb and slots[0] < 0 and s_q < 0 and s_u < 0 and s_qr == 1 and s_ur == 2:
+        dense = 2
     c_hi = nbin // 2
     centre_bins = (c_hi - 1 if nbin % 2 == 0 else c_hi, c_hi, nbin)
     qrow = maps[1]
@@ -409,7 +434,7 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
     maxn = ring_nphi.max()
     for c in prange(nchunk):
         # scratch for one ring run; rows padded off multiples of 4 KiB (avoids 4K aliasing stalls)
-        bidx = np.empty(maxn + 40, np.int64)
+        bidx = np.empty(maxn + 40, np.int32)
         w = (np.empty(maxn + 24), np.empty(maxn + 56), np.empty(maxn + 88), np.empty(maxn + 120))
         lo = (npts * c) // nchunk
         hi = (npts * (c + 1)) // nchunk
@@ -422,6 +447,7 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
             ca = math.cos(angle[i])
             sa = math.sin(angle[i])
             centre_rot = (ca * ca - sa * sa, 2.0 * ca * sa)
+            phases = _slab_phases(ct0, ca, sa)
             mode = (usable.size > 0, keep[i] and not count_only, need_pol, dense)
             cnt_in = 0
             cnt_use = 0
@@ -438,7 +464,7 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
                 # n·e_φ(p₀) = st sin Δφ, B = −p₀·e_φ(n) = st0 sin Δφ
                 geom = (cph, sph, st * ct0, ct * st0, st, st0, ca, sa)
                 nphi = ring_nphi[r]
-                jj0, count = _ring_run(ct, ring_phi0[r], nphi, phi0[i], geom, ct0, cos_r, half)
+                jj0, count = _ring_run(ct, ring_phi0[r], nphi, phi0[i], geom, ct0, cos_r, half, phases)
                 if count == 0:
                     continue
                 first = min(count, nphi - jj0)
