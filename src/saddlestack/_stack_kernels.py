@@ -142,13 +142,13 @@ def _bin(xx, yy, grid, rcoef):
     ux = (ratio * xx + half) * inv_dx
     uy = (ratio * yy + half) * inv_dx
     inside = (ux >= 0.0) & (uy >= 0.0) & (ux < fnbin) & (uy < fnbin)
-    # int32 (not int64) bins: AVX2 converts four doubles to int32 in one instruction, so the
-    # pass stays vectorised (with int64 it converts one element at a time: 1.5x slower)
-    ix = np.int32(min(max(ux, 0.0), fnbin - 1.0))
-    iy = np.int32(min(max(uy, 0.0), fnbin - 1.0))
-    b = iy * np.int32(nbin) + ix
-    b = b if inside else np.int32(-1)
-    return np.int32(-2) if s2 <= eps2 else b
+    # int64 bins: int32 ones vectorise this pass better on AVX2 (1.5x alone), but made the
+    # whole kernel 10-30% slower on 2 threads (interleaved A/B, 60k saddles at Nside 1024)
+    ix = int(min(max(ux, 0.0), fnbin - 1.0))
+    iy = int(min(max(uy, 0.0), fnbin - 1.0))
+    b = iy * nbin + ix
+    b = b if inside else -1
+    return -2 if s2 <= eps2 else b
 
 
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
@@ -434,7 +434,7 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
     maxn = ring_nphi.max()
     for c in prange(nchunk):
         # scratch for one ring run; rows padded off multiples of 4 KiB (avoids 4K aliasing stalls)
-        bidx = np.empty(maxn + 40, np.int32)
+        bidx = np.empty(maxn + 40, np.int64)
         w = (np.empty(maxn + 24), np.empty(maxn + 56), np.empty(maxn + 88), np.empty(maxn + 120))
         lo = (npts * c) // nchunk
         hi = (npts * (c + 1)) // nchunk

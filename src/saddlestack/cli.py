@@ -568,6 +568,7 @@ def _birefringence(args) -> int:
     from . import birefringence as bf
     from ._atomic import atomic_path
     from .critical import find_critical_points
+    from .hessian import derivatives
     from .pipeline import check_patch, check_simulation
     from .sims import simulate_sky
     from .spectra import camb_spectra, default_lmax
@@ -617,8 +618,10 @@ def _birefringence(args) -> int:
         spec = camb_spectra("scalar", lmax=max(lmax, 2))
     timings["sky"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    points = find_critical_points(sky, refine=True)
-    neighbour = find_critical_points(sky, method="neighbour")
+    derivs = derivatives(sky)  # one set of transforms for both catalogues
+    points = find_critical_points(sky, refine=True, derivs=derivs)
+    neighbour = find_critical_points(sky, method="neighbour", derivs=derivs)
+    del derivs
     timings["points"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
