@@ -56,14 +56,29 @@ def test_matches_the_nonuniform_transform(lmax):
 
 
 def test_sorted_and_unsorted_evaluation_agree():
-    # Above 4096 points the evaluator works in order of θ: the result must not depend on it.
+    # Above 4096 points the evaluator works in its locality order: the result must not depend
+    # on it, nor on ordered=True (the caller's order kept, as Newton does), bit for bit.
     rng = np.random.default_rng(1)
-    alm = hp.synalm(1.0 / (np.arange(65) + 10.0) ** 2, lmax=64)
-    ev = TorusEvaluator(alm)
+    ev = TorusEvaluator(_red_alm(64, rng))
     theta, phi = _points(10000, rng)
     big = ev.partials(theta, phi)
     small = np.concatenate([ev.partials(theta[i:i + 1000], phi[i:i + 1000]) for i in range(0, 10000, 1000)], 1)
     np.testing.assert_array_equal(big, small)
+    order = ev.locality_order(theta, phi)
+    np.testing.assert_array_equal(np.sort(order), np.arange(theta.size))  # a permutation
+    kept = ev.partials(theta, phi, ordered=True)
+    np.testing.assert_array_equal(kept, big)
+    _, g, h = ev(theta[order], phi[order], value=False, ordered=True)
+    _, g0, h0 = ev(theta, phi, value=False)
+    np.testing.assert_array_equal(g, g0[:, order])
+    np.testing.assert_array_equal(h, h0[:, order])
+    np.testing.assert_array_equal(ev.gradient(theta[order], phi[order], ordered=True), g0[:, order])
+    # the order is by bands of 8 grid rows, then grid columns: within a band, the column of
+    # φ never decreases
+    band = np.floor(theta[order] / ev.h).astype(np.int64) >> 3
+    col = np.floor(np.mod(phi[order], 2 * np.pi) / ev.h).astype(np.int64)
+    same = band[1:] == band[:-1]
+    assert np.all(np.diff(band) >= 0) and np.all(np.diff(col)[same] >= 0) and band.max() > 10
 
 
 def test_rejects_an_odd_window():

@@ -143,18 +143,24 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
     per_iter = []
     active_per_iter = []
     iterations = 0
+    # The points in the evaluator's fastest order, found once: they move by a pixel at most,
+    # so each iteration's active points, taken in this order, stay (nearly) in it, and the
+    # evaluator need not sort them again (every update below is per point: the order changes
+    # no result).
+    perm = ev.locality_order(theta, phi) if hasattr(ev, "locality_order") else None
+    fast = {} if perm is None else {"ordered": True}
     for iterations in range(1, max_iter + 1):
-        idx = np.flatnonzero(active)
+        idx = np.flatnonzero(active) if perm is None else perm[active[perm]]
         if idx.size == 0:
             break
         active_per_iter.append(int(idx.size))
         if full_iters is None or iterations <= full_iters:
-            _, g, h = ev(theta[idx], phi[idx], value=False)
+            _, g, h = ev(theta[idx], phi[idx], value=False, **fast)
             hess[:, idx] = h
             if full_iters is not None:
                 hess_at[idx] = hp.ang2vec(theta[idx], phi[idx])
         else:
-            g = ev.gradient(theta[idx], phi[idx])
+            g = ev.gradient(theta[idx], phi[idx], **fast)
             h = np.ascontiguousarray(hess[:, idx])
         grad[:, idx] = g
         status = np.empty(idx.size, np.int8)
