@@ -1048,3 +1048,29 @@ def test_padding_the_radial_polynomial_changes_no_bit(sky, saddles, monkeypatch)
     for f in plain.fields:
         np.testing.assert_array_equal(again[f], plain[f])
     np.testing.assert_array_equal(again.hits, plain.hits)
+
+
+@pytest.mark.parametrize("fields", [FIELDS, ("Qr", "Ur"), ("Ur", "T", "Qr")])
+def test_weighted_and_plain_pair_equals_two_stacks(sky, saddles, fields):
+    """One pass for the weighted and the plain stack (the kernel's third weighting mode, on
+    each of its three accumulation paths) gives both exactly as two separate calls do: the
+    same sums in the same order, so equality is bit for bit (the third field set takes the
+    general path). Random orientations from equal rng states are the same angles."""
+    from saddlestack.stacking import stack_weighted_and_plain
+
+    pts = saddles
+    w = np.random.default_rng(5).uniform(0.1, 3.0, len(pts))
+    kw = {"size": 6 * DEG, "npix": 24, "fields": fields}
+    for orientation in ("hessian", "random"):
+        pair = stack_weighted_and_plain(sky, pts, w, orientation=orientation, rng=3, **kw)
+        weighted = ss.stack(sky, pts, weights=w, orientation=orientation, rng=3, **kw)
+        plain = ss.stack(sky, pts, orientation=orientation, rng=3, **kw)
+        for got, ref in zip(pair, (weighted, plain)):
+            np.testing.assert_array_equal(got.hits, ref.hits)
+            for f in fields:
+                np.testing.assert_array_equal(got[f], ref[f])
+            assert got.n_points == ref.n_points and got.meta == ref.meta
+    with pytest.raises(InputError, match="pixel sampler"):
+        stack_weighted_and_plain(sky, pts, w, method="exact", **kw)
+    with pytest.raises(InputError, match="weights are required"):
+        stack_weighted_and_plain(sky, pts, None, **kw)

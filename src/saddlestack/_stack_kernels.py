@@ -276,13 +276,21 @@ def _ring_run(ct_r, phi0_r, nphi, phi, geom, ct0, cos_r, half, phases):
 @njit(cache=True, inline="always")
 def _deposit(acc, b, slots, values, pw, weighted):
     """One sample into bin b of ``acc``: its hit (its weight ``pw``), each stacked field times
-    ``pw`` into its slot and, for a weighted stack, a count into the last slot."""
+    ``pw`` into its slot and, for a weighted stack, a count into the last slot; with
+    ``weighted`` = 2 the count sits in the middle slot and each field's plain sum follows it
+    (see :func:`pixel_stack`)."""
     acc[b, 0] += pw
     for f in range(len(values)):
         if slots[f] >= 0:
             acc[b, slots[f]] += pw * values[f]
-    if weighted:
+    if weighted == 1:
         acc[b, acc.shape[1] - 1] += 1.0
+    elif weighted == 2:
+        mid = acc.shape[1] // 2
+        acc[b, mid] += 1.0
+        for f in range(len(values)):
+            if slots[f] >= 0:
+                acc[b, mid + slots[f]] += values[f]
 
 
 @njit(cache=True, inline="always")
@@ -332,16 +340,27 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
             acc[b, 3] += pw * w1[k]
             acc[b, 4] += pw * w2[k]
             acc[b, 5] += pw * w3[k]
-            if weighted:
+            if weighted == 1:
                 acc[b, 6] += 1.0
+            elif weighted == 2:
+                acc[b, 6] += 1.0
+                acc[b, 7] += maps[0, pix]
+                acc[b, 8] += w0[k]
+                acc[b, 9] += w1[k]
+                acc[b, 10] += w2[k]
+                acc[b, 11] += w3[k]
             continue
         if dense == 2 and b >= 0:
             # Qr, Ur alone in slots 1, 2 (the birefringence stacks): likewise
             acc[b, 0] += pw
             acc[b, 1] += pw * w2[k]
             acc[b, 2] += pw * w3[k]
-            if weighted:
+            if weighted == 1:
                 acc[b, 3] += 1.0
+            elif weighted == 2:
+                acc[b, 3] += 1.0
+                acc[b, 4] += w2[k]
+                acc[b, 5] += w3[k]
             continue
         vq = 0.0
         vu = 0.0
@@ -400,16 +419,19 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
         a tuple so that each length compiles to an unrolled polynomial.
     count_only : bool
         Only fill ``n_in``/``n_use`` (coverage pass).
-    acc : float64 (nchunk, nbin*nbin, nslot [+ 1 if weighted])
+    acc : float64 (nchunk, nbin*nbin, nslot [+ 1 if weighted] [+ nslot − 1 if weighted = 2])
         Accumulators, one per chunk of points (run in parallel), added to: [..., 0] pixel
         counts (weighted: Σ weight), [..., slot] field sums (times the weight), and for a
-        weighted stack [..., -1] the pixel counts. With ``count_only``, shape (nchunk, 1, 1).
+        weighted stack [..., nslot] the pixel counts; with ``weighted`` = 2 also
+        [..., nslot + slot] the plain (unweighted) field sums, so that one pass gives both
+        stacks. With ``count_only``, shape (nchunk, 1, 1).
     n_in, n_use : int64 (npts,)
         Pixels inside each patch, and usable ones among them (overwritten).
     pweight : float64 (npts,)
         Weight of each point (all 1.0 when not ``weighted``).
-    weighted : bool
-        Keep the pixel counts in the extra last slot.
+    weighted : int
+        0: plain stack; 1: keep the pixel counts in the extra last slot; 2: also the plain
+        field sums after them.
     """
     npts = theta0.size
     nchunk = acc.shape[0]

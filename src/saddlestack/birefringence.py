@@ -645,11 +645,13 @@ def matched_weights(points) -> np.ndarray:
     return eig[:, 0] - eig[:, 1]
 
 
-def weighted_stack(sky, points, weights, *, rng=None, **stack_kwargs):
+def weighted_stack(sky, points, weights, *, rng=None, with_plain: bool = False, **stack_kwargs):
     """Weighted mean stack (µK): :func:`saddlestack.stack` with ``weights=``, each point's
     samples counting with its weight, plus what the fit needs: ``meta["model_scale"]`` =
     ⟨ε w⟩/⟨w⟩ / ⟨ε⟩ (ε = λ₊ − λ₋), which scales the uniform model of oriented saddles to this
     stack (exact for saddles, whose mean pattern is ∝ ε), and ``meta["n_eff"]`` = (Σw)²/Σw².
+    ``with_plain=True`` returns ``(weighted, plain)``: the uniform stack of the same points too,
+    from the same pass (:func:`saddlestack.stacking.stack_weighted_and_plain`).
 
     Parameters
     ----------
@@ -663,15 +665,19 @@ def weighted_stack(sky, points, weights, *, rng=None, **stack_kwargs):
         Passed to :func:`saddlestack.stack`.
     """
     from . import stack as _stack
+    from .stacking import stack_weighted_and_plain
 
-    out = _stack(sky, points, weights=weights, rng=rng, **stack_kwargs)
+    if with_plain:
+        out, plain = stack_weighted_and_plain(sky, points, weights, rng=rng, **stack_kwargs)
+    else:
+        out = _stack(sky, points, weights=weights, rng=rng, **stack_kwargs)
     w = np.asarray(weights, dtype=np.float64)
     eps = matched_weights(points)
     scale = float(np.sum(w * eps) / w.sum() / eps.mean()) if eps.mean() != 0 else 1.0
     if out.n_points == 0:
         raise InputError("no point with a positive weight could be stacked")
     out.meta.update(model_scale=scale, weights="per point", kind=points.meta.get("selection"))
-    return out
+    return (out, plain) if with_plain else out
 
 
 def ensemble_reduction(task, sky, stacks) -> dict:

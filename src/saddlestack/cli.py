@@ -631,10 +631,12 @@ def _birefringence(args) -> int:
         return stack(sky, pts, orientation="random", rng=rng, **common)
 
     saddles = points.select("saddle")
-    stacks = {"saddle": stack(sky, saddles, **common), "max": unoriented(points.select("max")),
+    # the matched-weight and the uniform saddle stacks from one pass over the patches
+    weighted, uniform = bf.weighted_stack(sky, saddles, bf.matched_weights(saddles), rng=rng, with_plain=True,
+                                          **common)
+    stacks = {"saddle": uniform, "weighted": weighted, "max": unoriented(points.select("max")),
               "min": unoriented(points.select("min")),
               "nb_max": unoriented(neighbour.select("max")), "nb_min": unoriented(neighbour.select("min"))}
-    stacks["weighted"] = bf.weighted_stack(sky, saddles, bf.matched_weights(saddles), rng=rng, **common)
     timings["stacks"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     noise = args.pol_noise

@@ -57,7 +57,7 @@ from .errors import InputError, check_choice
 from .sky import Sky, sky_fingerprint
 from .threads import n_threads
 
-__all__ = ["Stack", "stack", "combine", "radial_stokes", "RADIAL_SIGN", "FIELDS", "ORIENTATIONS", "METHODS"]
+__all__ = ["Stack", "stack", "stack_weighted_and_plain", "combine", "radial_stokes", "RADIAL_SIGN", "FIELDS", "ORIENTATIONS", "METHODS"]
 
 log = logging.getLogger(__name__)
 
@@ -209,7 +209,8 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
           orientation: str | None = None, fields=("T", "Q", "U", "Qr", "Ur"), mask=None,
           method: str = "auto", oversample: int = 1, rng=None, radial_sign: int = RADIAL_SIGN,
           min_patch_usable: float | None = None, weights=None, progress: bool = False,
-          nthreads: int | None = None, oriented: bool | None = None, min_coverage: float | None = None) -> Stack:
+          nthreads: int | None = None, oriented: bool | None = None, min_coverage: float | None = None,
+          _pair: bool = False) -> Stack:
     """Stack sky patches (µK) around critical points, oriented or not (paper §3.1, App. A).
 
     Parameters
@@ -260,6 +261,7 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
     Returns
     -------
     Stack
+        (With the private ``_pair``, see :func:`stack_weighted_and_plain`.)
     """
     if not isinstance(sky, Sky):
         raise InputError(f"sky must be a saddlestack.Sky, got {type(sky).__name__}")
@@ -304,11 +306,16 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
     if len(points) == 0:
         warnings.warn("stack: the point selection is empty; returning an all-zero stack with n_points=0",
                       RuntimeWarning, stacklevel=2)
-        return _empty(fields, centres, meta)
+        return _empty_pair(fields, centres, meta) if _pair else _empty(fields, centres, meta)
 
     angle = _angles(points, orientation, rng)
     nth = n_threads(nthreads)
-    if method == "pixel":
+    if _pair and (weights is None or method != "pixel"):
+        raise InputError("a weighted and plain pair of stacks needs weights and method='pixel'")
+    if _pair:
+        sums, hits, wsum, used, plain = _pixel_sums(sky, points, angle, fields, usable, size, npix, radial_sign,
+                                                    min_patch_usable, progress, nth, weights, pair=True)
+    elif method == "pixel":
         sums, hits, wsum, used = _pixel_sums(sky, points, angle, fields, usable, size, npix,
                                              radial_sign, min_patch_usable, progress, nth, weights)
     else:
@@ -323,12 +330,32 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
     if n_used == 0:
         warnings.warn(f"stack: all {len(points)} points fall below min_patch_usable={min_patch_usable}; "
                       "returning an all-zero stack with n_points=0", RuntimeWarning, stacklevel=2)
-        return _empty(fields, centres, meta)
+        return _empty_pair(fields, centres, meta) if _pair else _empty(fields, centres, meta)
     with np.errstate(invalid="ignore", divide="ignore"):
         images = {f: np.where(wsum > 0, sums[k] / np.where(wsum > 0, wsum, 1.0), 0.0) for k, f in enumerate(fields)}
     out = Stack(images=images, x=centres, y=centres.copy(), hits=hits, n_points=n_used, meta=meta)
     log.info("%r", out)
+    if _pair:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            images = {f: np.where(hits > 0, plain[k] / np.where(hits > 0, hits, 1), 0.0) for k, f in enumerate(fields)}
+        meta = {k: v for k, v in meta.items() if k not in ("weighted", "n_eff")}
+        return out, Stack(images=images, x=centres.copy(), y=centres.copy(), hits=hits.copy(), n_points=n_used,
+                          meta=meta)
     return out
+
+
+def stack_weighted_and_plain(sky: Sky, points: CriticalPoints, weights, **kwargs) -> tuple[Stack, Stack]:
+    """The weighted stack of :func:`stack` (``weights=``) and the plain stack of the same points,
+    from one pass over their patches (pixel sampler only): the second stack costs two
+    accumulator updates per field and sample instead of a second pass. Both are what two
+    separate calls give (same angles for random orientations only from the same ``rng``
+    state: here they are drawn once, for both). ``kwargs`` as for :func:`stack`.
+    """
+    if kwargs.get("method", "auto") not in ("auto", "pixel"):
+        raise InputError("stack_weighted_and_plain: only the pixel sampler (method='pixel') stacks both in one pass")
+    if weights is None:
+        raise InputError("stack_weighted_and_plain: weights are required")
+    return stack(sky, points, weights=weights, _pair=True, **kwargs)
 
 
 # -- validation ----------------------------------------------------------------------------------
@@ -406,6 +433,10 @@ def _angles(points: CriticalPoints, orientation: str, rng) -> np.ndarray:
     return np.random.default_rng(rng).uniform(0.0, 2.0 * math.pi, len(points))
 
 
+def _empty_pair(fields, centres, meta) -> tuple[Stack, Stack]:
+    return _empty(fields, centres, meta), _empty(fields, centres.copy(), dict(meta))
+
+
 def _empty(fields, centres, meta) -> Stack:
     shape = (centres.size, centres.size)
     meta["n_dropped"] = meta.get("n_dropped", 0)
@@ -450,7 +481,8 @@ def _slots(fields) -> np.ndarray:
     return np.array([fields.index(f) + 1 if f in fields else -1 for f in SLOT_ORDER], np.int64)
 
 
-def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable, progress, nth, weights):
+def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable, progress, nth, weights,
+                pair=False):
     import numba
 
     from ._stack_kernels import asin_ratio_coefficients, pixel_stack, ring_layout
@@ -468,11 +500,12 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
     theta0 = np.ascontiguousarray(points.theta[order], np.float64)
     phi0 = np.ascontiguousarray(points.phi[order], np.float64)
     angle = np.ascontiguousarray(np.asarray(angle)[order], np.float64)
-    weighted = weights is not None
+    weighted = 0 if weights is None else 2 if pair else 1  # the kernel's modes
     pweight = np.ascontiguousarray(weights[order]) if weighted else np.ones(theta0.size)
     npts = theta0.size
     nbin2 = npix * npix
-    nslot = len(fields) + 1 + weighted
+    nf = len(fields)
+    nslot = nf + 1 + (weighted > 0) + (nf if weighted == 2 else 0)
     n_in = np.zeros(npts, np.int64)
     n_use = np.zeros(npts, np.int64)
     keep = np.ones(npts, bool)
@@ -508,16 +541,18 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
     finally:
         numba.set_num_threads(old_threads)
     total = acc.sum(axis=0)
-    nf = len(fields)
     sums = np.ascontiguousarray(total[:, 1:1 + nf].T).reshape(nf, npix, npix)
+    plain = (np.ascontiguousarray(total[:, nf + 2:].T).reshape(nf, npix, npix) if weighted == 2 else None)
     if weighted:
-        hits = np.rint(total[:, -1]).astype(np.int64).reshape(npix, npix)
+        hits = np.rint(total[:, nf + 1]).astype(np.int64).reshape(npix, npix)
         wsum = total[:, 0].reshape(npix, npix)
     else:
         hits = np.rint(total[:, 0]).astype(np.int64).reshape(npix, npix)
         wsum = hits
     used = np.empty(npts, bool)
     used[order] = keep
+    if pair:
+        return sums, hits, wsum, used, plain
     return sums, hits, wsum, used
 
 
