@@ -299,9 +299,10 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
     each with the point's weight ``pw`` (1 for an unweighted stack: x·1.0 is exact).
 
     ``run`` = (first pixel along the ring, length, nphi, RING index of the ring's first pixel);
-    ``mode`` = (has_mask, accumulate, need_pol, dense: the fast path, see :func:`pixel_stack`); ``centre_rot`` = (cos, sin) of 2·angle,
-    the patch rotation at the centre; ``centre_bins`` = (lowest, highest) central bin per axis,
-    and nbin. Returns the pixels inside the patch and the usable ones among them.
+    ``mode`` = (has_mask, accumulate, need_pol, dense: the fast path, see :func:`pixel_stack`);
+    ``centre_rot`` = (cos, sin) of 2·angle, the patch rotation at the centre; ``centre_bins`` =
+    (lowest, highest) central bin per axis, and nbin. Returns the pixels inside the patch and
+    the usable ones among them.
     """
     jj0, count, nphi, start = run
     has_mask, accumulate, need_pol, dense = mode

@@ -57,7 +57,8 @@ from .errors import InputError, check_choice
 from .sky import Sky, sky_fingerprint
 from .threads import n_threads
 
-__all__ = ["Stack", "stack", "stack_weighted_and_plain", "combine", "radial_stokes", "RADIAL_SIGN", "FIELDS", "ORIENTATIONS", "METHODS"]
+__all__ = ["Stack", "stack", "stack_weighted_and_plain", "combine", "radial_stokes", "RADIAL_SIGN", "FIELDS",
+           "ORIENTATIONS", "METHODS"]
 
 log = logging.getLogger(__name__)
 
@@ -310,9 +311,7 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
 
     angle = _angles(points, orientation, rng)
     nth = n_threads(nthreads)
-    if _pair and (weights is None or method != "pixel"):
-        raise InputError("a weighted and plain pair of stacks needs weights and method='pixel'")
-    if _pair:
+    if _pair:  # from stack_weighted_and_plain, which checked weights and method
         sums, hits, wsum, used, plain = _pixel_sums(sky, points, angle, fields, usable, size, npix, radial_sign,
                                                     min_patch_usable, progress, nth, weights, pair=True)
     elif method == "pixel":
