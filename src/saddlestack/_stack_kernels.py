@@ -341,10 +341,9 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
             acc[b, 3] += pw * w1[k]
             acc[b, 4] += pw * w2[k]
             acc[b, 5] += pw * w3[k]
-            if weighted == 1:
+            if weighted:
                 acc[b, 6] += 1.0
-            elif weighted == 2:
-                acc[b, 6] += 1.0
+            if weighted == 2:
                 acc[b, 7] += maps[0, pix]
                 acc[b, 8] += w0[k]
                 acc[b, 9] += w1[k]
@@ -356,10 +355,9 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
             acc[b, 0] += pw
             acc[b, 1] += pw * w2[k]
             acc[b, 2] += pw * w3[k]
-            if weighted == 1:
+            if weighted:
                 acc[b, 3] += 1.0
-            elif weighted == 2:
-                acc[b, 3] += 1.0
+            if weighted == 2:
                 acc[b, 4] += w2[k]
                 acc[b, 5] += w3[k]
             continue

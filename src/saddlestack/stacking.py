@@ -311,12 +311,10 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
 
     angle = _angles(points, orientation, rng)
     nth = n_threads(nthreads)
-    if _pair:  # from stack_weighted_and_plain, which checked weights and method
+    plain = None  # the plain sums of a pair (stack_weighted_and_plain checked weights and method)
+    if method == "pixel":
         sums, hits, wsum, used, plain = _pixel_sums(sky, points, angle, fields, usable, size, npix, radial_sign,
-                                                    min_patch_usable, progress, nth, weights, pair=True)
-    elif method == "pixel":
-        sums, hits, wsum, used = _pixel_sums(sky, points, angle, fields, usable, size, npix,
-                                             radial_sign, min_patch_usable, progress, nth, weights)
+                                                    min_patch_usable, progress, nth, weights, pair=_pair)
     else:
         sums, hits, wsum, used = _exact_sums(sky, points, angle, fields, usable, size, npix,
                                              oversample, radial_sign, min_patch_usable, progress, nth, weights)
@@ -330,23 +328,26 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
         warnings.warn(f"stack: all {len(points)} points fall below min_patch_usable={min_patch_usable}; "
                       "returning an all-zero stack with n_points=0", RuntimeWarning, stacklevel=2)
         return _empty_pair(fields, centres, meta) if _pair else _empty(fields, centres, meta)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        images = {f: np.where(wsum > 0, sums[k] / np.where(wsum > 0, wsum, 1.0), 0.0) for k, f in enumerate(fields)}
-    out = Stack(images=images, x=centres, y=centres.copy(), hits=hits, n_points=n_used, meta=meta)
+    out = Stack(images=_means(sums, wsum, fields), x=centres, y=centres.copy(), hits=hits, n_points=n_used,
+                meta=meta)
     log.info("%r", out)
     if _pair:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            images = {f: np.where(hits > 0, plain[k] / np.where(hits > 0, hits, 1), 0.0) for k, f in enumerate(fields)}
         meta = {k: v for k, v in meta.items() if k not in ("weighted", "n_eff")}
-        return out, Stack(images=images, x=centres.copy(), y=centres.copy(), hits=hits.copy(), n_points=n_used,
-                          meta=meta)
+        return out, Stack(images=_means(plain, hits, fields), x=centres.copy(), y=centres.copy(), hits=hits.copy(),
+                          n_points=n_used, meta=meta)
     return out
+
+
+def _means(sums, denom, fields) -> dict:
+    """Per-bin means sums / denom of each field (0 where nothing fell)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return {f: np.where(denom > 0, sums[k] / np.where(denom > 0, denom, 1.0), 0.0) for k, f in enumerate(fields)}
 
 
 def stack_weighted_and_plain(sky: Sky, points: CriticalPoints, weights, **kwargs) -> tuple[Stack, Stack]:
     """The weighted stack of :func:`stack` (``weights=``) and the plain stack of the same points,
-    from one pass over their patches (pixel sampler only): the second stack costs two
-    accumulator updates per field and sample instead of a second pass. Both are what two
+    from one pass over their patches (pixel sampler only): the second stack costs one more
+    accumulator update per field and sample instead of a second pass. Both are what two
     separate calls give (same angles for random orientations only from the same ``rng``
     state: here they are drawn once, for both). ``kwargs`` as for :func:`stack`.
     """
@@ -550,9 +551,7 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
         wsum = hits
     used = np.empty(npts, bool)
     used[order] = keep
-    if pair:
-        return sums, hits, wsum, used, plain
-    return sums, hits, wsum, used
+    return sums, hits, wsum, used, plain
 
 
 # -- exact sampler -------------------------------------------------------------------------------
