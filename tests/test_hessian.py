@@ -71,6 +71,49 @@ def test_grid_derivatives_match_pointwise_evaluation(monkeypatch, chunk):
     np.testing.assert_allclose(d.hessian, hess, atol=1e-8)
 
 
+def spin_route(alm, nside):
+    """∇f and H from ducc0's spin-1 and spin-2 syntheses on every ring (the other route)."""
+    import ducc0
+
+    lmax = hp.Alm.getlmax(alm.size)
+    ell = np.arange(lmax + 1.0)
+    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
+    common = dict(lmax=lmax, nthreads=1, **info)
+    npix = hp.nside2npix(nside)
+    grad, traceless, lap = np.empty((2, npix)), np.empty((2, npix)), np.empty((1, npix))
+    ducc0.sht.synthesis(alm=hp.almxfl(alm, np.sqrt(ell * (ell + 1)))[None], map=grad, spin=1, mode="GRAD_ONLY",
+                        **common)
+    s2 = -np.sqrt(np.maximum((ell - 1) * ell * (ell + 1) * (ell + 2), 0))
+    ducc0.sht.synthesis(alm=hp.almxfl(alm, s2)[None], map=traceless, spin=2, mode="GRAD_ONLY", **common)
+    ducc0.sht.synthesis(alm=hp.almxfl(alm, -ell * (ell + 1))[None], map=lap, spin=0, **common)
+    re, im = traceless
+    return grad, np.array([0.5 * (lap[0] + re), 0.5 * (lap[0] - re), 0.5 * im])
+
+
+@pytest.mark.parametrize("block, polar_sin", [(256, 0.05), (37, 0.05), (37, 0.0)])
+def test_legendre_route_matches_spin_syntheses(scalar_spectra, monkeypatch, block, polar_sin):
+    """The grid derivatives' Legendre route (sin θ ∂_θ recursion in ℓ, ring factors 1/sin²θ)
+    against the spin-weighted syntheses, on every pixel of an Nside 64 simulation.
+
+    Block 37 cuts the rings into uneven blocks (one ends next to the equator ring); polar_sin 0
+    takes the Legendre route on the polar rings too. Both routes are exact to rounding: they
+    differ by at most 4e-13 of each map's maximum here, with or without the spin rings (at
+    Nside 1024 the division by sin²θ costs 2e-11 on the first ring, hence POLAR_SIN), so 1e-12
+    bounds rounding; a wrong sign or factor in any term would be O(1)."""
+    monkeypatch.setattr(ss.hessian, "_RING_BLOCK", block)
+    monkeypatch.setattr(ss.hessian, "POLAR_SIN", polar_sin)
+    nside = 64
+    sky = ss.simulate_sky(scalar_spectra, nside, fwhm=np.radians(1.0), rng=5, lmax=3 * nside - 1)
+    d = derivatives(sky)
+    grad, hess = spin_route(sky.alm[0], nside)
+    tol = 1e-12
+    np.testing.assert_allclose(d.value, hp.alm2map(sky.alm[0], nside), atol=1e-12 * np.abs(d.value).max())
+    for k in range(2):
+        np.testing.assert_allclose(d.grad[k], grad[k], atol=tol * np.abs(grad[k]).max())
+    for k in range(3):
+        np.testing.assert_allclose(d.hessian[k], hess[k], atol=tol * np.abs(hess[k]).max())
+
+
 def test_agrees_with_healpy_successive_derivatives(scalar_spectra):
     """healpy's route (alm2map_der1, re-analyse, alm2map_der1 again) on a smooth map.
 

@@ -1,14 +1,23 @@
 """Exact first and second covariant derivatives of a band-limited scalar field on the sphere.
 
 Everything is computed directly from the harmonic coefficients a_ℓm with ducc0 (no
-pixel-space re-analysis), in the orthonormal frame (e_θ, e_φ):
+pixel-space re-analysis), in the orthonormal frame (e_θ, e_φ). The grid derivatives
+(:func:`derivatives`) take three spin-0 Legendre transforms (``ducc0.sht.alm2leg``, the
+costly part of a synthesis) and six cheap ring FFTs (``ducc0.sht.leg2map``):
 
-* value f: spin-0 synthesis of a_ℓm;
-* gradient (∂_θ f, ∂_φ f / sin θ): spin-1 synthesis of √(ℓ(ℓ+1)) a_ℓm (gradient mode);
-* Laplacian ∇²f = H_θθ + H_φφ: spin-0 synthesis of −ℓ(ℓ+1) a_ℓm;
-* traceless part (H_θθ − H_φφ, 2 H_θφ) = (Re, Im) of ð²f: spin-2 synthesis of
-  −√((ℓ−1)ℓ(ℓ+1)(ℓ+2)) a_ℓm (gradient mode; the minus sign undoes healpy's
-  Q + iU = −Σ (a_E + i a_B) ₂Y_ℓm convention).
+* F_m(θ) of a_ℓm gives f, ∂_φ f (× i m) and ∂²_φ f (× −m²);
+* G_m(θ) of the coefficients of sin θ ∂_θ f gives sin θ ∂_θ f and sin θ ∂_θ ∂_φ f (× i m),
+  with sin θ ∂_θ Y_ℓm = ℓ c_{ℓ+1,m} Y_{ℓ+1,m} − (ℓ + 1) c_{ℓm} Y_{ℓ−1,m},
+  c_ℓm = √((ℓ² − m²)/(4ℓ² − 1)) (:func:`_sin_dtheta_alm`);
+* L_m(θ) of −ℓ(ℓ+1) a_ℓm gives the Laplacian ∇²f = H_θθ + H_φφ.
+
+At Nside 1024, ℓ ≤ 3009 on 2 threads that is 4.7 s against 10.1 s for the spin-0, spin-1
+and spin-2 syntheses of a_ℓm, √(ℓ(ℓ+1)) a_ℓm and −√((ℓ−1)ℓ(ℓ+1)(ℓ+2)) a_ℓm and the Laplacian
+(in ducc0 0.42 a spin-1 or spin-2 synthesis costs three spin-0 ones), and the two routes
+agree to 1e-12 of each map's maximum. The division by sin θ, sin²θ would lose digits on the
+rings closest to the poles (2e-11 on the first one), so the rings with sin θ < :data:`POLAR_SIN`
+take the spin syntheses instead (the evaluator at arbitrary points, :class:`PointEvaluator`,
+uses them everywhere).
 
 H is the covariant Hessian of the paper's section 3.1,
 H_θθ = ∂²_θ f, H_φφ = ∂²_φ f / sin²θ + cot θ ∂_θ f,
@@ -239,33 +248,142 @@ def derivatives(sky_or_alm, nside: int | None = None, *, field: str = "T", lmax:
     nthreads : int, optional
         ducc0 threads (default: all cores).
     """
-    import ducc0
-
     if nside is None:
         if not isinstance(sky_or_alm, Sky):
             raise InputError("nside is required when derivatives are taken of raw alm")
         nside = sky_or_alm.nside
     nside = check_nside(nside)
     alm = field_alm(sky_or_alm, field=field, lmax=lmax)
-    lmax, lap_alm, grad_alm, spin2_alm = _derivative_alms(alm)
+    lmax = lmax_of_alm(alm.size)
     if lmax > 4 * nside:
         raise InputError(f"lmax={lmax} is far beyond what nside={nside} can represent (<= 4*nside)")
-    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
     nth = n_threads(nthreads)
+    value, grad, hess = _legendre_derivatives(alm, lmax, nside, nth)
+    name = field if isinstance(sky_or_alm, Sky) else "scalar"
+    return Derivatives(value=value, grad=grad, hessian=hess, field=name, lmax=lmax)
+
+
+#: Rings with sin θ below this take the spin-1 and spin-2 syntheses (see the module docstring):
+#: there the division by sin²θ of the Legendre route would cost more than a digit.
+POLAR_SIN = 0.05
+
+#: Mirrored ring pairs per block of the Legendre route (its arrays stay ~50 MB at Nside 2048).
+_RING_BLOCK = 256
+
+
+def _legendre_derivatives(alm: np.ndarray, lmax: int, nside: int, nthreads: int):
+    """f (npix,), ∇f (2, npix) and H (3, npix) on the RING grid, block by block of mirrored
+    ring pairs (ducc0 shares the Legendre recursion of θ and π − θ)."""
+    import ducc0
+
+    from ._derivative_kernels import derivative_rows
+
+    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
+    theta, nphi, ringstart = info["theta"], info["nphi"].astype(np.int64), info["ringstart"].astype(np.int64)
+    nring = theta.size
     npix = 12 * nside * nside
     value = np.empty((1, npix))
     grad = np.empty((2, npix))
     hess = np.empty((3, npix))
-    common = dict(lmax=lmax, nthreads=nth, **info)
-    ducc0.sht.synthesis(alm=alm[None], map=value, spin=0, **common)
-    ducc0.sht.synthesis(alm=grad_alm[None], map=grad, spin=1, mode="GRAD_ONLY", **common)
-    del grad_alm
-    # hess[2] temporarily holds the Laplacian; hess[0:2] the traceless part (Re, Im of ð²f).
-    ducc0.sht.synthesis(alm=lap_alm[None], map=hess[2:3], spin=0, **common)
-    ducc0.sht.synthesis(alm=spin2_alm[None], map=hess[0:2], spin=2, mode="GRAD_ONLY", **common)
-    _assemble_hessian(hess)
-    name = field if isinstance(sky_or_alm, Sky) else "scalar"
-    return Derivatives(value=value[0], grad=grad, hessian=hess, field=name, lmax=lmax)
+    d_alm, d_mstart = _sin_dtheta_alm(alm, lmax)
+    ell = np.arange(lmax + 1.0)
+    lap_alm = _times_ell_factor(alm, lmax, -ell * (ell + 1.0))
+    mval = np.arange(lmax + 1, dtype=np.uintp)
+    north = (nring + 1) // 2
+    # one set of buffers for every block (fresh ones would cost a page fault per 4 kB each time)
+    most = 2 * min(_RING_BLOCK, north)
+    leg_f = np.empty((1, most, lmax + 1), np.complex128)
+    leg_d = np.empty_like(leg_f)
+    rows = np.empty((4, most, lmax + 1), np.complex128)
+    for b0 in range(0, north, _RING_BLOCK):
+        b1 = min(b0 + _RING_BLOCK, north)
+        rings = np.unique(np.concatenate([np.arange(b0, b1), nring - 1 - np.arange(b0, b1)]))
+        th = theta[rings]
+        n = th.size
+        geom = dict(nphi=info["nphi"][rings], phi0=info["phi0"][rings], ringstart=info["ringstart"][rings],
+                    nthreads=nthreads)
+        f, d, r = leg_f[:, :n], leg_d[:, :n], rows[:, :n]
+        ducc0.sht.alm2leg(alm=alm[None], lmax=lmax, theta=th, spin=0, nthreads=nthreads, leg=f)
+        ducc0.sht.leg2map(leg=f, map=value, **geom)
+        ducc0.sht.alm2leg(alm=d_alm[None], lmax=lmax + 1, theta=th, spin=0, mval=mval, mstart=d_mstart,
+                          nthreads=nthreads, leg=d)
+        # Four ring transforms, each divided by sin²θ at the end: (sin θ ∂_θ f) sin θ and
+        # (∂_φ f) sin θ give ∇f; ∂²_φ f + cos θ (sin θ ∂_θ f) gives H_φφ and
+        # (sin θ ∂_θ∂_φ f) − cos θ ∂_φ f gives H_θφ.
+        derivative_rows(f[0], d[0], np.sin(th), np.cos(th), r)
+        factor = 1.0 / np.sin(th) ** 2
+        ducc0.sht.leg2map(leg=r[0:2], ringfactor=factor, map=grad, **geom)
+        ducc0.sht.leg2map(leg=r[2:4], ringfactor=factor, map=hess[1:3], **geom)
+        ducc0.sht.alm2leg(alm=lap_alm[None], lmax=lmax, theta=th, spin=0, nthreads=nthreads, leg=f)
+        ducc0.sht.leg2map(leg=f, map=hess[0:1], **geom)
+        # the block's two bands of pixels (the equator ring, when nring is odd, in the first only)
+        for lo, hi in ((b0, b1 - 1), (max(nring - b1, b1), nring - 1 - b0)):
+            band = slice(ringstart[lo], ringstart[hi] + nphi[hi])
+            hess[0, band] -= hess[1, band]          # H_θθ = ∇²f − H_φφ
+    _polar_rings_by_spin(alm, lap_alm, lmax, info, nthreads, grad, hess)
+    return value[0], grad, hess
+
+
+def _polar_rings_by_spin(alm, lap_alm, lmax, info, nthreads, grad, hess) -> None:
+    """Overwrite ∇f and H on the rings with sin θ < :data:`POLAR_SIN` with the spin-1 and
+    spin-2 syntheses (no division by sin θ there); ``lap_alm``: −ℓ(ℓ+1) a_ℓm."""
+    import ducc0
+
+    rings = np.flatnonzero(np.sin(info["theta"]) < POLAR_SIN)
+    if not rings.size:
+        return
+    ell = np.arange(lmax + 1.0)
+    spin2_alm = _times_ell_factor(alm, lmax, -np.sqrt(np.maximum((ell - 1) * ell * (ell + 1) * (ell + 2), 0.0)))
+    nphi = info["nphi"][rings]
+    local = np.concatenate([[0], np.cumsum(nphi)[:-1]]).astype(np.uintp)   # the rings packed end to end
+    geom = dict(theta=info["theta"][rings], nphi=nphi, phi0=info["phi0"][rings], ringstart=local, lmax=lmax,
+                nthreads=nthreads)
+    n = int(nphi.sum())
+    g = np.empty((2, n))
+    h = np.empty((3, n))
+    ducc0.sht.synthesis(alm=alm[None], map=g, spin=1, mode="DERIV1", **geom)   # of √(ℓ(ℓ+1)) a_ℓm
+    # h[2] temporarily holds the Laplacian; h[0:2] the traceless part (Re, Im of ð²f).
+    ducc0.sht.synthesis(alm=lap_alm[None], map=h[2:3], spin=0, **geom)
+    ducc0.sht.synthesis(alm=spin2_alm[None], map=h[0:2], spin=2, mode="GRAD_ONLY", **geom)
+    _assemble_hessian(h)
+    for r, k, size in zip(rings, local.astype(np.int64), nphi.astype(np.int64)):
+        s0 = int(info["ringstart"][r])
+        grad[:, s0 : s0 + size] = g[:, k : k + size]
+        hess[:, s0 : s0 + size] = h[:, k : k + size]
+
+
+def _times_ell_factor(alm: np.ndarray, lmax: int, factor: np.ndarray) -> np.ndarray:
+    """a_ℓm × factor[ℓ], block by block of m (healpy ordering)."""
+    out = np.empty_like(alm, dtype=np.complex128)
+    start = 0
+    for m in range(lmax + 1):
+        stop = start + lmax + 1 - m
+        np.multiply(alm[start:stop], factor[m:], out=out[start:stop])
+        start = stop
+    return out
+
+
+def _sin_dtheta_alm(alm: np.ndarray, lmax: int):
+    """Coefficients b_Lm (L <= lmax + 1, m <= lmax) of sin θ ∂_θ f, and the ``mstart`` of their layout
+    for ``ducc0.sht.alm2leg(lmax=lmax + 1, mval=0..lmax)``: b_Lm = (L − 1) c_Lm a_{L−1,m} − (L + 2) c_{L+1,m} a_{L+1,m},
+    c_Lm = √((L² − m²)/(4L² − 1)), from sin θ ∂_θ Y_ℓm = ℓ c_{ℓ+1,m} Y_{ℓ+1,m} − (ℓ + 1) c_ℓm Y_{ℓ−1,m}."""
+    ell = np.arange(lmax + 3, dtype=np.float64)
+    out = np.empty(alm.size + lmax + 1, np.complex128)  # one more ℓ per m
+    mstart = np.empty(lmax + 1, np.uintp)
+    src = dst = 0
+    for m in range(lmax + 1):
+        n = lmax + 1 - m
+        a = alm[src : src + n]            # ℓ = m..lmax
+        big = ell[m + 1 : lmax + 3]       # L = m+1..lmax+2
+        c = np.sqrt((big * big - m * m) / (4.0 * big * big - 1.0))   # c_{L,m}, L = m+1..lmax+2
+        b = out[dst : dst + n + 1]        # L = m..lmax+1
+        b[0] = 0.0
+        np.multiply(a, ell[m : lmax + 1] * c[: n], out=b[1:])          # (L−1) c_{L,m} a_{L−1}
+        b[: n - 1] -= (ell[m + 2 : lmax + 2] * c[: n - 1]) * a[1:]    # (L+2) c_{L+1,m} a_{L+1}, L = m..lmax−1
+        mstart[m] = dst - m
+        src += n
+        dst += n + 1
+    return out, mstart
 
 
 class PointEvaluator:
