@@ -5,8 +5,10 @@ per-step wall times the pipeline writes to ``summary.json`` (``timings_s``), the
 the whole process and its peak RSS (``resource.getrusage(RUSAGE_CHILDREN)``). Then, in a
 second subprocess on the same sky and the same points, the baselines:
 
-* the four ducc0 syntheses ``hessian.derivatives`` is made of (spin 0, 1, 0, 2), timed alone,
-  and ``derivatives`` itself, in the same process: the ratio the budget bounds (<= 1.3x);
+* the ducc0 transforms ``hessian.derivatives`` is made of (three spin-0 ``alm2leg`` on every
+  ring and six ``leg2map``), timed alone, and ``derivatives`` itself, in the same process: the
+  ratio the budget bounds (<= 1.3x); beside them the four spin-route syntheses (spin 0, 1, 0,
+  2) that ``derivatives`` used before its Legendre route;
 * healpy's successive derivatives: ``alm2map_der1``, then ``map2alm`` of each gradient map
   and ``alm2map_der1`` again (the usual route to second derivatives);
 * stacking by a bilinear ``healpy.get_interp_val`` loop (T, Q, U on each rotated 80 x 80
@@ -58,9 +60,27 @@ def syntheses():
         m = np.empty((1 if spin == 0 else 2, npix))
         ducc0.sht.synthesis(alm=alm[None], map=m, spin=spin, lmax=lmax, nthreads=nthreads,
                             **({"mode": "GRAD_ONLY"} if spin else {}), **info)
+from saddlestack.hessian import _sin_dtheta_alm
+ell = np.arange(lmax + 1.0)
+d_alm, d_mstart = _sin_dtheta_alm(alm, lmax)
+lap_alm = hp.almxfl(alm, -ell * (ell + 1))
+def own_transforms():
+    geo = dict(nphi=info["nphi"], phi0=info["phi0"], ringstart=info["ringstart"], nthreads=nthreads)
+    f = ducc0.sht.alm2leg(alm=alm[None], lmax=lmax, theta=info["theta"], spin=0, nthreads=nthreads)
+    ducc0.sht.leg2map(leg=f, **geo)
+    d = ducc0.sht.alm2leg(alm=d_alm[None], lmax=lmax + 1, theta=info["theta"], spin=0, nthreads=nthreads,
+                          mval=np.arange(lmax + 1, dtype=np.uintp), mstart=d_mstart)
+    four = np.concatenate([d, f, f, d])
+    del f, d
+    ducc0.sht.leg2map(leg=four[:2], **geo)
+    ducc0.sht.leg2map(leg=four[2:], **geo)
+    del four
+    ducc0.sht.leg2map(leg=ducc0.sht.alm2leg(alm=lap_alm[None], lmax=lmax, theta=info["theta"], spin=0,
+                                            nthreads=nthreads), **geo)
 # interleaved, twice each: the shared machine's load drifts
 for rep in range(2):
     res.setdefault("syntheses", []).append(clock(syntheses))
+    res.setdefault("own_transforms", []).append(clock(own_transforms))
     res.setdefault("derivatives", []).append(clock(lambda: derivatives(sky, nthreads=nthreads)))
 
 def healpy_route():
@@ -139,14 +159,16 @@ def table(title, wall, summary, peak, args, base=None):
         tgt = f"<= {target:g}" if target is not None and args.nside == 1024 else ""
         note = ""
         if base and label == "derivatives":
+            own = min(w for w, _ in base["own_transforms"])
             syn = min(w for w, _ in base["syntheses"])
             der = min(w for w, _ in base["derivatives"])
-            syn_cpu = min(c for _, c in base["syntheses"])
+            own_cpu = min(c for _, c in base["own_transforms"])
             der_cpu = min(c for _, c in base["derivatives"])
             tgt = "<= 1.3x"
-            note = (f"its 4 ducc0 syntheses {syn:.2f} s; derivatives() alone {der:.2f} s -> "
-                    f"{der / syn:.2f}x wall, {der_cpu / syn_cpu:.2f}x CPU; healpy successive "
-                    f"alm2map_der1 {base['healpy_derivatives'][0]:.2f} s -> {base['healpy_derivatives'][0] / v:.1f}x slower")
+            note = (f"its ducc0 transforms (3 alm2leg, 6 leg2map) {own:.2f} s; derivatives() alone {der:.2f} s -> "
+                    f"{der / own:.2f}x wall, {der_cpu / own_cpu:.2f}x CPU; the spin route's 4 syntheses {syn:.2f} s "
+                    f"({syn / der:.1f}x); healpy successive alm2map_der1 {base['healpy_derivatives'][0]:.2f} s "
+                    f"-> {base['healpy_derivatives'][0] / v:.1f}x slower")
         if label == "writing the sky" and "write_sky_background" in t:
             note = (f"the wait for it; written in a background thread in {t['write_sky_background']:.2f} s while "
                     "the next steps ran")
