@@ -187,6 +187,22 @@ def _project_stokes(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, 
         w2[k0 + k], w3[k0 + k] = _radial_rotation(q, u, c2g, s2g, sign)
 
 
+@njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
+def _project_radial(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, sign, w2, w3):
+    """:func:`_project_stokes` for the radial Stokes parameters alone (w2, w3): the patch-frame
+    rotation e^{−2iβ} that Q and U need is skipped (the Q_r, U_r fast path)."""
+    a1, a2, st0 = geom[2], geom[3], geom[5]
+    for k in range(n):
+        cd, sd, xx, yy = _frame(tc, ts, t0 + k, geom)
+        bidx[k0 + k] = _bin(xx, yy, grid, rcoef)
+        aa = a1 - a2 * cd            # A = −p₀·e_θ(n)
+        bb = st0 * sd                # B = −p₀·e_φ(n)
+        inv = 1.0 / (xx * xx + yy * yy)
+        c2g = (aa * aa - bb * bb) * inv    # e^{−2iγ} = cos 2γ − i sin 2γ
+        s2g = 2.0 * aa * bb * inv
+        w2[k0 + k], w3[k0 + k] = _radial_rotation(qrow[p0 + k], urow[p0 + k], c2g, s2g, sign)
+
+
 # -- the run of one ring, and its accumulation ----------------------------------------------------
 @njit(cache=True, inline="always")
 def _slab_hull(m, alpha, rc, h, delta):
@@ -386,7 +402,7 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
     return cnt_in, cnt_use
 
 
-@njit(parallel=True, cache=True, fastmath=_FASTMATH, error_model="numpy")
+@njit(parallel=True, cache=True, fastmath=_FASTMATH, error_model="numpy", nogil=True)
 def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half, nbin, sign, rcoef,
                 count_only, acc, n_in, n_use, pweight, weighted):
     """Accumulate field sums and pixel counts of every point into per-chunk accumulators.
@@ -497,7 +513,10 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
                     if n_seg <= 0:
                         continue
                     t_seg = ring_trig[r] + j_seg
-                    if need_pol:
+                    if dense == 2:
+                        _project_radial(tc, ts, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx, qrow, urow,
+                                        start + j_seg, sign, w[2], w[3])
+                    elif need_pol:
                         _project_stokes(tc, ts, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx, qrow, urow,
                                         start + j_seg, sign, w[0], w[1], w[2], w[3])
                     else:
