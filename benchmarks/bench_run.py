@@ -120,7 +120,7 @@ BUDGET = [
     ("derivatives", ("derivatives",), None),
     ("critical points", ("critical_points",), 10.0),
     ("writing the points", ("write_points",), None),
-    ("stacks", ("stacks",), 10.0),
+    ("stacks", ("stacks", "stacks_neighbour"), 10.0),
     ("theory, FB, chi2, figures, summary", ("write_stacks_and_figures", "theory", "figures"), 2.0),
 ]
 
@@ -177,8 +177,12 @@ def table(title, wall, summary, peak, args, base=None):
             extra = base["interp_per_point"][0] * n
             note = (f"get_interp_val loop {1e3 * base['interp_per_point'][0]:.1f} ms/point x {n} points "
                     f"= {extra:.0f} s (from {base['interp_sample']}) -> {extra / v:.0f}x slower")
+            if "stacks_neighbour_background" in t:
+                note += (f"; the neighbour-method stacks ran on one thread beside the critical points, "
+                         f"{t['stacks_neighbour_background']:.2f} s")
         print(f"{label:38s} {v:8.2f} {tgt:>8s}  {note}")
-    other = sorted(set(t) - {s for _, steps, _ in BUDGET for s in steps} - {"write_sky_background"})
+    other = sorted(set(t) - {s for _, steps, _ in BUDGET for s in steps}
+                   - {"write_sky_background", "stacks_neighbour_background"})
     for s in other:
         print(f"{s:38s} {t[s]:8.2f}")
     total_target = {1024: "<= 30", 2048: "<= 180"}.get(args.nside, "")

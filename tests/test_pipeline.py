@@ -255,3 +255,29 @@ def test_hartlap_corrected_chi2_has_mean_dof():
         chi2.append(res.chi2["x"])
     # E = p; the scatter of the mean over 2000 trials is ~ sqrt(2p)·1.5/√2000 ≈ 0.12
     assert abs(np.mean(chi2) - p) < 0.4
+
+
+@pytest.mark.parametrize("overlap", [True, False])
+def test_neighbour_stacks_beside_the_refinement_are_the_direct_ones(tmp_path, monkeypatch, overlap):
+    """The run stacks the neighbour-method hot and cold spots in a second thread while the
+    refinement runs (when numba's threading layer allows it), else after the other stacks.
+    Either way they are the stacks of those points by a direct call: the same hits exactly, the
+    images to 1e-12 of their maximum (one thread instead of two sums the same pixels in other
+    chunks: rounding only)."""
+    from saddlestack.pipeline import RunConfig, run_pipeline
+    from saddlestack.theory import select_spots
+
+    monkeypatch.setattr(ss.threads, "can_overlap", lambda: overlap)
+    config = RunConfig(out=str(tmp_path / "run"), nside=64, fwhm=np.radians(1.5), lmax=128, size=np.radians(6),
+                       npix=16, seed=3)
+    summary = run_pipeline(config)
+    assert ("stacks_neighbour_background" in summary["timings_s"]) == overlap
+    sky = ss.read_sky(tmp_path / "run" / "sky.fits")
+    hot_cold = ss.CriticalPoints.load(tmp_path / "run" / "points-neighbour.fits")
+    for kind in ("max", "min"):
+        on_disk = ss.Stack.load(tmp_path / "run" / f"stack-{kind}-neighbour.fits")
+        ref = ss.stack(sky, select_spots(hot_cold, kind), size=np.radians(6), npix=16, orientation="random", rng=3)
+        np.testing.assert_array_equal(on_disk.hits, ref.hits)
+        for f in ref.images:
+            np.testing.assert_allclose(on_disk.images[f], ref.images[f], rtol=0,
+                                       atol=1e-12 * np.abs(ref.images[f]).max())

@@ -654,6 +654,7 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
     from .stacking import combine, stack
     from .theory import select_spots
     from .theory.compare import region_of
+    from .threads import can_overlap
 
     sky, spec, provenance = _get_sky(config, out, timer, background)
     lmax, lmax_why = config.band_limit()
@@ -664,37 +665,43 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
     search = sky if usable is None else dataclasses.replace(sky, mask=None)
     with timer("derivatives"):
         derivs = derivatives(search, field=config.field)
-    with timer("critical_points"):
-        points = find_critical_points(search, field=config.field, refine=config.refine, derivs=derivs)
-        hot_cold = find_critical_points(search, field=config.field, method="neighbour", derivs=derivs)
-        mask_stats = {}
-        if usable is not None:
-            margin = config.mask_margin if config.mask_margin is not None else 0.5 * sky.fwhm
-            sigma = float(np.std(derivs.value[usable]))
-            points, mask_stats["points"] = _mask_rule(points, usable, margin, sigma, sky.nside)
-            hot_cold, mask_stats["neighbour"] = _mask_rule(hot_cold, usable, margin, sigma, sky.nside)
-            mask_stats["margin_arcmin"] = math.degrees(margin) * 60
-    with timer("write_points"):
-        points.save(out / "points.fits")
-        hot_cold.save(out / "points-neighbour.fits")
-
     size = config.patch_size
     fields = (config.field,) + STACK_FIELDS[1:] if config.field != "T" else STACK_FIELDS
     common = dict(size=size, npix=config.npix, fields=fields, min_coverage=config.min_patch_usable,
                   progress=config.progress)
     unoriented = dict(orientation="random", rng=config.seed)
+    margin = config.mask_margin if config.mask_margin is not None else 0.5 * sky.fwhm
+    sigma = float(np.std(derivs.value[usable])) if usable is not None else None
+    with timer("critical_points"):
+        mask_stats = {}
+        hot_cold = find_critical_points(search, field=config.field, method="neighbour", derivs=derivs)
+        if usable is not None:
+            hot_cold, mask_stats["neighbour"] = _mask_rule(hot_cold, usable, margin, sigma, sky.nside)
+        # paper App. A: maxima (minima) above (below) ν = 0
+        neighbour = {"max-neighbour": select_spots(hot_cold, "max"), "min-neighbour": select_spots(hot_cold, "min")}
+        neighbour_stacks: dict = {}
+        side = _Background(timer)
+        if can_overlap():
+            # The neighbour-method stacks on one thread while the refinement runs: its serial
+            # parts leave a core idle (Nside 1024: 23 s wall, 35 s CPU on 2 cores); 4 s off the run.
+            def stack_neighbours():
+                for kind, pts in neighbour.items():
+                    neighbour_stacks[kind] = stack(sky, pts, **dict(common, progress=False, nthreads=1), **unoriented)
 
-    # paper App. A: maxima (minima) above (below) ν = 0
+            side.submit("stacks_neighbour", stack_neighbours)
+        points = find_critical_points(search, field=config.field, refine=config.refine, derivs=derivs)
+        if usable is not None:
+            points, mask_stats["points"] = _mask_rule(points, usable, margin, sigma, sky.nside)
+            mask_stats["margin_arcmin"] = math.degrees(margin) * 60
+    with timer("write_points"):
+        points.save(out / "points.fits")
+        hot_cold.save(out / "points-neighbour.fits")
+
     selections = {"saddle": (points.select("saddle"), {}), "max": (select_spots(points, "max"), unoriented),
-                  "min": (select_spots(points, "min"), unoriented),
-                  "max-neighbour": (select_spots(hot_cold, "max"), unoriented),
-                  "min-neighbour": (select_spots(hot_cold, "min"), unoriented)}
+                  "min": (select_spots(points, "min"), unoriented)}
     stacks, regions = {}, {}
     with timer("stacks"):
         for kind, (pts, kw) in selections.items():
-            if kind.endswith("-neighbour"):
-                stacks[kind] = stack(sky, pts, **common, **kw)
-                continue
             # by sky region, for the profiles' jackknife covariance; the whole stack is their
             # hits-weighted combination (the same numbers, each point stacked once)
             reg = region_of(pts)
@@ -702,6 +709,11 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
                                    **(dict(kw, rng=np.random.default_rng((config.seed, int(r)))) if "rng" in kw else kw))
                              for r in np.unique(reg)]  # random orientations: one stream per region
             stacks[kind] = combine(regions[kind], meta={"n_input": len(pts)}) if regions[kind] else stack(sky, pts, **common, **kw)
+        if not side.jobs:
+            for kind, pts in neighbour.items():
+                neighbour_stacks[kind] = stack(sky, pts, **common, **unoriented)
+    side.wait()  # the neighbour-method stacks, if they ran beside the refinement
+    stacks.update((kind, neighbour_stacks[kind]) for kind in neighbour)
     with timer("write_stacks_and_figures"):
         for kind, st in stacks.items():
             st.save(out / f"stack-{kind}.fits")
