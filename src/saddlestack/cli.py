@@ -573,6 +573,7 @@ def _birefringence(args) -> int:
     from .sims import simulate_sky
     from .spectra import camb_spectra, default_lmax
     from .stacking import stack
+    from .threads import can_overlap
 
     if args.sky is not None and (args.nside is not None or args.seed is not None):
         raise InputError(f"--sky {args.sky}: --nside and --seed describe a simulation and cannot be used with a sky file")
@@ -619,13 +620,34 @@ def _birefringence(args) -> int:
     timings["sky"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     derivs = derivatives(sky)  # one set of transforms for both catalogues
-    points = find_critical_points(sky, refine=True, derivs=derivs)
     neighbour = find_critical_points(sky, method="neighbour", derivs=derivs)
+    common = dict(size=size, npix=args.npix, fields=("Qr", "Ur"))
+    nb_stacks, nb_info = {}, {}
+    # its own orientation stream (the other stacks draw from ``rng`` below, in order)
+    nb_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
+
+    def stack_neighbours(**kw):
+        t1 = time.perf_counter()
+        try:
+            for kind in ("max", "min"):
+                nb_stacks[f"nb_{kind}"] = stack(sky, neighbour.select(kind), orientation="random", rng=nb_rng,
+                                                **common, **kw)
+        except BaseException as exc:  # raised again in the main thread
+            nb_info["error"] = exc
+        nb_info["seconds"] = time.perf_counter() - t1
+
+    side = None
+    if can_overlap():
+        # on one thread while the refinement runs (its serial parts leave a core idle)
+        import threading
+
+        side = threading.Thread(target=stack_neighbours, kwargs={"nthreads": 1}, name="saddlestack-neighbour-stacks")
+        side.start()
+    points = find_critical_points(sky, refine=True, derivs=derivs)
     del derivs
     timings["points"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
-    common = dict(size=size, npix=args.npix, fields=("Qr", "Ur"))
 
     def unoriented(pts):
         return stack(sky, pts, orientation="random", rng=rng, **common)
@@ -635,8 +657,15 @@ def _birefringence(args) -> int:
     weighted, uniform = bf.weighted_stack(sky, saddles, bf.matched_weights(saddles), rng=rng, with_plain=True,
                                           **common)
     stacks = {"saddle": uniform, "weighted": weighted, "max": unoriented(points.select("max")),
-              "min": unoriented(points.select("min")),
-              "nb_max": unoriented(neighbour.select("max")), "nb_min": unoriented(neighbour.select("min"))}
+              "min": unoriented(points.select("min"))}
+    if side is None:
+        stack_neighbours()
+    else:
+        side.join()
+        timings["neighbour_stacks_beside_points"] = nb_info["seconds"]
+    if "error" in nb_info:
+        raise nb_info["error"]
+    stacks.update(nb_stacks)
     timings["stacks"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     noise = args.pol_noise
