@@ -24,6 +24,7 @@ import numpy as np
 from .errors import InputError, check_choice
 from .hessian import KINDS, Derivatives, classify_hessian, derivatives, field_alm, hessian_frame
 from .sky import Sky, sky_fingerprint
+from .threads import n_threads
 
 __all__ = ["CriticalPoints", "find_critical_points"]
 
@@ -172,7 +173,7 @@ def _grid_minima(values: np.ndarray, nside: int):
     for edge, other, inner in ((start, end, start + 1), (end, start, end - 1)):
         cand[edge] = (v[edge] < v[other]) & (v[edge] < v[inner])
     pix = np.flatnonzero(cand)
-    nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(pix)
+    nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(pix, nthreads=n_threads())
     nbv = np.where(nb >= 0, v[np.maximum(nb, 0)], np.inf)
     keep = np.all(v[pix, None] < nbv, axis=1)
     return pix[keep]
@@ -348,5 +349,5 @@ def _clear_of_mask(usable: np.ndarray, pix: np.ndarray, nside: int) -> np.ndarra
     """True where the pixel and all its HEALPix neighbours are usable."""
     import ducc0
 
-    nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(pix)
+    nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(pix, nthreads=n_threads())
     return usable[pix] & np.all(np.where(nb >= 0, usable[np.maximum(nb, 0)], True), axis=1)

@@ -41,6 +41,7 @@ import numpy as np
 from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_indices, classify_seeds, locate_in_cells, move_points,
                               newton_update, pair_turns, tangent_gradients)
 from .hessian import Derivatives, PointEvaluator
+from .threads import n_threads
 
 __all__ = ["Roots", "Cells", "refine_points", "newton", "move", "poincare_hopf"]
 
@@ -246,10 +247,10 @@ def _dual_corners(nside: int, chunk: int = 1 << 20):
     corners = np.empty((npix + south.size, 4), np.int64)
     for lo in range(0, npix, chunk):
         pix = np.arange(lo, min(lo + chunk, npix))
-        nb = base.neighbors(pix)
+        nb = base.neighbors(pix, nthreads=n_threads())
         corners[lo:lo + pix.size] = np.stack([pix, nb[:, 2], nb[:, 3], nb[:, 4]], axis=1)
     corners[seam[seam != 0]] = -1
-    nb = base.neighbors(south)
+    nb = base.neighbors(south, nthreads=n_threads())
     corners[npix:] = np.stack([south, nb[:, 6], nb[:, 7], nb[:, 0]], axis=1)
     return corners, south
 
@@ -288,7 +289,7 @@ def locate(cells: Cells, theta, phi) -> np.ndarray:
     nside = hp.npix2nside(npix)
     theta = np.asarray(theta, np.float64)
     pix = hp.ang2pix(nside, theta, phi)
-    nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(pix)
+    nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(pix, nthreads=n_threads())
     near = np.concatenate([pix[:, None], nb], axis=1)
     order = np.argsort(cells.south)
     k = np.clip(np.searchsorted(cells.south, near, sorter=order), 0, cells.south.size - 1)
