@@ -330,7 +330,8 @@ def _refined(sky, field, lmax, derivs, grid_pix, sigma, meta, nthreads, *, exhau
     pix = hp.ang2pix(nside, roots.theta, roots.phi)
     # Grid candidates with no exact root within one pixel were minima of |∇f|², not zeros.
     if roots.theta.size and grid_pix.size:
-        dist, _ = cKDTree(hp.ang2vec(roots.theta, roots.phi)).query(np.transpose(hp.pix2vec(nside, grid_pix)), k=1)
+        tree = cKDTree(hp.ang2vec(roots.theta, roots.phi), balanced_tree=False)
+        dist, _ = tree.query(np.transpose(hp.pix2vec(nside, grid_pix)), k=1, workers=n_threads(nthreads))
         not_zeros = int(np.count_nonzero(dist > hp.nside2resol(nside)))
     else:
         not_zeros = int(grid_pix.size)

@@ -470,9 +470,12 @@ def _mask_rule(points, usable, margin: float, sigma: float, nside: int):
         import ducc0
 
         # only masked pixels with a usable neighbour can be the nearest to a usable point
-        nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(masked)
+        from .threads import n_threads
+
+        nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(masked, nthreads=n_threads())
         edge = masked[np.any(np.where(nb >= 0, usable[np.maximum(nb, 0)], False), axis=1)]
-        chord, _ = cKDTree(np.transpose(hp.pix2vec(nside, edge))).query(hp.ang2vec(points.theta, points.phi))
+        chord, _ = cKDTree(np.transpose(hp.pix2vec(nside, edge))).query(hp.ang2vec(points.theta, points.phi),
+                                                                        workers=n_threads())
         keep &= 2 * np.arcsin(np.minimum(chord / 2, 1.0)) >= margin
     meta = dict(points.meta, sigma=sigma, masked=True, mask_rule=f"pixel usable, no masked pixel within "
                 f"{math.degrees(margin) * 60:.3g} arcmin", mask_margin=margin)
