@@ -310,6 +310,68 @@ def _deposit(acc, b, slots, values, pw, weighted):
 
 
 @njit(cache=True, inline="always")
+def _dense_t_pol(acc, b, pw, t, q, u, qr, ur, weighted):
+    """Fast path 1: T, Q, U, Qr, Ur in slots 1..5 (constant slots, no per-field branches:
+    element by element, since a row view would cost a reference count per pixel and variable
+    slot indices made this 1.7x slower), the count in 6 and the plain sums in 7..11."""
+    acc[b, 0] += pw
+    acc[b, 1] += pw * t
+    acc[b, 2] += pw * q
+    acc[b, 3] += pw * u
+    acc[b, 4] += pw * qr
+    acc[b, 5] += pw * ur
+    if weighted:
+        acc[b, 6] += 1.0
+    if weighted == 2:
+        acc[b, 7] += t
+        acc[b, 8] += q
+        acc[b, 9] += u
+        acc[b, 10] += qr
+        acc[b, 11] += ur
+
+
+@njit(cache=True, inline="always")
+def _dense_radial(acc, b, pw, qr, ur, weighted):
+    """Fast path 2: Qr, Ur alone in slots 1, 2 (the birefringence stacks), likewise."""
+    acc[b, 0] += pw
+    acc[b, 1] += pw * qr
+    acc[b, 2] += pw * ur
+    if weighted:
+        acc[b, 3] += 1.0
+    if weighted == 2:
+        acc[b, 4] += qr
+        acc[b, 5] += ur
+
+
+@njit(cache=True, inline="always")
+def _deposit_pixel(acc, b, k, pix, w, maps, eb, slots, need_pol, centre_rot, centre_bins, pw, weighted):
+    """The general path: pixel ``pix`` (run index k) into bin b >= 0, or into the central bins
+    (b = −2), where ψ is undefined: (Q + iU)_patch = (Q + iU) e^{−2i angle}, Q_r = U_r = 0."""
+    vq = 0.0
+    vu = 0.0
+    vqr = 0.0
+    vur = 0.0
+    if need_pol and b >= 0:
+        vq, vu, vqr, vur = w[0][k], w[1][k], w[2][k], w[3][k]
+    elif need_pol:
+        q = maps[1, pix]
+        u = maps[2, pix]
+        vq = q * centre_rot[0] + u * centre_rot[1]
+        vu = u * centre_rot[0] - q * centre_rot[1]
+    values = (maps[0, pix] if slots[0] >= 0 else 0.0, vq, vu, vqr, vur,
+              eb[0, pix] if slots[5] >= 0 else 0.0, eb[1, pix] if slots[6] >= 0 else 0.0)
+    if b >= 0:
+        _deposit(acc, b, slots, values, pw, weighted)
+    else:
+        # a pixel centre at the patch centre sits on the corner of the four
+        # central bins (even nbin): it goes into all of them, keeping the symmetry
+        c_lo, c_hi, nbin = centre_bins
+        for by in range(c_lo, c_hi + 1):
+            for bx in range(c_lo, c_hi + 1):
+                _deposit(acc, by * nbin + bx, slots, values, pw, weighted)
+
+
+@njit(cache=True, inline="always")
 def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot, centre_bins, pw, weighted):
     """Add the pixels of one projected run that fell in the patch to ``acc`` (nbin², nslot),
     each with the point's weight ``pw`` (1 for an unweighted stack: x·1.0 is exact).
@@ -323,7 +385,6 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
     jj0, count, nphi, start = run
     has_mask, accumulate, need_pol, dense = mode
     w0, w1, w2, w3 = w
-    c_lo, c_hi, nbin = centre_bins
     cnt_in = 0
     cnt_use = 0
     # the square cuts the ring's run in one interval: find it, then work only there
@@ -333,6 +394,26 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
     k_hi = count - 1
     while k_hi >= k_lo and bidx[k_hi] == -1:
         k_hi -= 1
+    if dense > 0 and accumulate and not has_mask:
+        # the fast paths of an unmasked stack: every pixel in the patch is used, and the
+        # radial path needs no pixel index (its values are in w2, w3) but at the centre
+        for k in range(k_lo, k_hi + 1):
+            b = bidx[k]
+            if b == -1:
+                continue
+            cnt_in += 1
+            if dense == 2 and b >= 0:
+                _dense_radial(acc, b, pw, w2[k], w3[k], weighted)
+                continue
+            jj = jj0 + k
+            if jj >= nphi:
+                jj -= nphi
+            pix = start + jj
+            if b >= 0:
+                _dense_t_pol(acc, b, pw, maps[0, pix], w0[k], w1[k], w2[k], w3[k], weighted)
+            else:
+                _deposit_pixel(acc, b, k, pix, w, maps, eb, slots, need_pol, centre_rot, centre_bins, pw, weighted)
+        return cnt_in, cnt_in
     for k in range(k_lo, k_hi + 1):
         b = bidx[k]
         if b == -1:
@@ -348,57 +429,11 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
         if not accumulate:
             continue
         if dense == 1 and b >= 0:
-            # the default fields T, Q, U, Qr, Ur in slots 1..5: constant slots, no per-field
-            # branches (element by element: a row view here would cost a reference count per
-            # pixel; variable slot indices made this loop 1.7x slower)
-            acc[b, 0] += pw
-            acc[b, 1] += pw * maps[0, pix]
-            acc[b, 2] += pw * w0[k]
-            acc[b, 3] += pw * w1[k]
-            acc[b, 4] += pw * w2[k]
-            acc[b, 5] += pw * w3[k]
-            if weighted:
-                acc[b, 6] += 1.0
-            if weighted == 2:
-                acc[b, 7] += maps[0, pix]
-                acc[b, 8] += w0[k]
-                acc[b, 9] += w1[k]
-                acc[b, 10] += w2[k]
-                acc[b, 11] += w3[k]
-            continue
-        if dense == 2 and b >= 0:
-            # Qr, Ur alone in slots 1, 2 (the birefringence stacks): likewise
-            acc[b, 0] += pw
-            acc[b, 1] += pw * w2[k]
-            acc[b, 2] += pw * w3[k]
-            if weighted:
-                acc[b, 3] += 1.0
-            if weighted == 2:
-                acc[b, 4] += w2[k]
-                acc[b, 5] += w3[k]
-            continue
-        vq = 0.0
-        vu = 0.0
-        vqr = 0.0
-        vur = 0.0
-        if need_pol and b >= 0:
-            vq, vu, vqr, vur = w0[k], w1[k], w2[k], w3[k]
-        elif need_pol:
-            # at the centre ψ is undefined: (Q + iU)_patch = (Q + iU) e^{-2i angle}, Q_r = U_r = 0
-            q = maps[1, pix]
-            u = maps[2, pix]
-            vq = q * centre_rot[0] + u * centre_rot[1]
-            vu = u * centre_rot[0] - q * centre_rot[1]
-        values = (maps[0, pix] if slots[0] >= 0 else 0.0, vq, vu, vqr, vur,
-                  eb[0, pix] if slots[5] >= 0 else 0.0, eb[1, pix] if slots[6] >= 0 else 0.0)
-        if b >= 0:
-            _deposit(acc, b, slots, values, pw, weighted)
+            _dense_t_pol(acc, b, pw, maps[0, pix], w0[k], w1[k], w2[k], w3[k], weighted)
+        elif dense == 2 and b >= 0:
+            _dense_radial(acc, b, pw, w2[k], w3[k], weighted)
         else:
-            # a pixel centre at the patch centre sits on the corner of the four
-            # central bins (even nbin): it goes into all of them, keeping the symmetry
-            for by in range(c_lo, c_hi + 1):
-                for bx in range(c_lo, c_hi + 1):
-                    _deposit(acc, by * nbin + bx, slots, values, pw, weighted)
+            _deposit_pixel(acc, b, k, pix, w, maps, eb, slots, need_pol, centre_rot, centre_bins, pw, weighted)
     return cnt_in, cnt_use
 
 
