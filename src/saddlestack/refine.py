@@ -325,6 +325,15 @@ def _merge(theta, phi, radius, hessian=None):
     return np.sort(first)
 
 
+def _sorted_unique(x: np.ndarray) -> np.ndarray:
+    """``np.unique`` of a 1-d integer array by sorting: numpy 2.4's hashing route takes 1.6 s
+    for 1.9M pixel indices, this 0.04 s."""
+    x = np.sort(np.asarray(x).ravel())
+    if x.size:
+        x = x[np.concatenate([[True], x[1:] != x[:-1]])]
+    return x
+
+
 def _all_pixel_seeds(nside: int, pixsize: float):
     """Every pixel centre, and four points 0.35 pixel from it on the diagonals."""
     theta, phi = hp.pix2ang(nside, np.arange(12 * nside * nside))
@@ -381,7 +390,7 @@ def _cell_seeds(cells: Cells, derivs: Derivatives, pixsize: float, rows=None):
     centre /= np.linalg.norm(centre, axis=1)[:, None]
     out_t, out_p = list(hp.vec2ang(centre))[:1], list(hp.vec2ang(centre))[1:]
     nside = derivs.nside
-    pix = np.unique(corners[have])
+    pix = _sorted_unique(corners[have])
     g, h = derivs.grad[:, pix], derivs.hessian[:, pix]
     det = h[0] * h[1] - h[2] ** 2
     ok = np.abs(det) > 0
@@ -603,7 +612,7 @@ def _pixel_seeds(nside, pix, pixsize, offsets):
 def _with_neighbours(nside, pix):
     """``pix`` and every pixel next to one of them (RING, sorted, unique)."""
     nb = hp.get_all_neighbours(nside, pix).ravel()
-    return np.unique(np.concatenate([pix, nb[nb >= 0]]))
+    return _sorted_unique(np.concatenate([pix, nb[nb >= 0]]))
 
 
 def _add_roots(old, new, radius):
@@ -739,7 +748,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
                 offsets = [(a, b) for a in LATTICE for b in LATTICE]
                 step, iters = 0.15, 60
             corners = cells.corners[cand]
-            pix = np.unique(corners[corners >= 0])
+            pix = _sorted_unique(corners[corners >= 0])
             if r > 0:
                 pix = _with_neighbours(nside, pix)
             st, sp = _pixel_seeds(nside, pix, pixsize, offsets)
@@ -779,7 +788,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
             for level, p in leaves:
                 f = (nside // level) ** 2
                 pix.append(hp.nest2ring(nside, hp.ring2nest(level, p) * f + np.arange(f)))
-            pix = _with_neighbours(nside, np.unique(np.concatenate(pix)))
+            pix = _with_neighbours(nside, _sorted_unique(np.concatenate(pix)))
             fine_lattice = (np.arange(8) - 3.5) / 8
             st, sp = _pixel_seeds(nside, pix, pixsize, [(a, b) for a in fine_lattice for b in fine_lattice])
             inside = np.isin(hp.ang2pix(nside, theta, phi), pix)
