@@ -130,6 +130,18 @@ def test_write_read_sky_roundtrip_is_exact(tmp_path):
         assert hdul["ALM_TEB"].header["LMAX"] == 40
 
 
+def test_incomplete_alm_table_is_refused(tmp_path):
+    """An ALM_TEB table whose INDEX repeats one (ℓ, m) and so misses another is a named error,
+    not a sky with one coefficient silently zero."""
+    path = tmp_path / "sky.fits"
+    write_sky(make_sky(), path)
+    with fits.open(path, mode="update") as hdul:
+        index = hdul["ALM_TEB"].data["INDEX"]
+        index[5] = index[6]
+    with pytest.raises(ss.InputError, match="complete lmax = mmax set"):
+        read_sky(path)
+
+
 def test_write_sky_without_mask_or_alm(tmp_path):
     sky = make_sky(mask=False, alm=False)
     path = tmp_path / "sub" / "plain.fits"

@@ -880,7 +880,11 @@ def _read_alm(hdul, path) -> np.ndarray:
     lmax = int(ell.max()) if ell.size else 0
     nalm = (lmax + 1) * (lmax + 2) // 2
     where = hp.Alm.getidx(lmax, ell, m) if ell.size == nalm and (m >= 0).all() else None
-    if where is None or np.unique(where).size != nalm:
+    if where is not None:  # nalm indices of nalm slots: complete iff every slot is hit (np.unique: 4 s at lmax 3000)
+        seen = np.zeros(nalm, bool)
+        seen[where] = True
+        where = where if seen.all() else None
+    if where is None:
         raise InputError(f"{path}: ALM_TEB does not hold a complete lmax = mmax set of coefficients")
     alm = np.zeros((3, nalm), np.complex128)
     for i in range(3):
