@@ -187,7 +187,8 @@ def table(title, wall, summary, peak, args, base=None):
         print(f"{s:38s} {t[s]:8.2f}")
     total_target = {1024: "<= 30", 2048: "<= 180"}.get(args.nside, "")
     mem_target = {1024: "<= 4", 2048: "<= 12"}.get(args.nside, "")
-    print(f"{'total wall, cold process':38s} {wall:8.2f} {total_target:>8s}  (steps {sum(t.values()):.2f} s)")
+    path = sum(v for k, v in t.items() if not k.endswith("_background"))
+    print(f"{'total wall, cold process':38s} {wall:8.2f} {total_target:>8s}  (steps on the critical path {path:.2f} s)")
     print(f"{'peak memory (GB)':38s} {peak:8.2f} {mem_target:>8s}")
     print(f"{'threads':38s} {args.threads:8d}")
     pts = summary["points"]
