@@ -29,3 +29,55 @@ def test_a_failing_figure_raises_in_the_caller(tmp_path):
             jobs.names()
     finally:
         jobs.close()
+
+
+def _stack(nbin=40, fields=("T", "Q", "U", "Qr", "Ur")):
+    import saddlestack as ss
+
+    x = np.radians(np.linspace(-2, 2, nbin))
+    rr = np.hypot(x[None, :], x[:, None])
+    images = {f: (k + 1) * 10.0 ** (1 - 2 * (f != "T")) * np.cos(8 * rr + k) for k, f in enumerate(fields)}
+    return ss.Stack(images=images, hits=np.ones((nbin, nbin)), n_points=123456, x=x, y=x,
+                    meta={"kind": "saddle", "orientation": "hessian"})
+
+
+@pytest.mark.parametrize("which", ["stack", "comparison"])
+def test_fixed_panel_layout_keeps_every_label_on_the_canvas(tmp_path, which):
+    """The image-panel figures use fixed margins (plots.PANEL_MARGINS) instead of the constrained
+    layout: every axes' and colour bar's ticks, labels and titles must stay inside the figure,
+    and no two panels (each with its colour bar) may overlap. A margin too small fails here
+    (a right margin of 0.3 in cuts the last colour bar's label; a 0.4 in column gap overlaps the panels)."""
+    from saddlestack import plots
+
+    st = _stack()
+    if which == "stack":
+        axes = plots.plot_stack(st)
+    else:
+        axes = plots.plot_stack_comparison(st, {f: 0.9 * st.images[f] for f in ("T", "Qr", "Ur")})
+    fig = np.ravel(axes)[0].figure
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    canvas = fig.bbox
+    boxes = []
+    for ax in fig.axes:
+        box = ax.get_tightbbox(renderer)
+        assert canvas.x0 - 1 <= box.x0 and box.x1 <= canvas.x1 + 1, (ax.get_title(), box, canvas)
+        assert canvas.y0 - 1 <= box.y0 and box.y1 <= canvas.y1 + 1, (ax.get_title(), box, canvas)
+        boxes.append(box)
+    titles = [t for t in (fig._suptitle,) if t is not None]
+    for t in titles:
+        box = t.get_window_extent(renderer)
+        assert box.x0 >= canvas.x0 and box.x1 <= canvas.x1 and box.y1 <= canvas.y1
+    # panels with their colour bars: the image axes and the colour bars that follow them pairwise
+    images = [ax for ax in fig.axes if ax.get_images()]
+    cbars = [ax for ax in fig.axes if ax not in images]
+    assert len(cbars) == len(images)
+    groups = [a.get_tightbbox(renderer).union([a.get_tightbbox(renderer), c.get_tightbbox(renderer)])
+              for a, c in zip(images, cbars)]
+    for i in range(len(groups)):
+        for j in range(i + 1, len(groups)):
+            a, b = groups[i], groups[j]
+            overlap_x = min(a.x1, b.x1) - max(a.x0, b.x0)
+            overlap_y = min(a.y1, b.y1) - max(a.y0, b.y0)
+            assert overlap_x <= 1 or overlap_y <= 1, (i, j, a, b)
+    plots._pyplot().close(fig)

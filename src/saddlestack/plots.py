@@ -63,15 +63,31 @@ def save_figure(ax, path, *, dpi: int = 110) -> Path:
     return path
 
 
-def _axes(ax, shape=None, figsize=(5.5, 3.8)):
-    """``ax`` as given, or a new figure's Axes (an array of ``shape`` when given)."""
+#: Fixed margins of the image-panel figures, inches: left, right, bottom, top, and the gaps
+#: between columns and rows (each column's colour bar sits inside its panel's box). Half the
+#: cost of matplotlib's constrained layout, which measures every tick label twice.
+PANEL_MARGINS = (0.62, 0.62, 0.52, 0.72, 0.95, 0.78)
+
+
+def _axes(ax, shape=None, figsize=(5.5, 3.8), margins=None):
+    """``ax`` as given, or a new figure's Axes (an array of ``shape`` when given), laid out
+    by matplotlib's constrained layout or, given ``margins`` (:data:`PANEL_MARGINS`), fixed."""
     if ax is not None:
         return ax if shape is None else np.asarray(ax, dtype=object).reshape(shape)
     plt = _pyplot()
     if shape is None:
         _, ax = plt.subplots(figsize=figsize, layout="constrained")
         return ax
-    _, axes = plt.subplots(*shape, figsize=figsize, squeeze=False, layout="constrained")
+    if margins is None:
+        _, axes = plt.subplots(*shape, figsize=figsize, squeeze=False, layout="constrained")
+        return axes
+    fig, axes = plt.subplots(*shape, figsize=figsize, squeeze=False)
+    (rows, cols), (w, h) = shape, figsize
+    left, right, bottom, top, wgap, hgap = margins
+    panel_w = (w - left - right - (cols - 1) * wgap) / cols
+    panel_h = (h - bottom - top - (rows - 1) * hgap) / rows
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h,
+                        wspace=wgap / panel_w, hspace=hgap / panel_h)
     return axes
 
 
@@ -178,7 +194,7 @@ def plot_stack(stack, path=None, *, fields=None, title=None, ax=None, rods: bool
     Returns ``path`` when given (the figure is written and closed), else the Axes (1-D array).
     """
     fields = list(fields or stack.images)
-    axes = _axes(ax, (1, len(fields)), figsize=(3.6 * len(fields), 3.4))
+    axes = _axes(ax, (1, len(fields)), figsize=(3.6 * len(fields), 3.4), margins=PANEL_MARGINS)
     _stack_row(axes[0], stack, fields, rods=rods)
     _figure_of(axes).suptitle(title or _describe(stack))
     return _finish(axes, path)
@@ -210,7 +226,7 @@ def plot_stack_comparison(stack, model, path=None, *, fields=("T", "Qr", "Ur"), 
     """Data, model and residual for each field (the paper's Figure 8). Data and model share a
     colour scale; the residual has its own (it is much fainter). Returns ``path`` or the Axes."""
     fields = list(fields)
-    axes = _axes(ax, (len(fields), 3), figsize=(9.6, 2.8 * len(fields) + 0.4))
+    axes = _axes(ax, (len(fields), 3), figsize=(9.6, 2.8 * len(fields) + 0.4), margins=PANEL_MARGINS)
     for row, name in zip(axes, fields):
         data, theory = stack.images[name], model[name]
         vmax = _vmax(_off_centre(data, name, stack.x, stack.y), _off_centre(theory, name, stack.x, stack.y))
