@@ -169,6 +169,8 @@ def table(title, wall, summary, peak, args, base=None):
                     f"{der / own:.2f}x wall, {der_cpu / own_cpu:.2f}x CPU; the spin route's 4 syntheses {syn:.2f} s "
                     f"({syn / der:.1f}x); healpy successive alm2map_der1 {base['healpy_derivatives'][0]:.2f} s "
                     f"-> {base['healpy_derivatives'][0] / v:.1f}x slower")
+        if label == "writing the points" and "write_points_background" in t:
+            note = f"the wait for it; written in a background thread in {t['write_points_background']:.2f} s"
         if label == "writing the sky" and "write_sky_background" in t:
             note = (f"the wait for it; written in a background thread in {t['write_sky_background']:.2f} s while "
                     "the next steps ran")
@@ -182,7 +184,7 @@ def table(title, wall, summary, peak, args, base=None):
                          f"{t['stacks_neighbour_background']:.2f} s")
         print(f"{label:38s} {v:8.2f} {tgt:>8s}  {note}")
     other = sorted(set(t) - {s for _, steps, _ in BUDGET for s in steps}
-                   - {"write_sky_background", "stacks_neighbour_background"})
+                   - {"write_sky_background", "stacks_neighbour_background", "write_points_background"})
     for s in other:
         print(f"{s:38s} {t[s]:8.2f}")
     total_target = {1024: "<= 30", 2048: "<= 180"}.get(args.nside, "")

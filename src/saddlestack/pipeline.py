@@ -696,9 +696,11 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
         if usable is not None:
             points, mask_stats["points"] = _mask_rule(points, usable, margin, sigma, sky.nside)
             mask_stats["margin_arcmin"] = math.degrees(margin) * 60
-    with timer("write_points"):
+    def write_points():
         points.save(out / "points.fits")
         hot_cold.save(out / "points-neighbour.fits")
+
+    background.submit("write_points", write_points)  # off the critical path, like the sky
 
     selections = {"saddle": (points.select("saddle"), {}), "max": (select_spots(points, "max"), unoriented),
                   "min": (select_spots(points, "min"), unoriented)}
