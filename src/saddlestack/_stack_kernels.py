@@ -151,6 +151,16 @@ def _bin(xx, yy, grid, rcoef):
     return -2 if s2 <= eps2 else b
 
 
+@njit(cache=True, fastmath=_FASTMATH, error_model="numpy", inline="always")
+def _geodesic_phase(cd, sd, xx, yy, geom):
+    """cos 2γ, sin 2γ of the geodesic from p₀ through the pixel (e^{−2iγ} = (A − iB)²/(A² + B²),
+    A = −p₀·e_θ(n) = a1 − a2 cos Δφ, B = −p₀·e_φ(n) = st0 sin Δφ) and 1/(X² + Y²) = 1/(A² + B²)."""
+    aa = geom[2] - geom[3] * cd
+    bb = geom[5] * sd
+    inv = 1.0 / (xx * xx + yy * yy)
+    return (aa * aa - bb * bb) * inv, 2.0 * aa * bb * inv, inv
+
+
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
 def _project(tc, ts, t0, k0, n, geom, grid, rcoef, bidx):
     """Branch-free (SIMD) pass over ``n`` pixels of one ring (table rows t0.., outputs k0..): bins."""
@@ -167,15 +177,10 @@ def _project_stokes(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, 
     bins, w0, w1 = (Q, U) in the patch frame and w2, w3 = (Q_r, U_r) with ``sign``.
     Not finite at the patch centre (bin −2), where the caller uses its own limit. Four 1-D
     outputs (not one 2-D array) let LLVM vectorise the loop."""
-    a1, a2, st0 = geom[2], geom[3], geom[5]
     for k in range(n):
         cd, sd, xx, yy = _frame(tc, ts, t0 + k, geom)
         bidx[k0 + k] = _bin(xx, yy, grid, rcoef)
-        aa = a1 - a2 * cd            # A = −p₀·e_θ(n)
-        bb = st0 * sd                # B = −p₀·e_φ(n)
-        inv = 1.0 / (xx * xx + yy * yy)
-        c2g = (aa * aa - bb * bb) * inv    # e^{−2iγ} = cos 2γ − i sin 2γ
-        s2g = 2.0 * aa * bb * inv
+        c2g, s2g, inv = _geodesic_phase(cd, sd, xx, yy, geom)
         p_r = (xx * xx - yy * yy) * inv    # e^{2iψ}
         p_i = 2.0 * xx * yy * inv
         er = c2g * p_r + s2g * p_i         # e^{−2iβ} = e^{−2iγ} e^{2iψ}
@@ -191,15 +196,10 @@ def _project_stokes(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, 
 def _project_radial(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, sign, w2, w3):
     """:func:`_project_stokes` for the radial Stokes parameters alone (w2, w3): the patch-frame
     rotation e^{−2iβ} that Q and U need is skipped (the Q_r, U_r fast path)."""
-    a1, a2, st0 = geom[2], geom[3], geom[5]
     for k in range(n):
         cd, sd, xx, yy = _frame(tc, ts, t0 + k, geom)
         bidx[k0 + k] = _bin(xx, yy, grid, rcoef)
-        aa = a1 - a2 * cd            # A = −p₀·e_θ(n)
-        bb = st0 * sd                # B = −p₀·e_φ(n)
-        inv = 1.0 / (xx * xx + yy * yy)
-        c2g = (aa * aa - bb * bb) * inv    # e^{−2iγ} = cos 2γ − i sin 2γ
-        s2g = 2.0 * aa * bb * inv
+        c2g, s2g, _ = _geodesic_phase(cd, sd, xx, yy, geom)
         w2[k0 + k], w3[k0 + k] = _radial_rotation(qrow[p0 + k], urow[p0 + k], c2g, s2g, sign)
 
 
