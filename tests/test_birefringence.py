@@ -360,6 +360,32 @@ def test_cli_birefringence(tmp_path, capsys):
     assert not (tmp_path / "x").exists()  # refused before any output
 
 
+def test_cli_birefringence_neighbour_stacks_beside_the_refinement(tmp_path, monkeypatch):
+    """The neighbour-method stacks run in a side thread while the refinement runs (when numba's
+    threading layer allows it) or after the other stacks: the same fits either way, to 1e-9
+    (one thread instead of two sums the same pixels in other chunks: rounding only)."""
+    import saddlestack.threads
+    from saddlestack.cli import main
+
+    fits = {}
+    for overlap in (True, False):
+        monkeypatch.setattr(saddlestack.threads, "can_overlap", lambda: overlap)
+        out = tmp_path / f"bir-{overlap}"
+        assert main(["birefringence", "--alpha-deg", "3", "--pol-noise", "5", "--nside", "64", "--fwhm-arcmin",
+                     "60", "--size-deg", "16", "--npix", "16", "--n-bins", "4", "--seed", "1", "--out", str(out),
+                     "-q"]) == 0
+        summary = json.loads((out / "birefringence.json").read_text())
+        assert ("neighbour_stacks_beside_points" in summary["timings_s"]) == overlap
+        fits[overlap] = summary["fits"]
+    assert fits[True].keys() == fits[False].keys()
+    for label in fits[True]:
+        a, b = fits[True][label], fits[False][label]
+        assert a["n_points"] == b["n_points"], label
+        assert a["mean_deg"] == pytest.approx(b["mean_deg"], rel=1e-9, abs=1e-12), label
+        assert a["std_deg"] == pytest.approx(b["std_deg"], rel=1e-9), label
+        assert a["chi2_min"] == pytest.approx(b["chi2_min"], rel=1e-9), label
+
+
 def test_cli_birefringence_with_simulations(tmp_path, capsys):
     from saddlestack.cli import main
 

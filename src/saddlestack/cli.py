@@ -569,7 +569,7 @@ def _birefringence(args) -> int:
     from ._atomic import atomic_path
     from .critical import find_critical_points
     from .hessian import derivatives
-    from .pipeline import check_patch, check_simulation
+    from .pipeline import _Background, _Timer, check_patch, check_simulation
     from .sims import simulate_sky
     from .spectra import camb_spectra, default_lmax
     from .stacking import stack
@@ -622,27 +622,19 @@ def _birefringence(args) -> int:
     derivs = derivatives(sky)  # one set of transforms for both catalogues
     neighbour = find_critical_points(sky, method="neighbour", derivs=derivs)
     common = dict(size=size, npix=args.npix, fields=("Qr", "Ur"))
-    nb_stacks, nb_info = {}, {}
+    nb_stacks = {}
     # its own orientation stream (the other stacks draw from ``rng`` below, in order)
     nb_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
 
-    def stack_neighbours(**kw):
-        t1 = time.perf_counter()
-        try:
-            for kind in ("max", "min"):
-                nb_stacks[f"nb_{kind}"] = stack(sky, neighbour.select(kind), orientation="random", rng=nb_rng,
-                                                **common, **kw)
-        except BaseException as exc:  # raised again in the main thread
-            nb_info["error"] = exc
-        nb_info["seconds"] = time.perf_counter() - t1
+    def stack_neighbours(nthreads=None):
+        for kind in ("max", "min"):
+            nb_stacks[f"nb_{kind}"] = stack(sky, neighbour.select(kind), orientation="random", rng=nb_rng,
+                                            nthreads=nthreads, **common)
 
-    side = None
-    if can_overlap():
-        # on one thread while the refinement runs (its serial parts leave a core idle)
-        import threading
-
-        side = threading.Thread(target=stack_neighbours, kwargs={"nthreads": 1}, name="saddlestack-neighbour-stacks")
-        side.start()
+    clock = _Timer()
+    side = _Background(clock)
+    if can_overlap():  # on one thread while the refinement runs (its serial parts leave a core idle)
+        side.submit("neighbour_stacks", stack_neighbours, 1)
     points = find_critical_points(sky, refine=True, derivs=derivs)
     del derivs
     timings["points"] = time.perf_counter() - t0
@@ -658,13 +650,11 @@ def _birefringence(args) -> int:
                                           **common)
     stacks = {"saddle": uniform, "weighted": weighted, "max": unoriented(points.select("max")),
               "min": unoriented(points.select("min"))}
-    if side is None:
-        stack_neighbours()
+    if side.jobs:
+        side.wait()  # raises the side thread's error, if any
+        timings["neighbour_stacks_beside_points"] = clock.timings["neighbour_stacks_background"]
     else:
-        side.join()
-        timings["neighbour_stacks_beside_points"] = nb_info["seconds"]
-    if "error" in nb_info:
-        raise nb_info["error"]
+        stack_neighbours()
     stacks.update(nb_stacks)
     timings["stacks"] = time.perf_counter() - t0
     t0 = time.perf_counter()

@@ -335,9 +335,10 @@ class _Timer:
 
 
 class _Background:
-    """Writes off the critical path: each job runs in its own thread; :meth:`wait` joins them
-    all, raising the first error, and records each job's own duration in
-    ``timings[name + "_background"]``. It takes a core from the steps it overlaps: at Nside
+    """Work off the critical path (file writes; the neighbour-method stacks beside the
+    refinement, here and in ``saddlestack birefringence``): each job runs in its own thread;
+    :meth:`wait` joins them all, raising the first error, and records each job's own duration
+    in ``timings[name + "_background"]``. It takes a core from the steps it overlaps: at Nside
     1024 the sky's write takes 5.3 s beside the derivatives (2.7 s alone) and slows them by
     1.4 s, a net 1.3 s off the run."""
 
@@ -696,6 +697,7 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
         if usable is not None:
             points, mask_stats["points"] = _mask_rule(points, usable, margin, sigma, sky.nside)
             mask_stats["margin_arcmin"] = math.degrees(margin) * 60
+
     def write_points():
         points.save(out / "points.fits")
         hot_cold.save(out / "points-neighbour.fits")
