@@ -194,24 +194,20 @@ def _truncate(alm: np.ndarray, have: int, lmax: int) -> np.ndarray:
 
 
 def _derivative_alms(alm: np.ndarray):
-    """Coefficients whose spin-0/1/2 syntheses give ∇²f, ∇f and ð²f.
-
-    Each is a_ℓm times a factor of ℓ alone, applied block by block (healpy ordering: one
-    block ℓ = m..lmax per m), so no (ℓ, m) index arrays are built.
-    """
+    """Coefficients whose spin-0/1/2 syntheses give ∇²f, ∇f and ð²f (each a_ℓm times a
+    factor of ℓ alone: :func:`_times_ell_factor`)."""
     lmax = lmax_of_alm(alm.size)
     ell = np.arange(lmax + 1, dtype=np.float64)
     l1 = ell * (ell + 1)
-    factors = (-l1, np.sqrt(l1), -np.sqrt(np.maximum((ell - 1) * l1 * (ell + 2), 0.0)))
-    outs = tuple(np.empty_like(alm, dtype=np.complex128) for _ in factors)
-    start = 0
-    for m in range(lmax + 1):
-        stop = start + lmax + 1 - m
-        block = alm[start:stop]
-        for factor, out in zip(factors, outs):
-            np.multiply(block, factor[m:], out=out[start:stop])
-        start = stop
-    return (lmax, *outs)
+    return (lmax, _times_ell_factor(alm, lmax, -l1), _times_ell_factor(alm, lmax, np.sqrt(l1)),
+            _spin2_alm(alm, lmax))
+
+
+def _spin2_alm(alm: np.ndarray, lmax: int) -> np.ndarray:
+    """−√((ℓ−1)ℓ(ℓ+1)(ℓ+2)) a_ℓm: its spin-2 synthesis is ð²f (the minus sign undoes healpy's
+    Q + iU = −Σ (a_E + i a_B) ₂Y_ℓm convention)."""
+    ell = np.arange(lmax + 1, dtype=np.float64)
+    return _times_ell_factor(alm, lmax, -np.sqrt(np.maximum((ell - 1) * ell * (ell + 1) * (ell + 2), 0.0)))
 
 
 #: Pixels per chunk of the in-place Hessian assembly (3 rows of float64 stay in L2 cache).
@@ -332,8 +328,7 @@ def _polar_rings_by_spin(alm, lap_alm, lmax, info, nthreads, grad, hess) -> None
     rings = np.flatnonzero(np.sin(info["theta"]) < POLAR_SIN)
     if not rings.size:
         return
-    ell = np.arange(lmax + 1.0)
-    spin2_alm = _times_ell_factor(alm, lmax, -np.sqrt(np.maximum((ell - 1) * ell * (ell + 1) * (ell + 2), 0.0)))
+    spin2_alm = _spin2_alm(alm, lmax)
     nphi = info["nphi"][rings]
     local = np.concatenate([[0], np.cumsum(nphi)[:-1]]).astype(np.uintp)   # the rings packed end to end
     geom = dict(theta=info["theta"][rings], nphi=nphi, phi0=info["phi0"][rings], ringstart=local, lmax=lmax,
@@ -353,7 +348,8 @@ def _polar_rings_by_spin(alm, lap_alm, lmax, info, nthreads, grad, hess) -> None
 
 
 def _times_ell_factor(alm: np.ndarray, lmax: int, factor: np.ndarray) -> np.ndarray:
-    """a_ℓm × factor[ℓ], block by block of m (healpy ordering)."""
+    """a_ℓm × factor[ℓ], block by block (healpy ordering: one block ℓ = m..lmax per m), so no
+    (ℓ, m) index arrays are built."""
     out = np.empty_like(alm, dtype=np.complex128)
     start = 0
     for m in range(lmax + 1):
