@@ -56,11 +56,7 @@ def test_analytic_ylm_derivatives_with_signs():
     np.testing.assert_allclose(h[0] + h[1], -56 * fs(theta, phi), atol=1e-9)
 
 
-@pytest.mark.parametrize("chunk", [None, 1000])
-def test_grid_derivatives_match_pointwise_evaluation(monkeypatch, chunk):
-    """(chunk 1000: the in-place Hessian assembly over several chunks and a partial one.)"""
-    if chunk is not None:
-        monkeypatch.setattr(ss.hessian, "_ASSEMBLY_CHUNK", chunk)
+def test_grid_derivatives_match_pointwise_evaluation():
     alm, _ = ylm_field(12, [(7, 3, 1.0 + 0.5j), (9, 2, -0.4 + 0.1j)])
     d = derivatives(alm, 16)
     theta, phi = hp.pix2ang(16, np.arange(hp.nside2npix(16)))
@@ -90,8 +86,8 @@ def spin_route(alm, nside):
     return grad, np.array([0.5 * (lap[0] + re), 0.5 * (lap[0] - re), 0.5 * im])
 
 
-@pytest.mark.parametrize("block, polar_sin", [(256, 0.05), (37, 0.05), (37, 0.0)])
-def test_legendre_route_matches_spin_syntheses(scalar_spectra, monkeypatch, block, polar_sin):
+@pytest.mark.parametrize("block, polar_sin, chunk", [(256, 0.05, None), (37, 0.05, 7), (37, 0.0, None)])
+def test_legendre_route_matches_spin_syntheses(scalar_spectra, monkeypatch, block, polar_sin, chunk):
     """The grid derivatives' Legendre route (sin θ ∂_θ recursion in ℓ, ring factors 1/sin²θ)
     against the spin-weighted syntheses, on every pixel of an Nside 64 simulation.
 
@@ -99,7 +95,10 @@ def test_legendre_route_matches_spin_syntheses(scalar_spectra, monkeypatch, bloc
     takes the Legendre route on the polar rings too. Both routes are exact to rounding: they
     differ by at most 4e-13 of each map's maximum here, with or without the spin rings (at
     Nside 1024 the division by sin²θ costs 2e-11 on the first ring, hence POLAR_SIN), so 1e-12
-    bounds rounding; a wrong sign or factor in any term would be O(1)."""
+    bounds rounding; a wrong sign or factor in any term would be O(1). Chunk 7: the in-place
+    Hessian assembly of the polar rings' 48 pixels over several chunks and a partial one."""
+    if chunk is not None:
+        monkeypatch.setattr(ss.hessian, "_ASSEMBLY_CHUNK", chunk)
     monkeypatch.setattr(ss.hessian, "_RING_BLOCK", block)
     monkeypatch.setattr(ss.hessian, "POLAR_SIN", polar_sin)
     nside = 64
