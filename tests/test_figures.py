@@ -60,6 +60,7 @@ def test_fixed_panel_layout_keeps_every_label_on_the_canvas(tmp_path, which):
     canvas = fig.bbox
     boxes = []
     for ax in fig.axes:
+        # 1 display pixel of slack: tight boxes are rounded outwards to whole pixels
         box = ax.get_tightbbox(renderer)
         assert canvas.x0 - 1 <= box.x0 and box.x1 <= canvas.x1 + 1, (ax.get_title(), box, canvas)
         assert canvas.y0 - 1 <= box.y0 and box.y1 <= canvas.y1 + 1, (ax.get_title(), box, canvas)

@@ -380,7 +380,8 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
     ``mode`` = (has_mask, accumulate, need_pol, dense: the fast path, see :func:`pixel_stack`);
     ``centre_rot`` = (cos, sin) of 2·angle, the patch rotation at the centre; ``centre_bins`` =
     (lowest, highest) central bin per axis, and nbin. Returns the pixels inside the patch and
-    the usable ones among them.
+    the usable ones among them. An unmasked dense stack takes its own loop (no mask test, and
+    no pixel index for Q_r, U_r alone); the general loop below serves masks and coverage counts.
     """
     jj0, count, nphi, start = run
     has_mask, accumulate, need_pol, dense = mode
