@@ -99,7 +99,7 @@ def test_legendre_route_matches_spin_syntheses(scalar_spectra, monkeypatch, bloc
     Hessian assembly of the polar rings' 48 pixels over several chunks and a partial one."""
     if chunk is not None:
         monkeypatch.setattr(ss.hessian, "_ASSEMBLY_CHUNK", chunk)
-    monkeypatch.setattr(ss.hessian, "_RING_BLOCK", block)
+    monkeypatch.setattr("saddlestack._legendre.RING_BLOCK", block)
     monkeypatch.setattr(ss.hessian, "POLAR_SIN", polar_sin)
     nside = 64
     sky = ss.simulate_sky(scalar_spectra, nside, fwhm=np.radians(1.0), rng=5, lmax=3 * nside - 1)

@@ -55,6 +55,44 @@ def test_stored_alm_are_the_maps(scalar_spectra):
     np.testing.assert_allclose(hp.alm2map(sky.alm, 64, pol=True), sky.maps, atol=1e-9)
 
 
+def test_t_map_is_the_derivatives_value_bit_for_bit(scalar_spectra):
+    """The pipelines take a simulated sky's T map from its derivative transforms (one spin-0
+    synthesis fewer): that is only honest if both are the same numbers. They are the same
+    ducc0 calls on the same ring blocks, so the comparison is exact, not to a tolerance; the
+    combined route must also give every map, coefficient and derivative of the separate one."""
+    from saddlestack.pipeline import simulate_with_derivatives
+    from saddlestack.sky import sky_fingerprint
+
+    kw = dict(fwhm=FWHM, rng=8, lmax=150, alpha=0.01, pol_noise=2.0)
+    sky = ss.simulate_sky(scalar_spectra, 64, **kw)
+    d = ss.derivatives(sky)
+    np.testing.assert_array_equal(sky.maps[0], d.value)
+    both, d2 = simulate_with_derivatives(scalar_spectra, 64, **kw)
+    np.testing.assert_array_equal(both.maps, sky.maps)
+    np.testing.assert_array_equal(both.alm, sky.alm)
+    for name in ("value", "grad", "hessian"):
+        np.testing.assert_array_equal(getattr(d2, name), getattr(d, name))
+    assert d2.field == "T" and d2.lmax == d.lmax and np.shares_memory(d2.value, both.maps)
+    assert sky_fingerprint(both) == sky_fingerprint(sky)
+
+
+def test_t_map_with_uneven_ring_blocks(scalar_spectra, monkeypatch):
+    """The same with blocks of 37 rings (one ends next to the equator ring)."""
+    monkeypatch.setattr("saddlestack._legendre.RING_BLOCK", 37)
+    sky = ss.simulate_sky(scalar_spectra, 64, fwhm=FWHM, rng=8, lmax=150)
+    np.testing.assert_array_equal(sky.maps[0], ss.derivatives(sky).value)
+    # and it is the synthesis: healpy's of the same alm to round-off (1e-9 µK, as above)
+    np.testing.assert_allclose(sky.maps[0], hp.alm2map(sky.alm[0], 64), atol=1e-9)
+
+
+def test_sky_from_alm_refuses_a_t_map_of_another_grid(scalar_spectra):
+    alm, meta = ss.sims.simulate_alm(scalar_spectra, 32, fwhm=FWHM, rng=1, lmax=64)
+    with pytest.raises(ss.InputError, match=r"t_map has shape \(3072,\), not \(12288,\)"):
+        ss.sims.sky_from_alm(alm, 32, fwhm=FWHM, meta=meta, t_map=np.zeros(12 * 16**2))
+    with pytest.raises(ss.InputError, match="alm must be"):
+        ss.sims.sky_from_alm(alm[:1], 32, fwhm=FWHM, meta=meta)
+
+
 @pytest.mark.parametrize("which", ["vector", "tensor"])
 def test_vector_tensor_b_modes(which, vector_spectra, tensor_spectra):
     spec = vector_spectra if which == "vector" else tensor_spectra

@@ -569,8 +569,7 @@ def _birefringence(args) -> int:
     from ._atomic import atomic_path
     from .critical import find_critical_points
     from .hessian import derivatives
-    from .pipeline import _Background, _Timer, check_patch, check_simulation
-    from .sims import simulate_sky
+    from .pipeline import _Background, _Timer, check_patch, check_simulation, simulate_with_derivatives
     from .spectra import camb_spectra, default_lmax
     from .stacking import stack
     from .threads import can_overlap
@@ -609,7 +608,9 @@ def _birefringence(args) -> int:
     if args.sky is None:
         lmax = default_lmax(fwhm, nside)[0]
         spec = camb_spectra("scalar", lmax=lmax)
-        sky = simulate_sky(spec, nside, fwhm=fwhm, rng=seed, lmax=lmax, alpha=alpha, pol_noise=args.pol_noise)
+        # one set of transforms for the T map and both catalogues
+        sky, derivs = simulate_with_derivatives(spec, nside, fwhm=fwhm, rng=seed, lmax=lmax, alpha=alpha,
+                                                pol_noise=args.pol_noise)
     else:
         from .io import read_sky
 
@@ -617,9 +618,9 @@ def _birefringence(args) -> int:
         fwhm = float(sky.fwhm)
         lmax = sky.lmax if sky.lmax is not None else 3 * nside - 1
         spec = camb_spectra("scalar", lmax=max(lmax, 2))
-    timings["sky"] = time.perf_counter() - t0
+        derivs = derivatives(sky)  # one set of transforms for both catalogues
+    timings["sky_and_derivatives"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    derivs = derivatives(sky)  # one set of transforms for both catalogues
     neighbour = find_critical_points(sky, method="neighbour", derivs=derivs)
     common = dict(size=size, npix=args.npix, fields=("Qr", "Ur"))
     nb_stacks = {}

@@ -257,14 +257,16 @@ class StackTask:
     def simulate_and_stack(self, seed) -> tuple:
         """The sky of ``seed`` (a SeedSequence, or an int root) and its stacks, kind -> Stack."""
         from .critical import find_critical_points
-        from .sims import simulate_sky
+        from .pipeline import simulate_with_derivatives
         from .stacking import stack
 
         seed = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
         sky_seed, orient_seed = (_child(seed, k) for k in range(2))
-        sky = simulate_sky(self.spectra(), self.nside, fwhm=self.fwhm, rng=np.random.default_rng(sky_seed),
-                           lmax=self.lmax, alpha=self.alpha, pol_noise=self.pol_noise)
-        points = find_critical_points(sky, field="T", refine=self.refine)
+        sky, derivs = simulate_with_derivatives(self.spectra(), self.nside, fwhm=self.fwhm,
+                                                rng=np.random.default_rng(sky_seed), lmax=self.lmax, alpha=self.alpha,
+                                                pol_noise=self.pol_noise)
+        points = find_critical_points(sky, field="T", refine=self.refine, derivs=derivs)
+        del derivs
         stacks = {}
         for k, kind in enumerate(self.kinds):
             kw = {}

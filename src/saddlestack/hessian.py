@@ -263,20 +263,18 @@ def derivatives(sky_or_alm, nside: int | None = None, *, field: str = "T", lmax:
 #: there the division by sin²θ of the Legendre route would cost more than a digit.
 POLAR_SIN = 0.05
 
-#: Mirrored ring pairs per block of the Legendre route (its arrays stay ~50 MB at Nside 2048).
-_RING_BLOCK = 256
-
 
 def _legendre_derivatives(alm: np.ndarray, lmax: int, nside: int, nthreads: int):
     """f (npix,), ∇f (2, npix) and H (3, npix) on the RING grid, block by block of mirrored
-    ring pairs (ducc0 shares the Legendre recursion of θ and π − θ)."""
+    ring pairs (:mod:`saddlestack._legendre`: ducc0 shares the Legendre recursion of θ and
+    π − θ; f comes from the very calls of :func:`saddlestack.sims.synthesize`)."""
     import ducc0
 
     from ._derivative_kernels import derivative_rows
+    from ._legendre import leg_buffer, ring_blocks, ring_info, value_rows
 
-    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
-    theta, nphi, ringstart = info["theta"], info["nphi"].astype(np.int64), info["ringstart"].astype(np.int64)
-    nring = theta.size
+    info = ring_info(nside)
+    nphi, ringstart = info["nphi"].astype(np.int64), info["ringstart"].astype(np.int64)
     npix = 12 * nside * nside
     value = np.empty((1, npix))
     grad = np.empty((2, npix))
@@ -285,22 +283,14 @@ def _legendre_derivatives(alm: np.ndarray, lmax: int, nside: int, nthreads: int)
     ell = np.arange(lmax + 1.0)
     lap_alm = _times_ell_factor(alm, lmax, -ell * (ell + 1.0))
     mval = np.arange(lmax + 1, dtype=np.uintp)
-    north = (nring + 1) // 2
-    # one set of buffers for every block (fresh ones would cost a page fault per 4 kB each time)
-    most = 2 * min(_RING_BLOCK, north)
-    leg_f = np.empty((1, most, lmax + 1), np.complex128)
+    leg_f = leg_buffer(info, lmax)
     leg_d = np.empty_like(leg_f)
-    rows = np.empty((4, most, lmax + 1), np.complex128)
-    for b0 in range(0, north, _RING_BLOCK):
-        b1 = min(b0 + _RING_BLOCK, north)
-        rings = np.unique(np.concatenate([np.arange(b0, b1), nring - 1 - np.arange(b0, b1)]))
-        th = theta[rings]
+    rows = leg_buffer(info, lmax, 4)
+    for block in ring_blocks(info, nthreads):
+        th, geom = block.theta, block.geom
         n = th.size
-        geom = dict(nphi=info["nphi"][rings], phi0=info["phi0"][rings], ringstart=info["ringstart"][rings],
-                    nthreads=nthreads)
-        f, d, r = leg_f[:, :n], leg_d[:, :n], rows[:, :n]
-        ducc0.sht.alm2leg(alm=alm[None], lmax=lmax, theta=th, spin=0, nthreads=nthreads, leg=f)
-        ducc0.sht.leg2map(leg=f, map=value, **geom)
+        d, r = leg_d[:, :n], rows[:, :n]
+        f = value_rows(alm, lmax, block, nthreads, leg_f, value)
         ducc0.sht.alm2leg(alm=d_alm[None], lmax=lmax + 1, theta=th, spin=0, mval=mval, mstart=d_mstart,
                           nthreads=nthreads, leg=d)
         # Four ring transforms, each divided by sin²θ at the end: (sin θ ∂_θ f) sin θ and
@@ -313,7 +303,7 @@ def _legendre_derivatives(alm: np.ndarray, lmax: int, nside: int, nthreads: int)
         ducc0.sht.alm2leg(alm=lap_alm[None], lmax=lmax, theta=th, spin=0, nthreads=nthreads, leg=f)
         ducc0.sht.leg2map(leg=f, map=hess[0:1], **geom)
         # the block's two bands of pixels (the equator ring, when nring is odd, in the first only)
-        for lo, hi in ((b0, b1 - 1), (max(nring - b1, b1), nring - 1 - b0)):
+        for lo, hi in block.bands:
             band = slice(ringstart[lo], ringstart[hi] + nphi[hi])
             hess[0, band] -= hess[1, band]          # H_θθ = ∇²f − H_φφ
     _polar_rings_by_spin(alm, lap_alm, lmax, info, nthreads, grad, hess)

@@ -407,12 +407,29 @@ class _RunFolder:
             tmp.write_text(text + "\n")
 
 
+def simulate_with_derivatives(spectra, nside: int, *, fwhm: float, rng=None, lmax: int | None = None,
+                              alpha: float = 0.0, pol_noise: float = 0.0, nthreads: int | None = None):
+    """``simulate_sky(...)`` and ``derivatives(sky)`` (field T) at one spin-0 synthesis fewer: the
+    T map is the value row of the derivative transforms, which is the same map bit for bit
+    (:mod:`saddlestack._legendre`). Returns (Sky, Derivatives); their T maps share memory."""
+    from .hessian import derivatives
+    from .sims import simulate_alm, sky_from_alm
+
+    alm, meta = simulate_alm(spectra, nside, fwhm=fwhm, rng=rng, lmax=lmax, alpha=alpha, pol_noise=pol_noise)
+    derivs = derivatives(alm[0], nside, nthreads=nthreads)
+    sky = sky_from_alm(alm, nside, fwhm=fwhm, meta=meta, t_map=derivs.value, nthreads=nthreads)
+    return sky, dataclasses.replace(derivs, value=sky.maps[0], field="T")
+
+
 def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Background):
     """The sky (with a_ℓm: stored, or from :func:`saddlestack.sims.analyse`), the spectra for
-    the theory (a file's: the fiducial spectra of its mode, rotated by its birefringence angle)
-    and a provenance dict (the analysis record, a unit warning)."""
+    the theory (a file's: the fiducial spectra of its mode, rotated by its birefringence angle),
+    a provenance dict (the analysis record, a unit warning) and, for a simulated sky searched
+    in T, its derivatives (their value row is its T map: :func:`simulate_with_derivatives`;
+    else None)."""
+    from .hessian import derivatives
     from .io import read_mask, read_planck, read_sky
-    from .sims import analyse, simulate_sky
+    from .sims import analyse, simulate_alm, sky_from_alm
     from .spectra import camb_spectra
 
     provenance = {}
@@ -421,11 +438,20 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
         with timer("spectra"):
             spec = camb_spectra(config.mode, lmax=max(lmax, 2))
         with timer("simulate"):
-            sky = simulate_sky(spec, config.nside, fwhm=config.fwhm, rng=config.seed, lmax=lmax, alpha=config.alpha,
-                               pol_noise=config.pol_noise)
+            alm, meta = simulate_alm(spec, config.nside, fwhm=config.fwhm, rng=config.seed, lmax=lmax,
+                                     alpha=config.alpha, pol_noise=config.pol_noise)
+        derivs = None
+        if config.field == "T":  # the derivative transforms give the T map too (simulate_with_derivatives)
+            with timer("derivatives"):
+                derivs = derivatives(alm[0], config.nside)
+        with timer("simulate"):
+            sky = sky_from_alm(alm, config.nside, fwhm=config.fwhm, meta=meta,
+                               t_map=None if derivs is None else derivs.value)
+        if derivs is not None:
+            derivs = dataclasses.replace(derivs, value=sky.maps[0], field="T")
         # the seed reproduces the sky: the later steps need not wait for its file
         background.submit("write_sky", write_sky, sky, out / "sky.fits")
-        return sky, (spec.rotated(config.alpha) if config.alpha else spec), provenance
+        return sky, (spec.rotated(config.alpha) if config.alpha else spec), provenance, derivs
     lmax, _ = config.band_limit()
     if config.map is not None:
         with timer("read_map"):
@@ -456,7 +482,7 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
         spec = camb_spectra(mode, lmax=max(sky.lmax, 2))
         alpha = float(sky.meta.get("alpha") or 0.0)
         spec = spec.rotated(alpha) if alpha else spec
-    return sky, spec, provenance
+    return sky, spec, provenance, None
 
 
 def _mask_rule(points, usable, margin: float, sigma: float, nside: int):
@@ -660,15 +686,16 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
     from .theory.compare import region_of
     from .threads import can_overlap
 
-    sky, spec, provenance = _get_sky(config, out, timer, background)
+    sky, spec, provenance, derivs = _get_sky(config, out, timer, background)
     lmax, lmax_why = config.band_limit()
     if config.field == "E" and not sky.has_polarization:
         raise InputError("field='E' needs a sky with polarisation")
 
     usable = sky.usable()
     search = sky if usable is None else dataclasses.replace(sky, mask=None)
-    with timer("derivatives"):
-        derivs = derivatives(search, field=config.field)
+    if derivs is None:  # (a simulated sky has no mask: its derivatives are the search's)
+        with timer("derivatives"):
+            derivs = derivatives(search, field=config.field)
     size = config.patch_size
     fields = (config.field,) + STACK_FIELDS[1:] if config.field != "T" else STACK_FIELDS
     common = dict(size=size, npix=config.npix, fields=fields, min_coverage=config.min_patch_usable,

@@ -77,21 +77,30 @@ def synthesize(alm: np.ndarray, nside: int, *, nthreads: int | None = None) -> n
     ``alm`` of shape (nalm,) gives one spin-0 map; shape (3, nalm) with T, E, B gives
     T, Q, U (HEALPix/COSMO convention, identical to ``healpy.alm2map(..., pol=True)``).
     """
-    import ducc0
-
     alm = np.asarray(alm, dtype=np.complex128)
     single = alm.ndim == 1
     alm = np.atleast_2d(alm)
-    lmax = lmax_of_alm(alm.shape[-1])
-    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
-    nth = n_threads(nthreads)
-    maps = np.empty((alm.shape[0], 12 * nside * nside))
-    ducc0.sht.synthesis(alm=alm[:1], map=maps[:1], lmax=lmax, spin=0, nthreads=nth, **info)
-    if alm.shape[0] == 3:
-        ducc0.sht.synthesis(alm=alm[1:], map=maps[1:], lmax=lmax, spin=2, nthreads=nth, **info)
-    elif alm.shape[0] != 1:
+    if alm.shape[0] not in (1, 3):
         raise InputError(f"alm must have 1 (T) or 3 (T, E, B) rows, got {alm.shape[0]}")
+    maps = np.empty((alm.shape[0], 12 * nside * nside))
+    _synthesize_into(alm, nside, maps, n_threads(nthreads))
     return maps[0] if single else maps
+
+
+def _synthesize_into(alm: np.ndarray, nside: int, maps: np.ndarray, nthreads: int, *, temperature: bool = True) -> None:
+    """T (by :func:`saddlestack._legendre.synthesize_scalar`: bit for bit the value row of
+    :func:`saddlestack.hessian.derivatives`) and, for 3 rows, Q, U (spin 2) into ``maps``;
+    ``temperature=False`` leaves row 0 alone."""
+    import ducc0
+
+    from ._legendre import synthesize_scalar
+
+    lmax = lmax_of_alm(alm.shape[-1])
+    if temperature:
+        synthesize_scalar(np.ascontiguousarray(alm[0]), lmax, nside, nthreads, out=maps[0])
+    if alm.shape[0] == 3:
+        info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
+        ducc0.sht.synthesis(alm=alm[1:], map=maps[1:], lmax=lmax, spin=2, nthreads=nthreads, **info)
 
 
 #: Highest band limit, in units of nside, at which the least-squares analysis of a HEALPix map is well
@@ -180,6 +189,8 @@ def simulate_sky(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: i
                  nthreads: int | None = None) -> Sky:
     """Gaussian T, Q, U sky in µK (HEALPix RING, COSMO) from ``spectra``.
 
+    :func:`simulate_alm` draws the coefficients, :func:`sky_from_alm` synthesises the maps.
+
     Parameters
     ----------
     spectra : Spectra
@@ -209,6 +220,36 @@ def simulate_sky(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: i
         With ``alm`` the exact T, E, B coefficients of the maps (beam, rotation and noise
         included), so later stages can differentiate without re-analysing pixels.
     """
+    alm, meta = simulate_alm(spectra, nside, fwhm=fwhm, rng=rng, lmax=lmax, alpha=alpha, pol_noise=pol_noise,
+                             pixwin=pixwin)
+    return sky_from_alm(alm, nside, fwhm=fwhm, meta=meta, nthreads=nthreads)
+
+
+def sky_from_alm(alm: np.ndarray, nside: int, *, fwhm: float, meta: dict, t_map: np.ndarray | None = None,
+                 nthreads: int | None = None) -> Sky:
+    """The :class:`Sky` of T, E, B coefficients ``alm`` (3, nalm): its T, Q, U maps synthesised
+    (:func:`synthesize`). ``t_map``: the T map already synthesised, e.g. the ``value`` of
+    :func:`saddlestack.hessian.derivatives` of ``alm[0]``, which is the same map bit for bit;
+    then only Q, U are synthesised."""
+    nside = check_nside(nside)
+    fwhm = check_fwhm(fwhm)
+    alm = np.ascontiguousarray(alm, dtype=np.complex128)
+    if alm.ndim != 2 or alm.shape[0] != 3:
+        raise InputError(f"alm must be (3, nalm) T, E, B coefficients, got shape {alm.shape}")
+    maps = np.empty((3, 12 * nside * nside))
+    if t_map is not None:
+        t_map = np.asarray(t_map, np.float64)
+        if t_map.shape != (maps.shape[1],):
+            raise InputError(f"t_map has shape {t_map.shape}, not ({maps.shape[1]},) (a RING map of nside {nside})")
+        maps[0] = t_map
+    _synthesize_into(alm, nside, maps, n_threads(nthreads), temperature=t_map is None)
+    return Sky(maps=maps, fwhm=fwhm, alm=alm, meta=meta)
+
+
+def simulate_alm(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: int | None = None,
+                 alpha: float = 0.0, pol_noise: float = 0.0, pixwin: bool = False) -> tuple[np.ndarray, dict]:
+    """The T, E, B coefficients (3, nalm) of a :func:`simulate_sky` sky, and its ``meta``,
+    without synthesising maps (parameters as :func:`simulate_sky`)."""
     if not isinstance(spectra, Spectra):
         raise InputError(f"spectra must be a saddlestack.Spectra, got {type(spectra).__name__}")
     nside = check_nside(nside)
@@ -248,7 +289,6 @@ def simulate_sky(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: i
             alm[i] += sigma * noise
     for i in (1, 2):  # E and B have no monopole or dipole
         alm[i, ell < 2] = 0
-    maps = synthesize(alm, nside, nthreads=nthreads)
     meta = {
         "source": "simulation",
         "mode": spectra.mode,
@@ -260,4 +300,4 @@ def simulate_sky(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: i
         "pixwin": bool(pixwin),
         "version": package_version(),
     }
-    return Sky(maps=maps, fwhm=fwhm, alm=alm, meta=meta)
+    return alm, meta
