@@ -232,6 +232,31 @@ def test_poincare_hopf_indices_sum_to_two(nside, lmax, seed):
     assert set(np.unique(cells.index)) <= {-1, 0, 1}
 
 
+@pytest.mark.parametrize("nside, lmax", [(1, 3), (2, 5), (4, 11), (8, 23), (64, 150)])
+def test_cell_indices_with_small_triangle_areas_are_the_geodesic_ones(nside, lmax):
+    # From Nside 8 the indices take each cell's area as half its triple products: only its sign
+    # and its size against π enter the rounding. Every cell's index must be the one from the
+    # exact geodesic areas, exactly (integers); Nside 1-4 check that the approximation would
+    # hold even where the pipeline keeps the exact areas (cells of up to ~1 sr).
+    from saddlestack._refine_kernels import cell_indices, ring_tangent_gradients
+
+    d = derivatives(_random_alm(np.random.default_rng(nside), lmax), nside)
+    cells = refine.poincare_hopf(d)
+    theta, phi = hp.pix2ang(nside, np.arange(12 * nside * nside))
+    info = {"theta": np.unique(theta), "nphi": np.unique(theta, return_counts=True)[1]}
+    start = np.concatenate([[0], np.cumsum(info["nphi"])[:-1]])
+    vec, gvec = np.empty((2, theta.size, 3))
+    ring_tangent_gradients(info["theta"], phi[start], info["nphi"], start, np.ascontiguousarray(d.grad), vec, gvec)
+    # the pixel centres are healpy's to rounding (sin, cos of θ and φ: a few ulp, 1.8e-15 seen)
+    np.testing.assert_allclose(vec, np.array(hp.pix2vec(nside, np.arange(theta.size))).T, rtol=0, atol=4e-15)
+    exact, small = (np.empty(cells.corners.shape[0], np.int8) for _ in range(2))
+    cell_indices(cells.corners, vec, gvec, exact, True)
+    cell_indices(cells.corners, vec, gvec, small, False)
+    np.testing.assert_array_equal(small, exact)
+    np.testing.assert_array_equal(cells.index, exact)
+    assert int(exact.sum(dtype=np.int64)) == 2
+
+
 def _random_alm(rng, lmax):
     alm = (rng.normal(size=hp.Alm.getsize(lmax)) + 1j * rng.normal(size=hp.Alm.getsize(lmax))) / np.sqrt(2)
     alm[:lmax + 1] = alm[:lmax + 1].real * np.sqrt(2)

@@ -139,20 +139,6 @@ def classify_seeds(g, h, claim, soft_ratio, soft_reach, kind, a, b, c, d):
 
 
 # -- Poincaré–Hopf cells -----------------------------------------------------------------------
-@njit(cache=True, parallel=True)
-def tangent_gradients(theta, phi, g, vec, gvec):
-    """Unit vectors ``vec`` (n, 3) of the points and their gradients ``gvec`` (n, 3) as 3-d
-    tangent vectors g_θ e_θ + g_φ e_φ, from (θ, φ) and g (2, n)."""
-    for i in prange(theta.size):
-        st, ct = math.sin(theta[i]), math.cos(theta[i])
-        sp, cp = math.sin(phi[i]), math.cos(phi[i])
-        vec[i, 0], vec[i, 1], vec[i, 2] = st * cp, st * sp, ct
-        gt, gp = g[0, i], g[1, i]
-        gvec[i, 0] = gt * ct * cp - gp * sp
-        gvec[i, 1] = gt * ct * sp + gp * cp
-        gvec[i, 2] = -gt * st
-
-
 @njit(cache=True, inline="always")
 def _turn(vec, gvec, i, j):
     """Angle, in (−π, π], from the parallel transport of the tangent vector gvec[i] along the
@@ -179,15 +165,20 @@ def _turn(vec, gvec, i, j):
 
 
 @njit(cache=True, inline="always")
+def _triple(vec, i, j, k):
+    """vec[i] · (vec[j] × vec[k]): twice the area of a small geodesic triangle, with its sign."""
+    return (vec[i, 0] * (vec[j, 1] * vec[k, 2] - vec[j, 2] * vec[k, 1])
+            + vec[i, 1] * (vec[j, 2] * vec[k, 0] - vec[j, 0] * vec[k, 2])
+            + vec[i, 2] * (vec[j, 0] * vec[k, 1] - vec[j, 1] * vec[k, 0]))
+
+
+@njit(cache=True, inline="always")
 def _triangle_area(vec, i, j, k):
     """Signed area of the geodesic triangle (i, j, k) (positive anticlockwise seen from outside)."""
-    triple = (vec[i, 0] * (vec[j, 1] * vec[k, 2] - vec[j, 2] * vec[k, 1])
-              + vec[i, 1] * (vec[j, 2] * vec[k, 0] - vec[j, 0] * vec[k, 2])
-              + vec[i, 2] * (vec[j, 0] * vec[k, 1] - vec[j, 1] * vec[k, 0]))
     dots = 1.0
     for a, b in ((i, j), (j, k), (k, i)):
         dots += vec[a, 0] * vec[b, 0] + vec[a, 1] * vec[b, 1] + vec[a, 2] * vec[b, 2]
-    return 2.0 * math.atan2(triple, dots)
+    return 2.0 * math.atan2(_triple(vec, i, j, k), dots)
 
 
 @njit(cache=True, inline="always")
@@ -210,7 +201,7 @@ def _present(corners, c):
 
 
 @njit(cache=True, parallel=True)
-def cell_indices(corners, vec, gvec, index):
+def cell_indices(corners, vec, gvec, index, exact_area):
     """Poincaré–Hopf index of ∇f around each cell of pixel centres.
 
     ``corners`` (n, 4): the pixel indices of each cell in cyclic order, −1 for a missing
@@ -220,6 +211,12 @@ def cell_indices(corners, vec, gvec, index):
     (the geodesic polygon's area, by Gauss–Bonnet). Each edge's turn is computed from its
     lower-numbered end, so the two cells sharing an edge see exactly opposite turns and the
     indices of a closed complex sum to its Euler characteristic. Writes ``index`` (n,) int8.
+
+    Σ turn + area is 2π times an integer, so the area matters only through its sign (the
+    cell's orientation) and as long as it could move the rounding, i.e. for cells of area
+    near π. ``exact_area`` False (cells far smaller: Nside >= 8) takes the sign and size from
+    the triple products (the small-triangle limit, area ≈ triple / 2, whose sign is exact);
+    True, the geodesic areas (:func:`_triangle_area`).
     """
     two_pi = 2.0 * math.pi
     for c in prange(corners.shape[0]):
@@ -234,9 +231,31 @@ def cell_indices(corners, vec, gvec, index):
                 total -= _turn(vec, gvec, j, i)
         area = 0.0
         for m in range(1, k - 1):
-            area += _triangle_area(vec, loop[0], loop[m], loop[m + 1])
+            if exact_area:
+                area += _triangle_area(vec, loop[0], loop[m], loop[m + 1])
+            else:
+                area += 0.5 * _triple(vec, loop[0], loop[m], loop[m + 1])
         w = round((total + area) / two_pi)
         index[c] = -w if area < 0.0 else w
+
+
+@njit(cache=True, parallel=True)
+def ring_tangent_gradients(ring_theta, ring_phi0, ring_nphi, ring_start, g, vec, gvec):
+    """Unit vectors ``vec`` (npix, 3) of the pixel centres of a RING grid and their gradients
+    ``gvec`` (npix, 3) as 3-d tangent vectors g_θ e_θ + g_φ e_φ, from g (2, npix), ring by ring
+    from each ring's θ, φ₀ and length (φ_j = φ₀ + 2πj/nphi)."""
+    for r in prange(ring_theta.size):
+        st, ct = math.sin(ring_theta[r]), math.cos(ring_theta[r])
+        dphi = 2.0 * math.pi / ring_nphi[r]
+        for j in range(ring_nphi[r]):
+            i = ring_start[r] + j
+            ph = ring_phi0[r] + j * dphi
+            sp, cp = math.sin(ph), math.cos(ph)
+            vec[i, 0], vec[i, 1], vec[i, 2] = st * cp, st * sp, ct
+            gt, gp = g[0, i], g[1, i]
+            gvec[i, 0] = gt * ct * cp - gp * sp
+            gvec[i, 1] = gt * ct * sp + gp * cp
+            gvec[i, 2] = -gt * st
 
 
 @njit(cache=True, parallel=True)

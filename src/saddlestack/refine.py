@@ -39,7 +39,7 @@ import healpy as hp
 import numpy as np
 
 from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_indices, classify_seeds, locate_in_cells, move_points,
-                              newton_update, pair_turns, tangent_gradients)
+                              newton_update, pair_turns, ring_tangent_gradients)
 from .hessian import Derivatives, PointEvaluator
 from .threads import n_threads
 
@@ -248,7 +248,8 @@ def _dual_corners(nside: int, chunk: int = 1 << 20):
     for lo in range(0, npix, chunk):
         pix = np.arange(lo, min(lo + chunk, npix))
         nb = base.neighbors(pix, nthreads=n_threads())
-        corners[lo:lo + pix.size] = np.stack([pix, nb[:, 2], nb[:, 3], nb[:, 4]], axis=1)
+        corners[lo:lo + pix.size, 0] = pix
+        corners[lo:lo + pix.size, 1:] = nb[:, 2:5]
     corners[seam[seam != 0]] = -1
     nb = base.neighbors(south, nthreads=n_threads())
     corners[npix:] = np.stack([south, nb[:, 6], nb[:, 7], nb[:, 0]], axis=1)
@@ -266,16 +267,19 @@ def poincare_hopf(derivs: Derivatives) -> Cells:
     with index +1 holds an extremum and −1 a saddle, unless several critical points share it
     or one sits on an edge where ∇f turns by more than π between two pixels.
     """
+    import ducc0
+
     nside = derivs.nside
     npix = 12 * nside * nside
     corners, south = _dual_corners(nside)
-    theta, phi = hp.pix2ang(nside, np.arange(npix))
+    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
     vec = np.empty((npix, 3))
     gvec = np.empty((npix, 3))
-    tangent_gradients(theta, phi, np.ascontiguousarray(derivs.grad), vec, gvec)
-    del theta, phi
+    ring_tangent_gradients(info["theta"], info["phi0"], info["nphi"].astype(np.int64),
+                           info["ringstart"].astype(np.int64), np.ascontiguousarray(derivs.grad), vec, gvec)
     index = np.empty(corners.shape[0], np.int8)
-    cell_indices(corners, vec, gvec, index)
+    # below Nside 8 a cell's area is not small against π: the exact geodesic areas
+    cell_indices(corners, vec, gvec, index, nside < 8)
     return Cells(corners=corners, index=index, vec=vec, south=south)
 
 
