@@ -566,12 +566,12 @@ def _pairs_midpoints(theta, phi, sign, radius):
     return hp.vec2ang(m / np.linalg.norm(m, axis=1)[:, None])
 
 
-def cell_mismatch(cells: Cells, theta, phi, hessian) -> np.ndarray:
+def cell_mismatch(cells: Cells, theta, phi, hessian, rows=None) -> np.ndarray:
     """Per cell, its Poincaré–Hopf index less the sum of the indices (+1 extremum, −1 saddle)
     of the roots that lie in it: zero everywhere for a complete catalogue whose cells'
-    indices are right."""
+    indices are right. ``rows``: the roots' cells (:func:`locate`), if already known."""
     det = hessian[0] * hessian[1] - hessian[2] ** 2
-    row = locate(cells, theta, phi)
+    row = locate(cells, theta, phi) if rows is None else rows
     total = np.zeros(cells.index.size, np.int64)
     ok = row >= 0
     np.add.at(total, row[ok], np.sign(det[ok]).astype(np.int64))
@@ -620,11 +620,40 @@ def _with_neighbours(nside, pix):
 
 
 def _add_roots(old, new, radius):
-    """Concatenate two (θ, φ, grad, hessian) sets of roots and merge the duplicates."""
-    theta, phi = np.concatenate([old[0], new[0]]), np.concatenate([old[1], new[1]])
-    g, h = np.concatenate([old[2], new[2]], axis=1), np.concatenate([old[3], new[3]], axis=1)
-    keep = _merge(theta, phi, radius, h)
-    return theta[keep], phi[keep], g[:, keep], h[:, keep]
+    """Concatenate two (θ, φ, grad, hessian, *per-root columns) sets of roots and merge the
+    duplicates: :func:`_merge` of the concatenation, which keeps the old root of a cluster.
+    ``old`` must be the output of a merge (no two of its roots of the same index sign closer
+    than ``radius``), so only the pairs that involve a new root are searched: a k-d tree of the
+    new roots, queried by the old ones (every thread) and by themselves."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    cols = [np.concatenate([a, b], axis=a.ndim - 1) for a, b in zip(old, new)]
+    n_old, n = old[0].size, cols[0].size
+    if n == n_old:
+        return tuple(cols)
+    v_old, v_new = hp.ang2vec(old[0], old[1]), hp.ang2vec(new[0], new[1])
+    tree = cKDTree(v_new, balanced_tree=False)
+    pairs = [tree.query_pairs(radius, output_type="ndarray") + n_old]
+    if n_old:
+        near = np.flatnonzero(tree.query_ball_point(v_old, radius, return_length=True, workers=n_threads()))
+        if near.size:
+            lists = tree.query_ball_point(v_old[near], radius)
+            count = np.array([len(x) for x in lists], np.int64)
+            pairs.append(np.stack([np.repeat(near, count),
+                                   n_old + np.concatenate([np.asarray(x, np.int64) for x in lists])], -1))
+    pairs = np.concatenate(pairs).astype(np.int64, copy=False)
+    h = cols[3]
+    sign = np.sign(h[0] * h[1] - h[2] ** 2)
+    pairs = pairs[sign[pairs[:, 0]] == sign[pairs[:, 1]]]
+    if not pairs.size:
+        return tuple(cols)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    _, first = np.unique(labels, return_index=True)
+    keep = np.sort(first)
+    return tuple(c[..., keep] for c in cols)
 
 
 def _euler(hessian) -> int:
@@ -730,8 +759,9 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
         # disagree, then, in the regions whose net disagreement is not zero, from a 4 × 4
         # lattice in each pixel and its neighbours, until N_ext − N_saddle = 2.
         search = []
+        rows = locate(cells, theta, phi)  # each root's cell, carried along through the merges
         for r in range(rounds + 1):
-            mismatch = cell_mismatch(cells, theta, phi, h)
+            mismatch = cell_mismatch(cells, theta, phi, h, rows)
             bad = np.flatnonzero(mismatch)
             record = {"round": r, "roots": int(theta.size), "euler": _euler(h), "cells_mismatched": int(bad.size)}
             if r > 0:
@@ -762,7 +792,8 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
             clock(f"search_{r}")
             record.update(pixels=int(pix.size), seeds=int(st.size), converged=int(t2.size))
             search.append(record)
-            theta, phi, g, h = _add_roots((theta, phi, g, h), (t2, p2, g2, h2), MERGE_RADIUS * pixsize)
+            theta, phi, g, h, rows = _add_roots((theta, phi, g, h, rows), (t2, p2, g2, h2, locate(cells, t2, p2)),
+                                                MERGE_RADIUS * pixsize)
             clock(f"merge_{r}")
             if theta.size == record["roots"]:
                 search[-1]["new"] = 0
