@@ -588,13 +588,14 @@ def mismatched_regions(cells: Cells, mismatch: np.ndarray):
     from scipy.sparse.csgraph import connected_components
 
     bad = np.flatnonzero(mismatch)
-    npix = cells.vec.shape[0]
     corners = cells.corners[bad]
     rows = np.repeat(np.arange(bad.size), corners.shape[1])
     pix = corners.ravel()
     ok = pix >= 0
-    n = bad.size + npix
-    graph = coo_matrix((np.ones(int(ok.sum())), (rows[ok], bad.size + pix[ok])), shape=(n, n))
+    # nodes: the cells, then the corner pixels they use (numbered among themselves)
+    used = _sorted_unique(pix[ok])
+    n = bad.size + used.size
+    graph = coo_matrix((np.ones(int(ok.sum())), (rows[ok], bad.size + np.searchsorted(used, pix[ok]))), shape=(n, n))
     _, label = connected_components(graph, directed=False)
     label = label[:bad.size]
     _, label = np.unique(label, return_inverse=True)
@@ -623,8 +624,9 @@ def _add_roots(old, new, radius):
     """Concatenate two (θ, φ, grad, hessian, *per-root columns) sets of roots and merge the
     duplicates: :func:`_merge` of the concatenation, which keeps the old root of a cluster.
     ``old`` must be the output of a merge (no two of its roots of the same index sign closer
-    than ``radius``), so only the pairs that involve a new root are searched: a k-d tree of the
-    new roots, queried by the old ones (every thread) and by themselves."""
+    than ``radius``), so only the pairs that involve a new root are searched: the new roots'
+    four nearest old ones within ``radius`` (every thread; all of them, for the rare root with
+    four), and the pairs among the new roots."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -634,15 +636,15 @@ def _add_roots(old, new, radius):
     if n == n_old:
         return tuple(cols)
     v_old, v_new = hp.ang2vec(old[0], old[1]), hp.ang2vec(new[0], new[1])
-    tree = cKDTree(v_new, balanced_tree=False)
-    pairs = [tree.query_pairs(radius, output_type="ndarray") + n_old]
+    pairs = [cKDTree(v_new, balanced_tree=False).query_pairs(radius, output_type="ndarray") + n_old]
     if n_old:
-        near = np.flatnonzero(tree.query_ball_point(v_old, radius, return_length=True, workers=n_threads()))
-        if near.size:
-            lists = tree.query_ball_point(v_old[near], radius)
-            count = np.array([len(x) for x in lists], np.int64)
-            pairs.append(np.stack([np.repeat(near, count),
-                                   n_old + np.concatenate([np.asarray(x, np.int64) for x in lists])], -1))
+        tree = cKDTree(v_old, balanced_tree=False)
+        dist, idx = tree.query(v_new, k=4, distance_upper_bound=radius, workers=n_threads())
+        found = np.isfinite(dist)
+        pairs.append(np.stack([idx[found], n_old + np.nonzero(found)[0]], -1))
+        for j in np.flatnonzero(found[:, -1]):  # four or more old roots that close: all of them
+            near = np.asarray(tree.query_ball_point(v_new[j], radius), np.int64)
+            pairs.append(np.stack([near, np.full(near.size, n_old + j)], -1))
     pairs = np.concatenate(pairs).astype(np.int64, copy=False)
     h = cols[3]
     sign = np.sign(h[0] * h[1] - h[2] ** 2)
