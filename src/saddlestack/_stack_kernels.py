@@ -163,10 +163,16 @@ def _geodesic_phase(cd, sd, xx, yy, geom):
 
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
 def _project(tc, ts, t0, k0, n, geom, grid, rcoef, bidx):
-    """Branch-free (SIMD) pass over ``n`` pixels of one ring (table rows t0.., outputs k0..): bins."""
+    """Branch-free (SIMD) pass over ``n`` pixels of one ring (table rows t0.., outputs k0..): bins.
+
+    The passes index views by the loop counter alone: numba wraps negative indices, so an
+    index such as ``t0 + k`` (signed, of unknown sign) costs a test and a select per access
+    and turns LLVM's vector loads and stores into single-element moves (the views made the
+    stacks 17-23% faster, bit for bit; interleaved A/B, 40k saddles at Nside 1024)."""
+    tcs, tss, bs = tc[t0:t0 + n], ts[t0:t0 + n], bidx[k0:k0 + n]
     for k in range(n):
-        _, _, xx, yy = _frame(tc, ts, t0 + k, geom)
-        bidx[k0 + k] = _bin(xx, yy, grid, rcoef)
+        _, _, xx, yy = _frame(tcs, tss, k, geom)
+        bs[k] = _bin(xx, yy, grid, rcoef)
 
 
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
@@ -177,30 +183,35 @@ def _project_stokes(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, 
     bins, w0, w1 = (Q, U) in the patch frame and w2, w3 = (Q_r, U_r) with ``sign``.
     Not finite at the patch centre (bin −2), where the caller uses its own limit. Four 1-D
     outputs (not one 2-D array) let LLVM vectorise the loop."""
+    tcs, tss, bs = tc[t0:t0 + n], ts[t0:t0 + n], bidx[k0:k0 + n]
+    qs, us = qrow[p0:p0 + n], urow[p0:p0 + n]
+    v0, v1, v2, v3 = w0[k0:k0 + n], w1[k0:k0 + n], w2[k0:k0 + n], w3[k0:k0 + n]
     for k in range(n):
-        cd, sd, xx, yy = _frame(tc, ts, t0 + k, geom)
-        bidx[k0 + k] = _bin(xx, yy, grid, rcoef)
+        cd, sd, xx, yy = _frame(tcs, tss, k, geom)
+        bs[k] = _bin(xx, yy, grid, rcoef)
         c2g, s2g, inv = _geodesic_phase(cd, sd, xx, yy, geom)
         p_r = (xx * xx - yy * yy) * inv    # e^{2iψ}
         p_i = 2.0 * xx * yy * inv
         er = c2g * p_r + s2g * p_i         # e^{−2iβ} = e^{−2iγ} e^{2iψ}
         ei = c2g * p_i - s2g * p_r
-        q = qrow[p0 + k]
-        u = urow[p0 + k]
-        w0[k0 + k] = q * er - u * ei
-        w1[k0 + k] = q * ei + u * er
-        w2[k0 + k], w3[k0 + k] = _radial_rotation(q, u, c2g, s2g, sign)
+        q = qs[k]
+        u = us[k]
+        v0[k] = q * er - u * ei
+        v1[k] = q * ei + u * er
+        v2[k], v3[k] = _radial_rotation(q, u, c2g, s2g, sign)
 
 
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
 def _project_radial(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, sign, w2, w3):
     """:func:`_project_stokes` for the radial Stokes parameters alone (w2, w3): the patch-frame
     rotation e^{−2iβ} that Q and U need is skipped (the Q_r, U_r fast path)."""
+    tcs, tss, bs = tc[t0:t0 + n], ts[t0:t0 + n], bidx[k0:k0 + n]
+    qs, us, v2, v3 = qrow[p0:p0 + n], urow[p0:p0 + n], w2[k0:k0 + n], w3[k0:k0 + n]
     for k in range(n):
-        cd, sd, xx, yy = _frame(tc, ts, t0 + k, geom)
-        bidx[k0 + k] = _bin(xx, yy, grid, rcoef)
+        cd, sd, xx, yy = _frame(tcs, tss, k, geom)
+        bs[k] = _bin(xx, yy, grid, rcoef)
         c2g, s2g, _ = _geodesic_phase(cd, sd, xx, yy, geom)
-        w2[k0 + k], w3[k0 + k] = _radial_rotation(qrow[p0 + k], urow[p0 + k], c2g, s2g, sign)
+        v2[k], v3[k] = _radial_rotation(qs[k], us[k], c2g, s2g, sign)
 
 
 # -- the run of one ring, and its accumulation ----------------------------------------------------
@@ -398,20 +409,28 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
     if dense > 0 and accumulate and not has_mask:
         # the fast paths of an unmasked stack: every pixel in the patch is used, and the
         # radial path needs no pixel index (its values are in w2, w3) but at the centre
-        for k in range(k_lo, k_hi + 1):
-            b = bidx[k]
+        # views from k_lo and unsigned bin and pixel indices: no wrap-around of negative
+        # indices (see :func:`_project`); 6-10% off the accumulation
+        m = k_hi + 1 - k_lo
+        bs, v2s, v3s = bidx[k_lo:k_lo + m], w2[k_lo:k_lo + m], w3[k_lo:k_lo + m]
+        v0s, v1s = w0[k_lo:k_lo + m], w1[k_lo:k_lo + m]
+        trow = maps[0]
+        for kk in range(m):
+            b = bs[kk]
             if b == -1:
                 continue
             cnt_in += 1
             if dense == 2 and b >= 0:
-                _dense_radial(acc, b, pw, w2[k], w3[k], weighted)
+                _dense_radial(acc, np.uint64(b), pw, v2s[kk], v3s[kk], weighted)
                 continue
+            k = k_lo + kk
             jj = jj0 + k
             if jj >= nphi:
                 jj -= nphi
             pix = start + jj
             if b >= 0:
-                _dense_t_pol(acc, b, pw, maps[0, pix], w0[k], w1[k], w2[k], w3[k], weighted)
+                _dense_t_pol(acc, np.uint64(b), pw, trow[np.uint64(pix)], v0s[kk], v1s[kk], v2s[kk], v3s[kk],
+                             weighted)
             else:
                 _deposit_pixel(acc, b, k, pix, w, maps, eb, slots, need_pol, centre_rot, centre_bins, pw, weighted)
         return cnt_in, cnt_in
