@@ -434,24 +434,28 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
             else:
                 _deposit_pixel(acc, b, k, pix, w, maps, eb, slots, need_pol, centre_rot, centre_bins, pw, weighted)
         return cnt_in, cnt_in
-    for k in range(k_lo, k_hi + 1):
-        b = bidx[k]
+    m = k_hi + 1 - k_lo
+    bs, v0s, v1s, v2s, v3s = bidx[k_lo:k_lo + m], w0[k_lo:k_lo + m], w1[k_lo:k_lo + m], w2[k_lo:k_lo + m], w3[k_lo:k_lo + m]
+    trow = maps[0]
+    for kk in range(m):
+        b = bs[kk]
         if b == -1:
             continue
+        k = k_lo + kk
         jj = jj0 + k
         if jj >= nphi:
             jj -= nphi
         pix = start + jj
         cnt_in += 1
-        if has_mask and not usable[pix]:
+        if has_mask and not usable[np.uint64(pix)]:
             continue
         cnt_use += 1
         if not accumulate:
             continue
         if dense == 1 and b >= 0:
-            _dense_t_pol(acc, b, pw, maps[0, pix], w0[k], w1[k], w2[k], w3[k], weighted)
+            _dense_t_pol(acc, np.uint64(b), pw, trow[np.uint64(pix)], v0s[kk], v1s[kk], v2s[kk], v3s[kk], weighted)
         elif dense == 2 and b >= 0:
-            _dense_radial(acc, b, pw, w2[k], w3[k], weighted)
+            _dense_radial(acc, np.uint64(b), pw, v2s[kk], v3s[kk], weighted)
         else:
             _deposit_pixel(acc, b, k, pix, w, maps, eb, slots, need_pol, centre_rot, centre_bins, pw, weighted)
     return cnt_in, cnt_use
