@@ -212,6 +212,12 @@ def test_bad_input(sky, derivs, tmp_path):
         find_critical_points(t_only, field="E")
     with pytest.raises(ss.InputError, match="nu_min"):
         find_critical_points(sky, derivs=derivs, nu_min=2, nu_max=1)
+    # a constant field has no isolated critical points (the refinement used to return an
+    # empty catalogue of Euler characteristic 0 for it, the grid method every pixel)
+    flat = ss.Sky(maps=np.zeros_like(sky.maps), alm=None if sky.alm is None else np.zeros_like(sky.alm))
+    for refine in (False, True):
+        with pytest.raises(ss.InputError, match="T field is constant"):
+            find_critical_points(flat, refine=refine)
     with pytest.raises(ss.InputError, match="not a saddlestack catalogue|cannot read"):
         ss.write_sky(sky, tmp_path / "sky.fits")
         CriticalPoints.load(tmp_path / "sky.fits")

@@ -270,6 +270,9 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
     sigma = float(np.std(derivs.value[usable])) if usable is not None else float(np.std(derivs.value))
 
     grad2 = derivs.grad2
+    if not np.any(grad2):
+        raise InputError(f"the {field} field is constant (its gradient is zero at every pixel): it has no isolated "
+                         "critical points to find")
     if method == "gradient":
         pix = _grid_minima(grad2, nside)
     else:
