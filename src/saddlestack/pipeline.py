@@ -408,16 +408,24 @@ class _RunFolder:
 
 
 def simulate_with_derivatives(spectra, nside: int, *, fwhm: float, rng=None, lmax: int | None = None,
-                              alpha: float = 0.0, pol_noise: float = 0.0, nthreads: int | None = None):
+                              alpha: float = 0.0, pol_noise: float = 0.0, nthreads: int | None = None,
+                              timer: "_Timer | None" = None):
     """``simulate_sky(...)`` and ``derivatives(sky)`` (field T) at one spin-0 synthesis fewer: the
     T map is the value row of the derivative transforms, which is the same map bit for bit
-    (:mod:`saddlestack._legendre`). Returns (Sky, Derivatives); their T maps share memory."""
+    (:mod:`saddlestack._legendre`). Returns (Sky, Derivatives); their T maps share memory.
+    ``timer``: a run's :class:`_Timer`, to book the steps "simulate" and "derivatives"."""
+    from contextlib import nullcontext
+
     from .hessian import derivatives
     from .sims import simulate_alm, sky_from_alm
 
-    alm, meta = simulate_alm(spectra, nside, fwhm=fwhm, rng=rng, lmax=lmax, alpha=alpha, pol_noise=pol_noise)
-    derivs = derivatives(alm[0], nside, nthreads=nthreads)
-    sky = sky_from_alm(alm, nside, fwhm=fwhm, meta=meta, t_map=derivs.value, nthreads=nthreads)
+    step = timer if timer is not None else (lambda name: nullcontext())
+    with step("simulate"):
+        alm, meta = simulate_alm(spectra, nside, fwhm=fwhm, rng=rng, lmax=lmax, alpha=alpha, pol_noise=pol_noise)
+    with step("derivatives"):
+        derivs = derivatives(alm[0], nside, nthreads=nthreads)
+    with step("simulate"):
+        sky = sky_from_alm(alm, nside, fwhm=fwhm, meta=meta, t_map=derivs.value, nthreads=nthreads)
     return sky, dataclasses.replace(derivs, value=sky.maps[0], field="T")
 
 
@@ -427,9 +435,8 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
     a provenance dict (the analysis record, a unit warning) and, for a simulated sky searched
     in T, its derivatives (their value row is its T map: :func:`simulate_with_derivatives`;
     else None)."""
-    from .hessian import derivatives
     from .io import read_mask, read_planck, read_sky
-    from .sims import analyse, simulate_alm, sky_from_alm
+    from .sims import analyse, simulate_sky
     from .spectra import camb_spectra
 
     provenance = {}
@@ -437,18 +444,13 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
         lmax, _ = config.band_limit()
         with timer("spectra"):
             spec = camb_spectra(config.mode, lmax=max(lmax, 2))
-        with timer("simulate"):
-            alm, meta = simulate_alm(spec, config.nside, fwhm=config.fwhm, rng=config.seed, lmax=lmax,
-                                     alpha=config.alpha, pol_noise=config.pol_noise)
+        kw = dict(fwhm=config.fwhm, rng=config.seed, lmax=lmax, alpha=config.alpha, pol_noise=config.pol_noise)
         derivs = None
-        if config.field == "T":  # the derivative transforms give the T map too (simulate_with_derivatives)
-            with timer("derivatives"):
-                derivs = derivatives(alm[0], config.nside)
-        with timer("simulate"):
-            sky = sky_from_alm(alm, config.nside, fwhm=config.fwhm, meta=meta,
-                               t_map=None if derivs is None else derivs.value)
-        if derivs is not None:
-            derivs = dataclasses.replace(derivs, value=sky.maps[0], field="T")
+        if config.field == "T":  # the derivative transforms give the T map too
+            sky, derivs = simulate_with_derivatives(spec, config.nside, timer=timer, **kw)
+        else:
+            with timer("simulate"):
+                sky = simulate_sky(spec, config.nside, **kw)
         # the seed reproduces the sky: the later steps need not wait for its file
         background.submit("write_sky", write_sky, sky, out / "sky.fits")
         return sky, (spec.rotated(config.alpha) if config.alpha else spec), provenance, derivs
