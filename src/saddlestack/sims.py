@@ -93,14 +93,13 @@ def _synthesize_into(alm: np.ndarray, nside: int, maps: np.ndarray, nthreads: in
     ``temperature=False`` leaves row 0 alone."""
     import ducc0
 
-    from ._legendre import synthesize_scalar
+    from ._legendre import ring_info, synthesize_scalar
 
     lmax = lmax_of_alm(alm.shape[-1])
     if temperature:
         synthesize_scalar(np.ascontiguousarray(alm[0]), lmax, nside, nthreads, out=maps[0])
     if alm.shape[0] == 3:
-        info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
-        ducc0.sht.synthesis(alm=alm[1:], map=maps[1:], lmax=lmax, spin=2, nthreads=nthreads, **info)
+        ducc0.sht.synthesis(alm=alm[1:], map=maps[1:], lmax=lmax, spin=2, nthreads=nthreads, **ring_info(nside))
 
 
 #: Highest band limit, in units of nside, at which the least-squares analysis of a HEALPix map is well
