@@ -19,10 +19,9 @@ RING_BLOCK = 256
 
 
 class Block(NamedTuple):
-    """One block of rings: the ring indices (north band and its mirror), their θ, the
-    ``leg2map`` geometry of those rings, and the two bands (first ring, last ring)."""
+    """One block of rings (a north band and its mirror): their θ, their ``leg2map`` geometry,
+    and the two bands as (first ring, last ring)."""
 
-    rings: np.ndarray
     theta: np.ndarray
     geom: dict
     bands: tuple
@@ -46,7 +45,7 @@ def ring_blocks(info: dict, nthreads: int) -> Iterator[Block]:
         rings = np.unique(np.concatenate([np.arange(b0, b1), nring - 1 - np.arange(b0, b1)]))
         geom = dict(nphi=info["nphi"][rings], phi0=info["phi0"][rings], ringstart=info["ringstart"][rings],
                     nthreads=nthreads)
-        yield Block(rings=rings, theta=theta[rings], geom=geom,
+        yield Block(theta=theta[rings], geom=geom,
                     bands=((b0, b1 - 1), (max(nring - b1, b1), nring - 1 - b0)))
 
 

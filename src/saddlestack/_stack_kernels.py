@@ -168,7 +168,7 @@ def _project(tc, ts, t0, k0, n, geom, grid, rcoef, bidx):
     The passes index views by the loop counter alone: numba wraps negative indices, so an
     index such as ``t0 + k`` (signed, of unknown sign) costs a test and a select per access
     and turns LLVM's vector loads and stores into single-element moves (the views made the
-    stacks 17-23% faster, bit for bit; interleaved A/B, 40k saddles at Nside 1024)."""
+    stacks 16-23% faster, bit for bit; interleaved A/B, 40k saddles at Nside 1024)."""
     tcs, tss, bs = tc[t0:t0 + n], ts[t0:t0 + n], bidx[k0:k0 + n]
     for k in range(n):
         _, _, xx, yy = _frame(tcs, tss, k, geom)
@@ -410,7 +410,7 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
         # the fast paths of an unmasked stack: every pixel in the patch is used, and the
         # radial path needs no pixel index (its values are in w2, w3) but at the centre
         # views from k_lo and unsigned bin and pixel indices: no wrap-around of negative
-        # indices (see :func:`_project`); 6-10% off the accumulation
+        # indices (see :func:`_project`); another 6-10% off the 5-field stacks
         m = k_hi + 1 - k_lo
         bs, v2s, v3s = bidx[k_lo:k_lo + m], w2[k_lo:k_lo + m], w3[k_lo:k_lo + m]
         v0s, v1s = w0[k_lo:k_lo + m], w1[k_lo:k_lo + m]

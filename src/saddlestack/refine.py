@@ -267,12 +267,12 @@ def poincare_hopf(derivs: Derivatives) -> Cells:
     with index +1 holds an extremum and −1 a saddle, unless several critical points share it
     or one sits on an edge where ∇f turns by more than π between two pixels.
     """
-    import ducc0
+    from ._legendre import ring_info
 
     nside = derivs.nside
     npix = 12 * nside * nside
     corners, south = _dual_corners(nside)
-    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
+    info = ring_info(nside)
     vec = np.empty((npix, 3))
     gvec = np.empty((npix, 3))
     ring_tangent_gradients(info["theta"], info["phi0"], info["nphi"].astype(np.int64),
