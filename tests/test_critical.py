@@ -154,6 +154,43 @@ def test_default_refinement_carries_its_certificate(sky, derivs):
     assert fast.meta["newton"]["windings"]["sum"] == 2
 
 
+def test_thread_count_is_honoured_and_changes_no_result(scalar_spectra, monkeypatch):
+    """``nthreads`` (or $SADDLESTACK_THREADS) sets the numba kernels' threads too, not only
+    ducc0's: an ensemble worker told to use one thread must not launch every kernel on all
+    cores. Every kernel works point by point, so the catalogue is the same bit for bit."""
+    import numba
+
+    from saddlestack import refine, threads
+
+    sky = ss.simulate_sky(scalar_spectra, 64, fwhm=np.radians(1.5), rng=5, lmax=191)  # small: 3 refinements
+
+    seen = []
+    newton = refine.newton_update
+
+    def spy(*args):
+        seen.append(numba.get_num_threads())
+        return newton(*args)
+
+    monkeypatch.setattr(refine, "newton_update", spy)
+    before = numba.get_num_threads()
+    one = find_critical_points(sky, refine=True, nthreads=1)
+    assert set(seen) == {1} and numba.get_num_threads() == before  # restored afterwards
+    seen.clear()
+    monkeypatch.setenv("SADDLESTACK_THREADS", "1")
+    find_critical_points(sky, refine=True)
+    assert set(seen) == {1}
+    with threads.numba_threads(1):
+        assert numba.get_num_threads() == 1
+    monkeypatch.delenv("SADDLESTACK_THREADS")
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        return
+    seen.clear()
+    two = find_critical_points(sky, refine=True, nthreads=2)
+    assert set(seen) == {2}
+    for name in ("theta", "phi", "value", "hessian", "kind"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(two, name))
+
+
 def test_mask_and_thresholds(sky, derivs):
     theta, _ = hp.pix2ang(NSIDE, np.arange(hp.nside2npix(NSIDE)))
     mask = np.abs(np.cos(theta)) > 0.2  # a +-11.5 deg Galactic-like cut

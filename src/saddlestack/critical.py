@@ -24,7 +24,7 @@ import numpy as np
 from .errors import InputError, check_choice
 from .hessian import KINDS, Derivatives, classify_hessian, derivatives, field_alm, hessian_frame
 from .sky import Sky, sky_fingerprint
-from .threads import n_threads
+from .threads import n_threads, with_numba_threads
 
 __all__ = ["CriticalPoints", "find_critical_points"]
 
@@ -197,6 +197,7 @@ def _disc_usable(usable: np.ndarray, radius: float, pix: np.ndarray) -> np.ndarr
     return np.clip(cov[pix], 0.0, 1.0)
 
 
+@with_numba_threads
 def find_critical_points(sky, *, field: str = "T", method: str = "gradient", refine: bool = False, mask=None,
                          nu_min: float | None = None, nu_max: float | None = None,
                          min_disc_usable: float | None = None, disc_radius: float | None = None,

@@ -37,7 +37,7 @@ import numpy as np
 
 from .errors import InputError, check_choice, check_finite_maps, check_nside, lmax_of_alm, nside_from_npix
 from .sky import Sky
-from .threads import n_threads
+from .threads import n_threads, numba_threads
 
 __all__ = ["Derivatives", "derivatives", "field_alm", "evaluate", "PointEvaluator", "FIELDS", "KINDS",
            "hessian_eigenvalues", "hessian_frame", "classify_hessian"]
@@ -254,7 +254,8 @@ def derivatives(sky_or_alm, nside: int | None = None, *, field: str = "T", lmax:
     if lmax > 4 * nside:
         raise InputError(f"lmax={lmax} is far beyond what nside={nside} can represent (<= 4*nside)")
     nth = n_threads(nthreads)
-    value, grad, hess = _legendre_derivatives(alm, lmax, nside, nth)
+    with numba_threads(nth):
+        value, grad, hess = _legendre_derivatives(alm, lmax, nside, nth)
     name = field if isinstance(sky_or_alm, Sky) else "scalar"
     return Derivatives(value=value, grad=grad, hessian=hess, field=name, lmax=lmax)
 

@@ -41,7 +41,7 @@ import numpy as np
 from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_indices, classify_seeds, locate_in_cells, move_points,
                               newton_update, pair_turns, ring_tangent_gradients)
 from .hessian import Derivatives, PointEvaluator
-from .threads import n_threads
+from .threads import n_threads, with_numba_threads
 
 __all__ = ["Roots", "Cells", "refine_points", "newton", "move", "poincare_hopf"]
 
@@ -81,6 +81,7 @@ def move(theta, phi, d_theta, d_phi):
     return out_t.reshape(shape), out_p.reshape(shape)
 
 
+@with_numba_threads
 def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 1e-9, max_iter: int = 6,
            dedupe_nside: int | None = None, full_iters: int | None = None, patience: int | None = None,
            nthreads=None):
@@ -686,6 +687,7 @@ LATTICE = (-0.375, -0.125, 0.125, 0.375)
 SEARCH_PATIENCE = 12
 
 
+@with_numba_threads
 def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6, claim: float = 0.8,
                   soft_ratio: float = 0.2, soft_reach: float = 2.0, tol: float = 1e-9,
                   exhaustive: bool = False, evaluator: str = "torus", rounds: int = 2) -> Roots:

@@ -55,7 +55,7 @@ from .conventions import CENTRE_EPS, RADIAL_SIGN, check_radial_sign, radial_rota
 from .critical import CriticalPoints
 from .errors import InputError, check_choice
 from .sky import Sky, sky_fingerprint
-from .threads import n_threads
+from .threads import n_threads, numba_threads
 
 __all__ = ["Stack", "stack", "stack_weighted_and_plain", "combine", "radial_stokes", "RADIAL_SIGN", "FIELDS",
            "ORIENTATIONS", "METHODS"]
@@ -483,8 +483,6 @@ def _slots(fields) -> np.ndarray:
 
 def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable, progress, nth, weights,
                 pair=False):
-    import numba
-
     from ._stack_kernels import asin_ratio_coefficients, pixel_stack, ring_layout
 
     rings = tuple(ring_layout(sky.nside))  # a plain tuple for the kernel (see RingLayout)
@@ -521,9 +519,7 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
         n_in[sl] = cnt_in
         n_use[sl] = cnt_use
 
-    old_threads = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(nth, numba.config.NUMBA_NUM_THREADS)))
-    try:
+    with numba_threads(nth):
         if min_usable is not None:
             dummy = np.zeros((nchunk, 1, 1))
             for lo in range(0, npts, batch):
@@ -538,8 +534,6 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
                 bar.update(sl.stop - sl.start)
         finally:
             bar.close()
-    finally:
-        numba.set_num_threads(old_threads)
     total = acc.sum(axis=0)
     sums = np.ascontiguousarray(total[:, 1:1 + nf].T).reshape(nf, npix, npix)
     plain = (np.ascontiguousarray(total[:, nf + 2:].T).reshape(nf, npix, npix) if weighted == 2 else None)

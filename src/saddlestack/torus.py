@@ -36,7 +36,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .threads import n_threads
+from .threads import n_threads, numba_threads
 
 __all__ = ["TorusEvaluator"]
 
@@ -200,13 +200,14 @@ class TorusEvaluator:
         phi = np.ascontiguousarray(np.asarray(phi, np.float64).ravel())
         nder = 3 if second else 2
         out = np.empty((6 if second else 3, theta.size))
-        if theta.size > 4096 and not ordered:
-            order = self.locality_order(theta, phi)
-            tmp = np.empty_like(out)
-            _interpolate(self._grid, self._coef, nder, self.h, self._band, theta[order], phi[order], tmp)
-            out[:, order] = tmp
-        else:
-            _interpolate(self._grid, self._coef, nder, self.h, self._band, theta, phi, out)
+        with numba_threads(self.nthreads):
+            if theta.size > 4096 and not ordered:
+                order = self.locality_order(theta, phi)
+                tmp = np.empty_like(out)
+                _interpolate(self._grid, self._coef, nder, self.h, self._band, theta[order], phi[order], tmp)
+                out[:, order] = tmp
+            else:
+                _interpolate(self._grid, self._coef, nder, self.h, self._band, theta, phi, out)
         return out
 
     def _polar(self, theta):
