@@ -167,3 +167,20 @@ def test_subprocess_run_nside_128(tmp_path):
         n = int(np.count_nonzero(cut.nu >= 0 if kind == "max" else cut.nu <= 0))
         assert ss.Stack.load(out / f"stack-{kind}.fits").n_points == summary["stacks"][kind]["n_points"] == n
     assert "stack on saddle" in proc.stdout and "profiles/theory on max" in proc.stdout
+
+
+def test_import_and_help_load_no_heavy_dependency():
+    """``import saddlestack`` and ``saddlestack --help`` import healpy, scipy, astropy,
+    matplotlib, numba and camb only when a name needs them (PEP 562 attributes): the help
+    of a CLI and every spawned worker used to pay 2 s for them. Every public name resolves."""
+    heavy = ("healpy", "scipy", "astropy", "matplotlib", "numba", "camb", "ducc0")
+    code = ("import sys, saddlestack, saddlestack.cli\n"
+            f"print(sorted(m for m in {heavy!r} if m in sys.modules))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]", proc.stdout
+    for name in ss.__all__:
+        assert getattr(ss, name) is not None, name
+    assert set(ss.__all__) <= set(dir(ss))
+    with pytest.raises(AttributeError, match="no attribute 'no_such_name'"):
+        ss.no_such_name

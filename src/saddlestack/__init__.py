@@ -3,18 +3,41 @@
 Implements Jow, Contreras, Scott & Bunn, "Taller in the saddle: constraining CMB physics
 using saddle points". Conventions: HEALPix RING, µK, radians, COSMO polarisation.
 """
+from importlib import import_module as _import_module
 from importlib import metadata as _metadata
 
 from .errors import InputError
-from .io import read_planck, read_planck_halfdiff, read_sky, write_sky
-from .sims import simulate_sky
-from .conventions import POLARIZATION_CONVENTION, RADIAL_SIGN, radial_stokes
-from .sky import Sky
-from . import birefringence, ensemble, fourier_bessel, theory
-from .critical import CriticalPoints, find_critical_points
-from .hessian import Derivatives, derivatives
-from .spectra import FIDUCIAL_PARAMS, Spectra, camb_spectra
-from .stacking import Stack, stack
+
+#: Public name -> the submodule that defines it. They are imported on first use (PEP 562), so
+#: ``import saddlestack`` and ``saddlestack --help`` do not pay for healpy, scipy and astropy
+#: (2.2 s on the reference machine), nor do the figure and ensemble worker processes.
+_LAZY = {
+    "read_planck": "io", "read_planck_halfdiff": "io", "read_sky": "io", "write_sky": "io",
+    "simulate_sky": "sims",
+    "POLARIZATION_CONVENTION": "conventions", "RADIAL_SIGN": "conventions", "radial_stokes": "conventions",
+    "Sky": "sky",
+    "CriticalPoints": "critical", "find_critical_points": "critical",
+    "Derivatives": "hessian", "derivatives": "hessian",
+    "FIDUCIAL_PARAMS": "spectra", "Spectra": "spectra", "camb_spectra": "spectra",
+    "Stack": "stacking", "stack": "stacking",
+}
+def __getattr__(name):
+    if name in _LAZY:
+        value = getattr(_import_module(f".{_LAZY[name]}", __name__), name)
+    else:
+        try:  # the four listed submodules, and any other (saddlestack.pipeline, .threads, ...)
+            value = _import_module(f".{name}", __name__)
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
 
 try:
     __version__ = _metadata.version("saddlestack")
