@@ -33,7 +33,7 @@ def test_simulate_and_info(tmp_path, capsys):
 def test_run_writes_outputs(tmp_path, capsys):
     out = tmp_path / "job"
     assert main(["-q", "run", "--nside", "64", "--lmax", "128", "--fwhm-arcmin", "90", "--size-deg", "16",
-                 "--npix", "16", "--out", str(out)]) == 0
+                 "--npix", "16", "--neighbour-stacks", "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["sky"]["nside"] == 64
     for name in ("sky.fits", "points.fits", "points-neighbour.fits", "stack-saddle.fits", "stack-max.fits",
@@ -53,6 +53,7 @@ def test_run_writes_outputs(tmp_path, capsys):
     # exact extrema are compared through their profiles; neighbour-method spots are not compared
     assert "jackknife" in summary["theory"]["max"]["profiles"]["covariance"]
     assert "not_compared" in summary["theory"]["max-neighbour"]
+    assert summary["config"]["neighbour_stacks"] and (out / "stack-min-neighbour.fits").exists()
 
 
 def test_stack_command(tmp_path, capsys):
@@ -161,6 +162,8 @@ def test_subprocess_run_nside_128(tmp_path):
     for kind, n in points.counts().items():
         assert summary["points"][kind] == n
     assert summary["points"]["neighbour"] == neighbour.counts()
+    # the neighbour-method stacks (paper App. A) only with --neighbour-stacks
+    assert not [n for n in listed if n.startswith("stack-") and "neighbour" in n]
     assert ss.Stack.load(out / "stack-saddle.fits").n_points == points.counts()["saddle"]
     for kind in ("max", "min"):
         cut = points.select(kind)

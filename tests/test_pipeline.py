@@ -269,7 +269,7 @@ def test_neighbour_stacks_beside_the_refinement_are_the_direct_ones(tmp_path, mo
 
     monkeypatch.setattr(ss.threads, "can_overlap", lambda: overlap)
     config = RunConfig(out=str(tmp_path / "run"), nside=64, fwhm=np.radians(1.5), lmax=128, size=np.radians(6),
-                       npix=16, seed=3)
+                       npix=16, seed=3, neighbour_stacks=True)
     summary = run_pipeline(config)
     assert ("stacks_neighbour_background" in summary["timings_s"]) == overlap
     sky = ss.read_sky(tmp_path / "run" / "sky.fits")

@@ -155,6 +155,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--npix", type=int, default=80, help="stack bins per side")
     run.add_argument("--nbins", type=int, default=None,
                      help="radial bins of the profiles compared with theory (default min(8, npix/2))")
+    run.add_argument("--neighbour-stacks", action="store_true",
+                     help="also stack the neighbour-method hot and cold spots (paper Appendix A; about a "
+                          "third more stacking)")
     run.add_argument("--covariance-sims", type=int, default=None, metavar="N",
                      help="compare the profiles with theory through their covariance over N simulated skies of "
                           "the same settings (written to OUT/sims, resumable) instead of the jackknife")
@@ -363,7 +366,8 @@ def _run(args) -> int:
                       native_fwhm=PLANCK_NATIVE_FWHM if args.native_fwhm_arcmin is None else args.native_fwhm_arcmin / ARCMIN,
                       map_fwhm=given("fwhm_arcmin", None, ARCMIN) if is_map else None,
                       mask_margin=given("mask_margin_arcmin", None, ARCMIN), min_patch_usable=args.min_patch_usable,
-                      nbins=args.nbins, covariance_sims=args.covariance_sims, workers=args.local_workers)
+                      nbins=args.nbins, covariance_sims=args.covariance_sims, workers=args.local_workers,
+                      neighbour_stacks=args.neighbour_stacks)
     summary = run_pipeline(config)
     sky, pts, band = summary["sky"], summary["points"], summary["band_limit"]
     print(f"saddlestack run -> {config.out}/")

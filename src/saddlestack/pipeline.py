@@ -199,6 +199,10 @@ class RunConfig:
     nbins: int | None = None
     covariance_sims: int | None = None
     workers: int = 0
+    # The paper's Appendix A stacks on the neighbour-method hot and cold spots (pixels above or
+    # below their 8 neighbours): a comparison with the paper, not an input of the theory, so
+    # off by default (``saddlestack reproduce`` draws them). Their catalogue is always written.
+    neighbour_stacks: bool = False
     sky_info: SkyFileInfo | MapFileInfo | None = dataclasses.field(default=None, init=False, repr=False,
                                                                    compare=False)
 
@@ -711,10 +715,11 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
         if usable is not None:
             hot_cold, mask_stats["neighbour"] = _mask_rule(hot_cold, usable, margin, sigma, sky.nside)
         # paper App. A: maxima (minima) above (below) ν = 0
-        neighbour = {"max-neighbour": select_spots(hot_cold, "max"), "min-neighbour": select_spots(hot_cold, "min")}
+        neighbour = ({"max-neighbour": select_spots(hot_cold, "max"), "min-neighbour": select_spots(hot_cold, "min")}
+                     if config.neighbour_stacks else {})
         neighbour_stacks: dict = {}
         side = _Background(timer)
-        if can_overlap():
+        if neighbour and can_overlap():
             # The neighbour-method stacks on one thread while the refinement runs: its serial
             # parts leave a core idle (Nside 1024: 23 s wall, 35 s CPU on 2 cores); 4 s off the run.
             def stack_neighbours():
