@@ -15,6 +15,7 @@ from scipy import integrate, ndimage, special
 from saddlestack.errors import InputError
 from saddlestack.fourier_bessel import (
     FBCoefficients,
+    azimuthal_mode_operator,
     azimuthal_modes,
     fb_basis,
     fb_transform,
@@ -454,6 +455,29 @@ def test_bad_input_raises_input_error():
         fb_transform(img, x**3, x, radius=0.5)
     with pytest.raises(InputError, match="straddle 0"):
         fb_transform(img, x + 3, x, radius=0.5)
+
+
+@pytest.mark.parametrize("npix, nr, r_max", [(16, 8, None), (80, 8, None), (33, 5, 0.7 * S)])
+def test_mode_operator_is_azimuthal_modes_as_a_matrix(npix, nr, r_max):
+    """The matrix of :func:`azimuthal_mode_operator` against the circle sampling of
+    :func:`azimuthal_modes` (scipy's prefilter and map_coordinates), an independent route
+    through the same interpolant, on random real and complex images and on a batch: equal
+    to rounding, < 1e-12 of the largest mode (measured 4e-15; the sums only run in another
+    order), edges (reflected B-spline support at r_max) included."""
+    rng = np.random.default_rng(npix)
+    x = grid(npix)
+    imgs = rng.normal(size=(3, npix, npix)) + 1j * rng.normal(size=(3, npix, npix))
+    for m in (0, 1, 2, 4):
+        r, op = azimuthal_mode_operator(x, x, m, nr=nr, r_max=r_max)
+        batch = np.einsum("rab,kab->kr", op, imgs)
+        for k, img in enumerate([imgs[0].real, *imgs[1:]]):
+            r_ref, modes = azimuthal_modes(img, x, x, m_max=m, nr=nr, r_max=r_max)
+            ref = modes[:, 2 * m]
+            got = np.einsum("rab,ab->r", op, img) if k == 0 else batch[k]
+            np.testing.assert_array_equal(r, r_ref)
+            assert np.abs(got - ref).max() < 1e-12 * np.abs(ref).max(), (m, k)
+    with pytest.raises(InputError, match="nr must be >= 1"):
+        azimuthal_mode_operator(x, x, 0, nr=0)
 
 
 def test_bad_input_other_functions(tmp_path):

@@ -63,6 +63,7 @@ __all__ = [
     "fb_transform",
     "fb_basis",
     "azimuthal_modes",
+    "azimuthal_mode_operator",
     "m_filter",
     "radial_profile",
 ]
@@ -503,6 +504,67 @@ def azimuthal_modes(image, x, y, *, m_max: int = 8, nr: int | None = None,
     r = (np.arange(nr) + 0.5) * r_max / nr
     ms = np.arange(-m_max, m_max + 1)
     return r, _modes_on_circles(_Sampler(img, x, y, dx, dy), r, ms, _n_phi(r_max, h, m_max))
+
+
+def azimuthal_mode_operator(x, y, m: int, *, nr: int, r_max: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The linear map image -> f_m(r_i) of :func:`azimuthal_modes` for one order ``m``, as a
+    matrix: ``r, op = azimuthal_mode_operator(x, y, m, nr=nr)`` and then
+    ``np.einsum("rab,...ab->...r", op, images)`` gives ``azimuthal_modes(image, x, y,
+    m_max=m, nr=nr)[1][:, 2 * m]`` for any stack of images at once (a jackknife's 48
+    delete-one stacks in one product), equal to rounding (~1e-15 relative).
+
+    ``azimuthal_modes`` samples the cubic B-spline interpolant on ``n_phi`` points of each
+    circle (:func:`_n_phi` of ``m_max = m``) and takes their discrete Fourier component;
+    the interpolant is the prefilter F (``scipy.ndimage.spline_filter1d``, half-sample
+    symmetric, a matrix per axis) followed by four B-spline weights per axis at each point,
+    with the same reflection at the edges. So f_m = Σ_ab op[r, a, b] img[a, b] with
+    op = F_yᵀ B F_x, B holding the e^{−imφ}/n_phi-weighted B-spline weights. Cached per grid.
+
+    Returns
+    -------
+    r : ndarray (nr,)
+        Bin centres, radians (as :func:`azimuthal_modes`).
+    op : complex ndarray (nr, ny, nx), read-only
+    """
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    _disc_image(np.zeros((y.size, x.size)), x, y, r_max)  # the checks of azimuthal_modes
+    m = _check_int(m, "m", 0)
+    nr = _check_int(nr, "nr", 1)
+    return _mode_operator(x.tobytes(), y.tobytes(), m, nr, None if r_max is None else float(r_max))
+
+
+@lru_cache(maxsize=32)
+def _mode_operator(xb: bytes, yb: bytes, m: int, nr: int, r_max):
+    x, y = np.frombuffer(xb), np.frombuffer(yb)
+    _, x, y, dx, dy, r_max, h = _disc_image(np.zeros((y.size, x.size)), x, y, r_max)
+    n_phi = _n_phi(r_max, h, m)
+    r = (np.arange(nr) + 0.5) * r_max / nr
+    rr, pp = np.meshgrid(r, 2 * np.pi * np.arange(n_phi) / n_phi, indexing="ij")
+    iy, wy = _bspline3((rr * np.sin(pp) - y[0]) / dy, y.size)
+    ix, wx = _bspline3((rr * np.cos(pp) - x[0]) / dx, x.size)
+    weights = (np.exp(-1j * m * pp) / n_phi)[..., None, None] * wy[..., :, None] * wx[..., None, :]
+    shape = iy.shape[:2] + (4, 4)
+    b = np.zeros((nr, y.size, x.size), complex)
+    np.add.at(b, (np.broadcast_to(np.arange(nr)[:, None, None, None], shape),
+                  np.broadcast_to(iy[..., :, None], shape), np.broadcast_to(ix[..., None, :], shape)), weights)
+    fy = ndimage.spline_filter1d(np.eye(y.size), order=3, axis=0, mode="reflect")
+    fx = ndimage.spline_filter1d(np.eye(x.size), order=3, axis=0, mode="reflect")
+    op = np.einsum("ya,ryx,xb->rab", fy, b, fx)
+    r.flags.writeable = op.flags.writeable = False
+    return r, op
+
+
+def _bspline3(u, n):
+    """The four coefficient indices (reflected at the edges as ``mode="reflect"``: −1 → 0,
+    n → n − 1) and cubic B-spline weights of each coordinate ``u`` (in pixels): (..., 4) each."""
+    f = np.floor(u)
+    t = u - f
+    w = np.stack([(1 - t) ** 3 / 6, (3 * t**3 - 6 * t**2 + 4) / 6, (-3 * t**3 + 3 * t**2 + 3 * t + 1) / 6,
+                  t**3 / 6], -1)
+    idx = f.astype(np.int64)[..., None] + np.arange(-1, 3)
+    idx = np.where(idx < 0, -idx - 1, idx)
+    return np.where(idx >= n, 2 * n - idx - 1, idx), w
 
 
 def m_filter(image, x, y, m_keep, *, complement: bool = False, r_max: float | None = None,

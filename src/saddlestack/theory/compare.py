@@ -416,18 +416,24 @@ def stack_profiles(images, x, y, *, kind: str, point_field: str = "T", nbins: in
     """Compressed data vector of a stack or model (µK): the radial profiles of :data:`PROFILE_MODES`.
 
     ``nbins`` radial bins of equal width out to half the patch side, each the circle average of
-    the cubic interpolant (:func:`saddlestack.fourier_bessel.azimuthal_modes`). Returns
-    ``{"<field>_m<m><part>": (nbins,) array}`` for the fields present in ``images``.
+    the cubic interpolant (:func:`saddlestack.fourier_bessel.azimuthal_modes`, applied as its
+    matrix :func:`~saddlestack.fourier_bessel.azimuthal_mode_operator`). Returns
+    ``{"<field>_m<m><part>": (..., nbins) array}`` for the fields present in ``images``; an
+    image may be a stack of images (..., npix, npix), profiled all at once.
     """
-    from ..fourier_bessel import azimuthal_modes
+    from ..fourier_bessel import azimuthal_mode_operator
 
     out = {}
     for name, m, part in PROFILE_MODES["saddle" if kind == "saddle" else "extremum"]:
         name = point_field if name == "*" else name
         if name not in images:
             continue
-        _, modes = azimuthal_modes(images[name], x, y, m_max=m, nr=nbins)
-        f_m = modes[:, 2 * m]
+        img = np.asarray(images[name], float)
+        if img.ndim < 2 or not np.all(np.isfinite(img)):
+            raise InputError(f"{name}: profiles need finite (..., npix, npix) images, got shape {img.shape}"
+                             + ("" if img.ndim < 2 else " with NaN/inf values"))
+        _, op = azimuthal_mode_operator(x, y, m, nr=nbins)
+        f_m = np.einsum("rab,...ab->...r", op, img)
         out[f"{name}_m{m}{'' if part == '0' else part}"] = {"0": f_m.real, "c": 2 * f_m.real, "s": -2 * f_m.imag}[part].copy()
     return out
 
@@ -537,14 +543,12 @@ def compare_profiles(stack, model, region_stacks, *, nbins: int = 8,
                          f"with points, got {k}")
     sums = {f: sum(s[f] * s.hits for s in regions) for f in stack.fields}
     hits = sum(s.hits for s in regions)
-    vectors = []
-    for s in regions:
-        rest = hits - s.hits
-        with np.errstate(invalid="ignore", divide="ignore"):
-            images = {f: np.where(rest > 0, (sums[f] - s[f] * s.hits) / rest, 0.0) for f in stack.fields}
-        prof = stack_profiles(images, stack.x, stack.y, **opts)
-        vectors.append(np.concatenate([prof[n] for n in data]))
-    vectors = np.array(vectors)
+    rest = np.array([hits - s.hits for s in regions])  # the delete-one stacks, (k, npix, npix) per field
+    with np.errstate(invalid="ignore", divide="ignore"):
+        images = {f: np.where(rest > 0, (sums[f] - np.array([s[f] * s.hits for s in regions])) / rest, 0.0)
+                  for f in stack.fields}
+    prof = stack_profiles(images, stack.x, stack.y, **opts)  # all k at once
+    vectors = np.concatenate([prof[n] for n in data], axis=1)
     cov = (k - 1) / k * ((vectors - vectors.mean(0)).T @ (vectors - vectors.mean(0)))
     return _compare_with(data, theory, (cov, k), stack, nbins,
                          meta={"covariance": "jackknife", "jackknife_nside": jackknife_nside, "nbins": nbins,
