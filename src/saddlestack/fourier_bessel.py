@@ -550,7 +550,7 @@ def _mode_operator(xb: bytes, yb: bytes, m: int, nr: int, r_max):
                   np.broadcast_to(iy[..., :, None], shape), np.broadcast_to(ix[..., None, :], shape)), weights)
     fy = ndimage.spline_filter1d(np.eye(y.size), order=3, axis=0, mode="reflect")
     fx = ndimage.spline_filter1d(np.eye(x.size), order=3, axis=0, mode="reflect")
-    op = np.einsum("ya,ryx,xb->rab", fy, b, fx)
+    op = fy.T @ b @ fx  # per radius r: F_yᵀ B_r F_x (matrix products, not a 4-index einsum)
     r.flags.writeable = op.flags.writeable = False
     return r, op
 

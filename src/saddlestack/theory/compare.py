@@ -433,7 +433,8 @@ def stack_profiles(images, x, y, *, kind: str, point_field: str = "T", nbins: in
             raise InputError(f"{name}: profiles need finite (..., npix, npix) images, got shape {img.shape}"
                              + ("" if img.ndim < 2 else " with NaN/inf values"))
         _, op = azimuthal_mode_operator(x, y, m, nr=nbins)
-        f_m = np.einsum("rab,...ab->...r", op, img)
+        flat = img.reshape(-1, img.shape[-2] * img.shape[-1])
+        f_m = (flat @ op.reshape(op.shape[0], -1).T).reshape(img.shape[:-2] + (op.shape[0],))
         out[f"{name}_m{m}{'' if part == '0' else part}"] = {"0": f_m.real, "c": 2 * f_m.real, "s": -2 * f_m.imag}[part].copy()
     return out
 
