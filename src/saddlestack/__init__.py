@@ -21,6 +21,8 @@ _LAZY = {
     "FIDUCIAL_PARAMS": "spectra", "Spectra": "spectra", "camb_spectra": "spectra",
     "Stack": "stacking", "stack": "stacking",
 }
+
+
 def __getattr__(name):
     if name in _LAZY:
         value = getattr(_import_module(f".{_LAZY[name]}", __name__), name)
