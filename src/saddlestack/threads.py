@@ -28,7 +28,7 @@ def numba_threads(nthreads: int | None = None):
     ``$SADDLESTACK_THREADS`` says. Two ensemble workers sharing two cores then each launch
     every kernel on two threads, and the OpenMP threads that a kernel leaves idle spin while
     they wait for the next one, on the core the other worker needs: 40 Nside-32 simulations
-    on a 2-worker Dask cluster took 17 s instead of 4 s. Inside this context a kernel uses
+    on a 2-worker Dask cluster took 15–19 s instead of 4 s. Inside this context a kernel uses
     ``n_threads(nthreads)`` threads (at most numba's pool); the thread's count is restored
     afterwards. A context opened with ``nthreads=None`` inside another keeps the outer count
     (a function given ``nthreads`` passes it down without every callee repeating it).
