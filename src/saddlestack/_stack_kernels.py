@@ -215,7 +215,13 @@ def _project_radial(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, 
 
 
 # -- the run of one ring, and its accumulation ----------------------------------------------------
-@njit(cache=True, inline="always")
+# Compile time: numba's own inlining (``inline="always"``) re-simplifies the caller's IR at every
+# inlined call, and the kernel took 60-75 s to compile per signature on a cold cache. The
+# scalar helpers of the ring runs and the rare central-pixel deposits are ordinary calls
+# (LLVM still inlines what pays): 38-43 s, bit for bit the same stacks and the same speed
+# (interleaved A/B, 30k saddles at Nside 1024, seven field/mask/weight cases: 0.93-1.08x).
+# The per-pixel deposits stay inlined: as calls they made the general path 3x slower.
+@njit(cache=True)
 def _slab_hull(m, alpha, rc, h, delta):
     """Hull [u0, u1] of the Δφ in [−δ, δ] where |m cos(Δφ − α) + R| <= h (empty: u0 > u1).
 
@@ -252,7 +258,7 @@ def _slab_hull(m, alpha, rc, h, delta):
     return u0, u1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _slab_phases(ct0, ca, sa):
     """Per-point constants of the slabs: on the ring of sin θ = st, n·x̂ = st·mx cos(Δφ − αx) − ca ct st0
     and n·ŷ = st·my cos(Δφ − αy) + sa ct st0. Returns (mx, αx, my, αy), the same on every ring."""
@@ -260,7 +266,7 @@ def _slab_phases(ct0, ca, sa):
             math.hypot(sa * ct0, ca), math.atan2(ca, -sa * ct0))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _ring_run(ct_r, phi0_r, nphi, phi, geom, ct0, cos_r, half, phases):
     """First pixel (index along the ring at cos θ_r = ``ct_r``, φ₀_r) and length of the run that can hold patch pixels; length 0: none.
 
@@ -382,6 +388,10 @@ def _deposit_pixel(acc, b, k, pix, w, maps, eb, slots, need_pol, centre_rot, cen
                 _deposit(acc, by * nbin + bx, slots, values, pw, weighted)
 
 
+#: :func:`_deposit_pixel` as an ordinary call, for the rare central pixel of the dense paths (see the note above)
+_deposit_centre = njit(cache=True)(_deposit_pixel.py_func)
+
+
 @njit(cache=True, inline="always")
 def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot, centre_bins, pw, weighted):
     """Add the pixels of one projected run that fell in the patch to ``acc`` (nbin², nslot),
@@ -432,7 +442,7 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
                 _dense_t_pol(acc, np.uint64(b), pw, trow[np.uint64(pix)], v0s[kk], v1s[kk], v2s[kk], v3s[kk],
                              weighted)
             else:
-                _deposit_pixel(acc, b, k, pix, w, maps, eb, slots, need_pol, centre_rot, centre_bins, pw, weighted)
+                _deposit_centre(acc, b, k, pix, w, maps, eb, slots, need_pol, centre_rot, centre_bins, pw, weighted)
         return cnt_in, cnt_in
     m = k_hi + 1 - k_lo
     bs, v0s, v1s, v2s, v3s = bidx[k_lo:k_lo + m], w0[k_lo:k_lo + m], w1[k_lo:k_lo + m], w2[k_lo:k_lo + m], w3[k_lo:k_lo + m]
