@@ -199,16 +199,8 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
     progress : bool
         Progress bars on the long stacks.
     """
-    from . import birefringence as bf
-    from .critical import find_critical_points
-    from .plots import (plot_alpha_panels, plot_fb_spectra, plot_m4_rotation, plot_q0_profiles,
-                        plot_stack_comparison, plot_stack_grid)
-    from . import fourier_bessel as fb
-    from .report import Figure, Section, Table, fmt, write_page
-    from .sims import simulate_sky
-    from .spectra import camb_spectra, default_lmax
-    from .stacking import stack
-    from .theory import SPOT_THRESHOLDS, compare_stack, point_counts, profile_biases, select_spots
+    from ._figures import FigureJobs
+    from .threads import n_threads
 
     if planck is not None and not Path(planck).is_file():
         raise InputError(f"--planck {planck}: no such file")
@@ -217,6 +209,27 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
+    # the figures render in worker processes while the next skies are simulated and searched
+    jobs = FigureJobs(2 if n_threads() >= 2 else 1)
+    try:
+        return _reproduce(cfg, out, jobs, progress)
+    finally:
+        jobs.close()
+
+
+def _reproduce(cfg, out: Path, jobs, progress: bool) -> dict:
+    """The body of :func:`reproduce`: settings ``cfg``, folder ``out``, figures drawn by ``jobs``
+    (:class:`saddlestack._figures.FigureJobs`)."""
+    from . import birefringence as bf
+    from .critical import find_critical_points
+    from . import fourier_bessel as fb
+    from .report import Figure, Section, Table, fmt, write_page
+    from .sims import simulate_sky
+    from .spectra import camb_spectra, default_lmax
+    from .stacking import stack
+    from .theory import SPOT_THRESHOLDS, compare_stack, point_counts, profile_biases, select_spots
+
+    seed, planck = cfg.seed, cfg.planck
     timer = _Timer()
     seeds = np.random.SeedSequence(seed).spawn(len(MODES) + len(cfg.alphas))
     lmax, lmax_why = default_lmax(cfg.fwhm, cfg.nside)
@@ -224,13 +237,13 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
     res: dict = {"settings": {**asdict(cfg), "lmax": lmax, "lmax_why": lmax_why,
                               "units": {"fwhm": "rad", "alphas": "rad", "pol_noise": "uK arcmin"}}}
 
-    def fig(name, value):
-        files.append(Path(value).name)
-        return out / name
-
     def save_stack(st, name):
         st.save(out / name)
         files.append(name)
+
+    def figure(plot, *args, **kwargs):
+        files.append(next(a for a in args if isinstance(a, Path)).name)
+        jobs.submit(plot, *args, **kwargs)
 
     with timer("spectra"):
         spectra = {mode: camb_spectra(mode, lmax=lmax) for mode in MODES}
@@ -268,24 +281,24 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
 
     with timer("figures_simulation"):
         rows = {f"{m} {math.degrees(cfg.size(m)):.0f}°": saddle_stacks[m] for m in MODES}
-        files.append(plot_stack_grid(rows, out / "fig2-saddle-stacks.png",
-                                     title=f"Figure 2: oriented stacks on T saddles of simulated skies "
-                                           f"(Nside {cfg.nside}, {cfg.fwhm / ARCMIN:.0f}′)").name)
+        figure("plot_stack_grid", rows, out / "fig2-saddle-stacks.png",
+               title=f"Figure 2: oriented stacks on T saddles of simulated skies "
+                     f"(Nside {cfg.nside}, {cfg.fwhm / ARCMIN:.0f}′)")
         st = saddle_stacks["scalar"]
         coefs = _fb(st, cfg.fb_n_max)
-        files.append(plot_fb_spectra(coefs, out / "fig3-fourier-bessel.png", n_points=st.n_points,
-                                     title="Figure 3: Fourier–Bessel power of the scalar saddle stacks "
-                                           f"(disc radius {math.degrees(0.5 * st.size):.0f}°)").name)
+        figure("plot_fb_spectra", coefs, out / "fig3-fourier-bessel.png", n_points=st.n_points,
+               title="Figure 3: Fourier–Bessel power of the scalar saddle stacks "
+                     f"(disc radius {math.degrees(0.5 * st.size):.0f}°)")
         fb_res = {"T_m2": _power_fraction(coefs["T"], [-2, 2]),
                   "QrUr_m2": _power_fraction(coefs["Qr+iUr"], [-2, 2]),
                   "QU_m04": _power_fraction(coefs["Q+iU"], [0, 4]),
                   "power_by_m": {k: dict(zip(map(int, c.m), map(float, c.power_by_m()))) for k, c in coefs.items()}}
         m4 = _m4_check(st)
         m4_model = _m4_check(_as_stack(models["scalar"], st))
-        files.append(plot_m4_rotation(m4["q_m4"], m4["u"], m4["u_rot"], st.x, st.y, out / "fig4-q-m4-vs-u.png",
-                                      angle_deg=-PAPER["m4_rotation_deg"], n_points=st.n_points,
-                                      title=f"Figure 4: Q without its monopole against U turned 22.5° clockwise "
-                                            f"(scalar sky, {st.n_points:,} saddles)").name)
+        figure("plot_m4_rotation", m4["q_m4"], m4["u"], m4["u_rot"], st.x, st.y, out / "fig4-q-m4-vs-u.png",
+               angle_deg=-PAPER["m4_rotation_deg"], n_points=st.n_points,
+               title=f"Figure 4: Q without its monopole against U turned 22.5° clockwise "
+                     f"(scalar sky, {st.n_points:,} saddles)")
         profiles, q0 = {}, {}
         for mode in MODES:
             s = saddle_stacks[mode]
@@ -294,12 +307,12 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
             profiles[f"{mode} {math.degrees(s.size):.0f}°"] = {"r": r, "stack": data, "theory": model,
                                                                "n_points": s.n_points}
             q0[mode] = {"r_deg": np.degrees(r).tolist(), "stack_uK": data.tolist(), "theory_uK": model.tolist()}
-        files.append(plot_q0_profiles(profiles, out / "fig5-q-m0-profiles.png",
-                                      title="Figure 5: Q m = 0 profiles on T saddles (black) and theory (dashed)").name)
-        files.append(plot_stack_comparison(st, models["scalar"], out / "fig8-stack-model-residual.png",
-                                           fields=("T", "Qr", "Ur"),
-                                           title=f"Figure 8: scalar sky, {st.n_points:,} T saddles: stack, "
-                                                 "model, residual").name)
+        figure("plot_q0_profiles", profiles, out / "fig5-q-m0-profiles.png",
+               title="Figure 5: Q m = 0 profiles on T saddles (black) and theory (dashed)")
+        figure("plot_stack_comparison", st, models["scalar"], out / "fig8-stack-model-residual.png",
+               fields=("T", "Qr", "Ur"),
+               title=f"Figure 8: scalar sky, {st.n_points:,} T saddles: stack, "
+                     "model, residual")
     res["fourier_bessel"] = fb_res
     res["m4_rotation"] = {"rel_rms_stack": m4["rel_rms"], "rel_rms_model": m4_model["rel_rms"],
                           "angle_deg": -PAPER["m4_rotation_deg"], "best_turn_stack_deg": m4["best_turn_deg"],
@@ -325,9 +338,9 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
     res["spots"] = {"fit": spot_fits, "n_points": {k: v.n_points for k, v in spots.items()}}
     with timer("figures_E_and_spots"):
         e_rows = {"simulated scalar, E saddles": e_stack}
-        files.append(plot_stack_grid(spots, out / "figA-hot-cold-spots.png",
-                                     title="Appendix A: un-oriented stacks on hot and cold spots (neighbour method), "
-                                           "simulated scalar sky").name)
+        figure("plot_stack_grid", spots, out / "figA-hot-cold-spots.png",
+               title="Appendix A: un-oriented stacks on hot and cold spots (neighbour method), "
+                     "simulated scalar sky")
 
     # -- Figures 6, 7 on a map -------------------------------------------------------------------
     if planck is not None:
@@ -348,13 +361,13 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
                           "counts": ppts.counts(), "E_counts": pe.counts(),
                           "fit": _fit_summary(compare_stack(pst, pspec, psky)),
                           "E_fit": _fit_summary(compare_stack(pest, pspec, psky))}
-            files.append(plot_stack_grid({"map, T saddles": pst, "simulation, T saddles": saddle_stacks["scalar"]},
-                                         out / "fig6-map-saddle-stacks.png",
-                                         title=f"Figure 6: oriented stacks on T saddles of {Path(planck).name} "
-                                               "beside the simulated scalar sky").name)
+            figure("plot_stack_grid", {"map, T saddles": pst, "simulation, T saddles": saddle_stacks["scalar"]},
+                   out / "fig6-map-saddle-stacks.png",
+                   title=f"Figure 6: oriented stacks on T saddles of {Path(planck).name} "
+                         "beside the simulated scalar sky")
             e_rows = {"map, E saddles": pest, **e_rows}
-    files.append(plot_stack_grid(e_rows, out / "fig7-E-saddle-stacks.png", fields=E_FIELDS,
-                                 title="Figure 7: oriented stacks on E saddles").name)
+    figure("plot_stack_grid", e_rows, out / "fig7-E-saddle-stacks.png", fields=E_FIELDS,
+           title="Figure 7: oriented stacks on E saddles")
 
     # -- Birefringence (paper §5) ----------------------------------------------------------------
     biref = {}
@@ -407,7 +420,7 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
             key = f"{math.degrees(alpha):g}"
             panels[f"α = {key}°, {cfg.pol_noise:g} µK·arcmin, Nside {cfg.nside}"] = (
                 posteriors[key], alpha, alpha / biref[key]["fisher_tb_snr"])
-        files.append(plot_alpha_panels(panels, out / "fig-birefringence.png").name)
+        figure("plot_alpha_panels", panels, out / "fig-birefringence.png")
 
     # -- The paper's numbers ---------------------------------------------------------------------
     with timer("numbers"):
@@ -424,6 +437,9 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
         numbers = _numbers(cfg, res, scalar, lam_measured, paper_counts, paper_flat, biases)
     res["numbers"] = numbers
     res["timings_s"] = timer.timings
+
+    with timer("figures_wait"):  # the figures still drawing (a failed one raises here)
+        jobs.names()
 
     # -- The page --------------------------------------------------------------------------------
     files += ["reproduce.json", "report.html"]
