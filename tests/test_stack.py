@@ -1031,23 +1031,25 @@ def test_module_and_function_names():
     assert callable(ss.stack) and not isinstance(ss.stack, types.ModuleType)
 
 
-def test_padding_the_radial_polynomial_changes_no_bit(sky, saddles, monkeypatch):
-    """asin_ratio_coefficients pads its tuple with leading zeros (one kernel compilation per
-    length bucket): a 4° stack with 7 coefficients and with the same 7 padded to 14 are equal
-    bit for bit (Horner with leading zeros adds exact zeros)."""
-    import functools
+@pytest.mark.parametrize("size_deg", [0.5, 4.0, 4.5, 6.0, 10.0, 20.0])
+def test_radial_polynomial_is_asin_ratio_at_every_size(size_deg):
+    """One polynomial length for every patch size (one kernel compilation): its value against
+    numpy's arcsin(s)/s over the patch's whole range of s² = sin²ϖ. Up to 4° it is the Taylor
+    series (7 terms to 1e-17: agreement to rounding, 2 ulp); beyond, the degree-6 Chebyshev
+    interpolant, measured within 6e-15 at 20° and 7e-16 at 6-10°: the bounds below leave a
+    factor 1.5-2 for the rounding of the reference itself."""
+    from saddlestack._stack_kernels import RATIO_TERMS, asin_ratio_coefficients
 
-    from saddlestack import _stack_kernels
-
-    size = np.radians(4.0)
-    plain = ss.stack(sky, saddles, size=size, npix=16)
-    padded = functools.partial(_stack_kernels.asin_ratio_coefficients, multiple=14)
-    assert len(padded(math.sin(math.sqrt(0.5) * size) ** 2)) == 14
-    monkeypatch.setattr(_stack_kernels, "asin_ratio_coefficients", padded)
-    again = ss.stack(sky, saddles, size=size, npix=16)
-    for f in plain.fields:
-        np.testing.assert_array_equal(again[f], plain[f])
-    np.testing.assert_array_equal(again.hits, plain.hits)
+    s2_max = math.sin(math.sqrt(0.5) * math.radians(size_deg)) ** 2
+    coef = asin_ratio_coefficients(s2_max)
+    assert isinstance(coef, tuple) and len(coef) == RATIO_TERMS
+    u = np.linspace(0.0, s2_max, 20001)[1:]
+    horner = np.zeros_like(u)
+    for c in coef:  # the kernel's evaluation order
+        horner = horner * u + c
+    s = np.sqrt(u)
+    rel = np.max(np.abs(horner / (np.arcsin(s) / s) - 1.0))
+    assert rel < (5e-16 if size_deg <= 4.0 else 1.2e-15 if size_deg <= 10.0 else 1e-14), rel
 
 
 @pytest.mark.parametrize("fields", [FIELDS, ("Qr", "Ur"), ("Ur", "T", "Qr")])

@@ -20,8 +20,9 @@ with A + iB the direction (from e_θ(n) towards e_φ(n)) of the geodesic leaving
 A = −p₀·e_θ(n), B = −p₀·e_φ(n), and A² + B² = X² + Y² = sin²ϖ. A scalar pass
 (:func:`_accumulate_run`) then adds the pixels that fell in the patch to the accumulators
 (without per-field branches for the default fields T, Q, U, Qr, Ur). No trigonometric call is
-made per pixel: ϖ/sin ϖ = asin(s)/s is a Taylor polynomial in s² = X² + Y² (ϖ <= 14.2° for
-the largest, 20° patch, where 14 terms reach 1e-17).
+made per pixel: ϖ/sin ϖ = asin(s)/s is a polynomial of degree 6 in s² = X² + Y²
+(:func:`asin_ratio_coefficients`: its Taylor series to 1e-17 for patches up to 4°, a Chebyshev
+interpolant to 6e-15 for the largest, 20° patch, where ϖ <= 14.1°).
 
 cos and sin of Δφ = φ_j − φ_point come from a table of cos, sin(2πj/nphi) per distinct ring
 length (:func:`ring_layout`, 2·Nside² entries) rotated by the ring's phase: exact to rounding,
@@ -93,26 +94,43 @@ def ring_layout(nside: int) -> RingLayout:
                       cos_phi0=np.cos(phi0), sin_phi0=np.sin(phi0))
 
 
-def asin_ratio_coefficients(s2_max: float, tol: float = 1e-17, multiple: int = 7) -> tuple:
-    """Taylor coefficients of asin(s)/s = Σ c_k s^{2k}, highest order first, as a tuple.
+#: Length of the radial polynomial: the kernel compiles once per tuple length (35-40 s on a cold
+#: cache), so every patch size shares this one.
+RATIO_TERMS = 7
 
-    Enough terms for a truncation error below ``tol`` at s² <= ``s2_max``; the terms fall
-    like s^{2k}/k^{3/2}, so a 4° patch (ϖ <= 2.83°) needs 7 and a 20° patch (ϖ <= 14.2°) 14.
-    Leading zeros pad the tuple to a multiple of ``multiple``: the kernel compiles once per
-    tuple length (18 s each on a cold cache), and Horner's rule gives bit-identical results
-    with the zeros (0·s² + 0 is exactly 0), so patches of 4° to 20° share two compilations.
+
+def asin_ratio_coefficients(s2_max: float, tol: float = 1e-17) -> tuple:
+    """Coefficients of a polynomial p(s²) ≈ asin(s)/s on 0 <= s² <= ``s2_max``, highest order
+    first, as a tuple of :data:`RATIO_TERMS` floats (one kernel compilation for every size).
+
+    The Taylor series asin(s)/s = Σ c_k s^{2k} when its first :data:`RATIO_TERMS` terms reach
+    ``tol`` there: a 4° patch (ϖ <= 2.83°). Beyond, the series would need up to 14 terms (20°
+    patch, ϖ <= 14.1°); the degree-6 Chebyshev interpolant in s² takes its place, within
+    6e-15 of asin(s)/s at 20° and 5e-16 at 10° (relative; a position error below 2e-15 rad,
+    ~1e-12 of a bin). It is checked here against ``numpy.arcsin`` on a dense grid.
     """
     coef = []
     c = 1.0  # C(2k, k) / 4^k
-    k = 0
-    while True:
+    for k in range(RATIO_TERMS):
         coef.append(c / (2 * k + 1))
-        if coef[-1] * s2_max**k < tol or k >= 40:
+        if coef[-1] * s2_max**k < tol:
             break
         c *= (2 * k + 1) / (2 * k + 2)
-        k += 1
-    pad = -len(coef) % max(int(multiple), 1)
-    return (0.0,) * pad + tuple(coef[::-1])
+    if coef[-1] * s2_max ** (len(coef) - 1) < tol:
+        return (0.0,) * (RATIO_TERMS - len(coef)) + tuple(coef[::-1])  # leading zeros: exact in Horner
+    from numpy.polynomial import Chebyshev, Polynomial
+
+    def ratio(u):
+        s = np.sqrt(u)
+        return np.where(u > 0, np.arcsin(s) / np.where(u > 0, s, 1.0), 1.0)
+
+    fit = Chebyshev.interpolate(ratio, RATIO_TERMS - 1, domain=[0.0, s2_max])
+    power = fit.convert(kind=Polynomial, domain=[0.0, s2_max], window=[0.0, s2_max]).coef
+    u = np.linspace(0.0, s2_max, 4001)
+    err = np.max(np.abs(np.polynomial.polynomial.polyval(u, power) / ratio(u) - 1.0))
+    if not err < 1e-14:
+        raise ValueError(f"asin(s)/s to s² = {s2_max:g} needs more than {RATIO_TERMS} terms (error {err:.1e})")
+    return tuple(float(x) for x in power[::-1])
 
 
 # -- projection of one ring run -------------------------------------------------------------------
@@ -499,8 +517,8 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
     sign : float
         Radial Stokes sign convention (+1: Q_r > 0 radial).
     rcoef : tuple of float
-        Taylor coefficients of asin(s)/s, highest order first (:func:`asin_ratio_coefficients`);
-        a tuple so that each length compiles to an unrolled polynomial.
+        The :data:`RATIO_TERMS` coefficients of asin(s)/s, highest order first
+        (:func:`asin_ratio_coefficients`); a tuple, so that Horner's rule compiles unrolled.
     count_only : bool
         Only fill ``n_in``/``n_use`` (coverage pass).
     acc : float64 (nchunk, nbin*nbin, nslot [+ 1 if weighted] [+ nslot − 1 if weighted = 2])
