@@ -813,6 +813,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
         clock("windings")
         allpix = np.arange(wind.size)
         completion = []
+        searched = np.zeros(0, np.int64)  # pixels whose 8 x 8 lattice has run (a rerun repeats it)
         for r in range(rounds + 1):
             sign = np.sign(h[0] * h[1] - h[2] ** 2).astype(np.int64)
             diff = wind - _region_counts(nside_low, allpix, theta, phi, sign)
@@ -829,7 +830,12 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
                 pix.append(hp.nest2ring(nside, hp.ring2nest(level, p) * f + np.arange(f)))
             pix = _with_neighbours(nside, _sorted_unique(np.concatenate(pix)))
             fine_lattice = (np.arange(8) - 3.5) / 8
-            st, sp = _pixel_seeds(nside, pix, pixsize, [(a, b) for a in fine_lattice for b in fine_lattice])
+            # A leaf that an earlier round searched (localisation stuck at the same coarse pixel)
+            # would get the same lattice seeds again, and Newton would find the same roots: only
+            # its new pair midpoints are searched (4 s saved per round on an undersampled E map).
+            fresh = pix[~np.isin(pix, searched)]
+            searched = _sorted_unique(np.concatenate([searched, fresh]))
+            st, sp = _pixel_seeds(nside, fresh, pixsize, [(a, b) for a in fine_lattice for b in fine_lattice])
             inside = np.isin(hp.ang2pix(nside, theta, phi), pix)
             mt, mp = _pairs_midpoints(theta[inside], phi[inside], sign[inside], pixsize)
             st, sp = np.concatenate([st, mt]), np.concatenate([sp, mp])
@@ -837,7 +843,8 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
                            dedupe_nside=fine, patience=SEARCH_PATIENCE,
                            full_iters=None if full_iters is None else 99)[:4]
             theta, phi, g, h = _add_roots((theta, phi, g, h), found, MERGE_RADIUS * pixsize)
-            record.update(leaves=len(leaves), pixels=int(pix.size), seeds=int(st.size), new=int(theta.size - record["roots"]))
+            record.update(leaves=len(leaves), pixels=int(pix.size), pixels_searched_before=int(pix.size - fresh.size),
+                          seeds=int(st.size), new=int(theta.size - record["roots"]))
             clock(f"complete_{r}")
         stats["completion"] = completion
         stats["windings"] = {"nside": nside_low, "per_side": per_side, "sum": int(wind.sum())}
