@@ -94,7 +94,7 @@ def ring_layout(nside: int) -> RingLayout:
                       cos_phi0=np.cos(phi0), sin_phi0=np.sin(phi0))
 
 
-#: Length of the radial polynomial: the kernel compiles once per tuple length (35-40 s on a cold
+#: Length of the radial polynomial: the kernel compiles once per tuple length (35-43 s on a cold
 #: cache), so every patch size shares this one.
 RATIO_TERMS = 7
 
@@ -106,7 +106,7 @@ def asin_ratio_coefficients(s2_max: float, tol: float = 1e-17) -> tuple:
     The Taylor series asin(s)/s = Σ c_k s^{2k} when its first :data:`RATIO_TERMS` terms reach
     ``tol`` there: a 4° patch (ϖ <= 2.83°). Beyond, the series would need up to 14 terms (20°
     patch, ϖ <= 14.1°); the degree-6 Chebyshev interpolant in s² takes its place, within
-    6e-15 of asin(s)/s at 20° and 5e-16 at 10° (relative; a position error below 2e-15 rad,
+    6e-15 of asin(s)/s at 20° and 7e-16 at 6-10° (relative; a position error below 2e-15 rad,
     ~1e-12 of a bin). It is checked here against ``numpy.arcsin`` on a dense grid.
     """
     coef = []
@@ -236,7 +236,7 @@ def _project_radial(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, 
 # Compile time: numba's own inlining (``inline="always"``) re-simplifies the caller's IR at every
 # inlined call, and the kernel took 60-75 s to compile per signature on a cold cache. The
 # scalar helpers of the ring runs and the rare central-pixel deposits are ordinary calls
-# (LLVM still inlines what pays): 38-43 s, bit for bit the same stacks and the same speed
+# (LLVM still inlines what pays): 35-43 s, bit for bit the same stacks and the same speed
 # (interleaved A/B, 30k saddles at Nside 1024, seven field/mask/weight cases: 0.93-1.08x).
 # The per-pixel deposits stay inlined: as calls they made the general path 3x slower.
 @njit(cache=True)
