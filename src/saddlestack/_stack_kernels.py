@@ -234,7 +234,7 @@ def _project_radial(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, 
 
 # -- the run of one ring, and its accumulation ----------------------------------------------------
 # Compile time: numba's own inlining (``inline="always"``) re-simplifies the caller's IR at every
-# inlined call, and the kernel took 60-75 s to compile per signature on a cold cache. The
+# inlined call, and the kernel took 60-76 s to compile per signature on a cold cache. The
 # scalar helpers of the ring runs and the rare central-pixel deposits are ordinary calls
 # (LLVM still inlines what pays): 35-43 s, bit for bit the same stacks and the same speed
 # (interleaved A/B, 30k saddles at Nside 1024, seven field/mask/weight cases: 0.93-1.08x).
