@@ -1037,7 +1037,7 @@ def test_radial_polynomial_is_asin_ratio_at_every_size(size_deg):
     numpy's arcsin(s)/s over the patch's whole range of s² = sin²ϖ. Up to 4° it is the Taylor
     series (7 terms to 1e-17: agreement to rounding, 2 ulp); beyond, the degree-6 Chebyshev
     interpolant, measured within 6e-15 at 20° and 7e-16 at 6-10°: the bounds below leave a
-    factor 1.5-2 for the rounding of the reference itself."""
+    factor 1.7-2.3 for the rounding of the reference itself."""
     from saddlestack._stack_kernels import RATIO_TERMS, asin_ratio_coefficients
 
     s2_max = math.sin(math.sqrt(0.5) * math.radians(size_deg)) ** 2
