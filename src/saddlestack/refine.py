@@ -808,7 +808,12 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
         # index sum must equal the winding of the exact ∇f around its boundary. Where it does
         # not, localise by the same count on nested sub-pixels and search densely there.
         nside_low = max(1, nside // 64)
-        per_side = max(16, 2 * nside // nside_low)
+        # Four boundary samples per pixel side, as the localisation uses: with two, a ∇f that
+        # turns by a whole 2π between samples goes unseen (the subdivision sees turns mod 2π).
+        # With two, 2 of the 3,072 coarse windings of the default Nside-1024 sky were wrong (the
+        # same with 4, 8 and 16); on the E field of an undersampled Nside-128 map, one of two
+        # wrong windings hid a missing saddle (Euler stayed 3). It costs ~1.5 s at Nside 1024.
+        per_side = max(16, 4 * nside // nside_low)
         wind = region_indices(ev, nside_low, per_side=per_side)
         clock("windings")
         allpix = np.arange(wind.size)
