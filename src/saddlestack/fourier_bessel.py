@@ -509,9 +509,10 @@ def azimuthal_modes(image, x, y, *, m_max: int = 8, nr: int | None = None,
 def azimuthal_mode_operator(x, y, m: int, *, nr: int, r_max: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The linear map image -> f_m(r_i) of :func:`azimuthal_modes` for one order ``m``, as a
     matrix: ``r, op = azimuthal_mode_operator(x, y, m, nr=nr)`` and then
-    ``np.einsum("rab,...ab->...r", op, images)`` gives ``azimuthal_modes(image, x, y,
-    m_max=m, nr=nr)[1][:, 2 * m]`` for any stack of images at once (a jackknife's 48
-    delete-one stacks in one product), equal to rounding (~1e-15 relative).
+    ``images.reshape(k, -1) @ op.reshape(nr, -1).T`` gives ``azimuthal_modes(image, x, y,
+    m_max=m, nr=nr)[1][:, 2 * m]`` for k images at once (a jackknife's 48 delete-one stacks
+    in one product; a 4-index ``einsum`` of the same is far slower), equal to rounding
+    (~1e-15 relative).
 
     ``azimuthal_modes`` samples the cubic B-spline interpolant on ``n_phi`` points of each
     circle (:func:`_n_phi` of ``m_max = m``) and takes their discrete Fourier component;

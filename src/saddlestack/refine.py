@@ -835,9 +835,11 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
                 pix.append(hp.nest2ring(nside, hp.ring2nest(level, p) * f + np.arange(f)))
             pix = _with_neighbours(nside, _sorted_unique(np.concatenate(pix)))
             fine_lattice = (np.arange(8) - 3.5) / 8
-            # A leaf that an earlier round searched (localisation stuck at the same coarse pixel)
-            # would get the same lattice seeds again, and Newton would find the same roots: only
-            # its new pair midpoints are searched (4 s saved per round on an undersampled E map).
+            # A leaf that an earlier round searched (the localisation kept the same parent, when
+            # no child disagrees) would get the same lattice seeds again, and Newton would find
+            # the same roots: only its new pair midpoints are searched. (Measured before the
+            # windings had four samples per side: 4.3 s saved on an undersampled E map whose
+            # wrong winding kept a whole Nside-2 pixel as the leaf.)
             fresh = pix[~np.isin(pix, searched)]
             searched = _sorted_unique(np.concatenate([searched, fresh]))
             st, sp = _pixel_seeds(nside, fresh, pixsize, [(a, b) for a in fine_lattice for b in fine_lattice])
