@@ -36,11 +36,10 @@ def _step(g0, g1, h0, h1, h2):
 
 
 @njit(cache=True, inline="always")
-def _move(theta, phi, d_t, d_p):
-    """Follow the great circle from (θ, φ) along d_θ e_θ + d_φ e_φ (radians of arc)."""
+def _move_vec(theta, phi, d_t, d_p):
+    """Follow the great circle from (θ, φ) along d_θ e_θ + d_φ e_φ (radians of arc): the new
+    θ, φ and unit vector (x, y, z). ``d_t``, ``d_p`` not both zero."""
     s = math.hypot(d_t, d_p)
-    if s == 0.0:
-        return theta, phi
     st, ct = math.sin(theta), math.cos(theta)
     sp, cp = math.sin(phi), math.cos(phi)
     ut, up = d_t / s, d_p / s
@@ -54,6 +53,15 @@ def _move(theta, phi, d_t, d_p):
         ph += 2.0 * math.pi
     if ph >= 2.0 * math.pi:
         ph = 0.0
+    return th, ph, qx, qy, qz
+
+
+@njit(cache=True, inline="always")
+def _move(theta, phi, d_t, d_p):
+    """Follow the great circle from (θ, φ) along d_θ e_θ + d_φ e_φ (radians of arc)."""
+    if d_t == 0.0 and d_p == 0.0:
+        return theta, phi
+    th, ph, _, _, _ = _move_vec(theta, phi, d_t, d_p)
     return th, ph
 
 
@@ -79,14 +87,17 @@ def newton_update(theta, phi, idx, g, h, start, tol, max_step, max_travel, statu
         step = math.hypot(d_t, d_p)
         done = step < tol and not singular
         th, ph = theta[i], phi[i]
-        if not done and not singular:
+        if not done and not singular and step > 0.0:
             clip = min(1.0, max_step / step)
-            th, ph = _move(th, ph, d_t * clip, d_p * clip)
+            # the new unit vector comes with the move: no trigonometry for the travel test
+            th, ph, qx, qy, qz = _move_vec(th, ph, d_t * clip, d_p * clip)
             theta[i], phi[i] = th, ph
-        st = math.sin(th)
-        dx = st * math.cos(ph) - start[i, 0]
-        dy = st * math.sin(ph) - start[i, 1]
-        dz = math.cos(th) - start[i, 2]
+        else:
+            st = math.sin(th)
+            qx, qy, qz = st * math.cos(ph), st * math.sin(ph), math.cos(th)
+        dx = qx - start[i, 0]
+        dy = qy - start[i, 1]
+        dz = qz - start[i, 2]
         gone = singular or math.sqrt(dx * dx + dy * dy + dz * dz) > max_travel
         if done:
             status[k] = DROPPED if gone else CONVERGED
@@ -296,3 +307,51 @@ def pair_turns(vec, gvec, out):
     n = out.size
     for k in prange(n):
         out[k] = _turn(vec, gvec, k, n + k)
+
+
+@njit(cache=True, parallel=True)
+def loop_turns(vec, gvec, k, out):
+    """:func:`_turn` along every side of closed polygons: ``vec``/``gvec`` (n k, 3) hold n loops
+    of ``k`` vertices each, in order; ``out`` (n k,) gets the turn from vertex m to vertex
+    m + 1 of its loop (the last to the first). The windings of
+    :func:`saddlestack.refine.region_indices`, without the copies of a rolled pair list."""
+    for r in prange(out.size):
+        base = r - r % k
+        out[r] = _turn(vec, gvec, r, base + (r - base + 1) % k)
+
+
+@njit(cache=True, parallel=True)
+def vec_angles(vec, lo, hi, theta, phi):
+    """θ (clipped to [lo, hi]) and φ in [0, 2π) of unit vectors ``vec`` (n, 3), as
+    ``healpy.vec2ang`` (θ = acos z / |v|, φ = atan2(y, x))."""
+    two_pi = 2.0 * math.pi
+    for r in prange(vec.shape[0]):
+        x, y, z = vec[r, 0], vec[r, 1], vec[r, 2]
+        t = math.acos(z / math.sqrt(x * x + y * y + z * z))
+        theta[r] = min(max(t, lo), hi)
+        p = math.atan2(y, x)
+        phi[r] = p + two_pi if p < 0.0 else p
+
+
+@njit(cache=True, parallel=True)
+def tangent_vectors(theta, phi, g, out):
+    """Tangent vectors g_θ e_θ + g_φ e_φ (n, 3) at (θ, φ) from g (2, n)."""
+    for r in prange(theta.size):
+        st, ct = math.sin(theta[r]), math.cos(theta[r])
+        sp, cp = math.sin(phi[r]), math.cos(phi[r])
+        gt, gp = g[0, r], g[1, r]
+        out[r, 0] = gt * ct * cp - gp * sp
+        out[r, 1] = gt * ct * sp + gp * cp
+        out[r, 2] = -gt * st
+
+
+@njit(cache=True, parallel=True)
+def polygon_areas(pts, out):
+    """Signed area of each geodesic polygon ``pts`` (n, k, 3) (vertices in order), as the fan
+    of triangles from its first vertex (:func:`_triangle_area`'s formula)."""
+    for r in prange(pts.shape[0]):
+        poly = pts[r]
+        total = 0.0
+        for m in range(1, poly.shape[0] - 1):
+            total += _triangle_area(poly, 0, m, m + 1)
+        out[r] = total

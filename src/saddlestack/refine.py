@@ -38,8 +38,9 @@ from typing import NamedTuple
 import healpy as hp
 import numpy as np
 
-from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_indices, classify_seeds, locate_in_cells, move_points,
-                              newton_update, pair_turns, ring_tangent_gradients)
+from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_indices, classify_seeds, locate_in_cells, loop_turns,
+                              move_points, newton_update, pair_turns, polygon_areas, ring_tangent_gradients,
+                              tangent_vectors, vec_angles)
 from .hessian import Derivatives, PointEvaluator
 from .threads import n_threads, with_numba_threads
 
@@ -68,6 +69,13 @@ class Roots(NamedTuple):
 def _vec(theta, phi) -> np.ndarray:
     """Unit vectors (N, 3), C-contiguous for the kernels."""
     return np.ascontiguousarray(hp.ang2vec(theta, phi))
+
+
+def _ang2pix(nside: int, theta, phi) -> np.ndarray:
+    """``healpy.ang2pix`` (RING, int64), on the run's threads (ducc0: the same pixels)."""
+    import ducc0
+
+    return ducc0.healpix.Healpix_Base(nside, "RING").ang2pix(np.stack([theta, phi], axis=-1), nthreads=n_threads())
 
 
 def move(theta, phi, d_theta, d_phi):
@@ -184,7 +192,7 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
             # than a fine pixel are both kept
             still = np.flatnonzero(active)
             grid = dedupe_nside if np.ndim(dedupe_nside) == 0 else dedupe_nside[min(iterations, len(dedupe_nside)) - 1]
-            fine = hp.ang2pix(int(grid), theta[still], phi[still]).astype(np.int64)
+            fine = _ang2pix(int(grid), theta[still], phi[still])
             hs = hess[:, still]
             fine = 2 * fine + (hs[0] * hs[1] - hs[2] ** 2 > 0)
             _, first = np.unique(fine, return_index=True)
@@ -439,14 +447,21 @@ def _turns(a, b, ga, gb):
     return out
 
 
-def _tangent(ev, vec):
+def _tangent(ev, vec, *, ordered: bool = False):
     """∇f at unit vectors ``vec`` (n, 3) as 3-d tangent vectors (only its direction is used:
-    no exact transform near the poles, and a point on a pole is read 1e-9 rad from it)."""
-    theta, phi = hp.vec2ang(vec)
-    theta = np.clip(theta, 1e-9, math.pi - 1e-9)
-    g = ev.gradient(theta, phi, exact_poles=False) if hasattr(ev, "partials") else ev.gradient(theta, phi)
-    ct, st, cp, sp = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
-    return np.stack([g[0] * ct * cp - g[1] * sp, g[0] * ct * sp + g[1] * cp, -g[0] * st], -1)
+    no exact transform near the poles, and a point on a pole is read 1e-9 rad from it).
+    ``ordered``: the points follow each other closely (polygon sides), as the torus
+    evaluator's ``ordered`` means; its locality sort is then skipped."""
+    vec = np.ascontiguousarray(vec, np.float64)
+    theta, phi = np.empty(vec.shape[0]), np.empty(vec.shape[0])
+    vec_angles(vec, 1e-9, math.pi - 1e-9, theta, phi)
+    if hasattr(ev, "partials"):
+        g = ev.gradient(theta, phi, exact_poles=False, ordered=ordered)
+    else:
+        g = ev.gradient(theta, phi)
+    out = np.empty((theta.size, 3))
+    tangent_vectors(theta, phi, np.ascontiguousarray(g), out)
+    return out
 
 
 def region_indices(ev, nside_low: int, *, per_side: int, pixels=None, max_turn: float = math.pi / 4,
@@ -464,33 +479,33 @@ def region_indices(ev, nside_low: int, *, per_side: int, pixels=None, max_turn: 
     pts = np.ascontiguousarray(np.transpose(hp.boundaries(nside_low, pixels, step=per_side).reshape(npix_low, 3, -1),
                                             (0, 2, 1)))  # (npix_low, 4 per_side, 3)
     k = pts.shape[1]
-    grads = _tangent(ev, pts.reshape(-1, 3)).reshape(pts.shape)
-    region = np.repeat(np.arange(npix_low), k)
     a = pts.reshape(-1, 3)
-    b = np.roll(pts, -1, axis=1).reshape(-1, 3)
-    ga = grads.reshape(-1, 3)
-    gb = np.roll(grads, -1, axis=1).reshape(-1, 3)
-    total = np.zeros(npix_low)
-    for depth in range(max_depth + 1):
-        t = _turns(a, b, ga, gb)
-        split = (np.abs(t) > max_turn) & (depth < max_depth)
-        np.add.at(total, region[~split], t[~split])
-        if not split.any():
+    # the vertices of each polygon in order, the polygons in RING order: close neighbours
+    ga = _tangent(ev, a, ordered=True)
+    t = np.empty(a.shape[0])
+    loop_turns(a, ga, k, t)
+    split = np.abs(t) > max_turn
+    total = np.where(split, 0.0, t).reshape(npix_low, k).sum(1)
+    # the sides along which ∇f turns by more than max_turn are halved, recursively
+    rows = np.flatnonzero(split)
+    nxt = rows - rows % k + (rows % k + 1) % k
+    region = rows // k
+    a, b, ga, gb = a[rows], a[nxt], ga[rows], ga[nxt]
+    for depth in range(1, max_depth + 1):
+        if not region.size:
             break
-        a, b, ga, gb, region = a[split], b[split], ga[split], gb[split], region[split]
         m = a + b
         m /= np.linalg.norm(m, axis=1)[:, None]
         gm = _tangent(ev, m)
         a, b = np.concatenate([a, m]), np.concatenate([m, b])
         ga, gb = np.concatenate([ga, gm]), np.concatenate([gm, gb])
         region = np.concatenate([region, region])
-    # signed area of each polygon: fan of triangles from its first vertex
-    p0 = pts[:, :1, :]
-    p1, p2 = pts[:, 1:-1, :], pts[:, 2:, :]
-    triple = np.einsum("rki,rki->rk", np.broadcast_to(p0, p1.shape), np.cross(p1, p2))
-    dots = (1.0 + np.einsum("rki,rki->rk", np.broadcast_to(p0, p1.shape), p1)
-            + np.einsum("rki,rki->rk", p1, p2) + np.einsum("rki,rki->rk", p2, np.broadcast_to(p0, p2.shape)))
-    area = (2.0 * np.arctan2(triple, dots)).sum(1)
+        t = _turns(a, b, ga, gb)
+        split = (np.abs(t) > max_turn) & (depth < max_depth)
+        total += np.bincount(region[~split], weights=t[~split], minlength=npix_low)
+        a, b, ga, gb, region = a[split], b[split], ga[split], gb[split], region[split]
+    area = np.empty(npix_low)
+    polygon_areas(pts, area)  # signed: fan of triangles from the first vertex
     w = np.rint((total + area) / (2.0 * math.pi)).astype(np.int64)
     return np.where(area < 0, -w, w)
 

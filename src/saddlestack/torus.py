@@ -210,11 +210,10 @@ class TorusEvaluator:
                 _interpolate(self._grid, self._coef, nder, self.h, self._band, theta, phi, out)
         return out
 
-    def _polar(self, theta):
-        """Points within 1/ℓ_max of a pole, where the 1/sin θ factors would amplify the
-        window's error most (Hessian ~3e-11/sin²θ relative, 3e-4 at sin θ ℓ_max = 1 and
-        ℓ_max 3000): these go to the transform."""
-        polar = np.sin(theta) * self.lmax < 1.0
+    def _polar(self, polar):
+        """``polar`` (bool, from :func:`_covariant`): the points within 1/ℓ_max of a pole, where
+        the 1/sin θ factors would amplify the window's error most (Hessian ~3e-11/sin²θ
+        relative, 3e-4 at sin θ ℓ_max = 1 and ℓ_max 3000): these go to the transform."""
         if polar.any() and self._exact is None:
             from .hessian import PointEvaluator
 
@@ -227,11 +226,11 @@ class TorusEvaluator:
         theta = np.asarray(theta, np.float64).ravel()
         phi = np.asarray(phi, np.float64).ravel()
         p = self.partials(theta, phi, ordered=ordered)
-        st, ct = np.sin(theta), np.cos(theta)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            grad = np.array([p[1], p[2] / st])
-            hess = np.array([p[3], p[5] / st ** 2 + ct / st * p[1], (p[4] - ct / st * p[2]) / st])
-        polar = self._polar(theta)
+        grad, hess = np.empty((2, theta.size)), np.empty((3, theta.size))
+        polar = np.empty(theta.size, bool)
+        with numba_threads(self.nthreads):
+            _covariant(theta, p, float(self.lmax), grad, hess, polar)
+        polar = self._polar(polar)
         if polar.any():
             _, grad[:, polar], hess[:, polar] = self._exact(theta[polar], phi[polar], value=False)
         return (p[0] if value else None), grad, hess
@@ -247,11 +246,13 @@ class TorusEvaluator:
         theta = np.asarray(theta, np.float64).ravel()
         phi = np.asarray(phi, np.float64).ravel()
         p = self.partials(theta, phi, second=False, ordered=ordered)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            grad = np.array([p[1], p[2] / np.sin(theta)])
+        grad = np.empty((2, theta.size))
+        polar = np.empty(theta.size, bool)
+        with numba_threads(self.nthreads):
+            _covariant(theta, p, float(self.lmax), grad, np.empty((0, 0)), polar)
         if not exact_poles:
             return grad
-        polar = self._polar(theta)
+        polar = self._polar(polar)
         if polar.any():
             grad[:, polar] = self._exact.gradient(theta[polar], phi[polar])
         return grad
@@ -333,3 +334,22 @@ def _interpolate(grid, coef, nder, h, band, theta, phi, out):
                 out[3, p] = ftt * inv_h * inv_h
                 out[4, p] = ftp * inv_h * inv_h
                 out[5, p] = fpp * inv_h * inv_h
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _covariant(theta, p, lmax, grad, hess, polar):
+    """The covariant gradient (and Hessian, unless ``hess`` is empty) of the module docstring
+    from the partials ``p`` (rows f, f_θ, f_φ[, f_θθ, f_θφ, f_φφ]), and ``polar``: sin θ ℓ_max < 1
+    (:meth:`TorusEvaluator._polar`). On a pole (sin θ = 0) the 1/sin θ terms are not finite,
+    as in numpy (the callers evaluate the polar points exactly)."""
+    second = hess.shape[0] > 0
+    for k in prange(theta.size):
+        st = math.sin(theta[k])
+        polar[k] = st * lmax < 1.0
+        grad[0, k] = p[1, k]
+        grad[1, k] = p[2, k] / st
+        if second:
+            ct = math.cos(theta[k])
+            hess[0, k] = p[3, k]
+            hess[1, k] = p[5, k] / st ** 2 + ct / st * p[1, k]
+            hess[2, k] = (p[4, k] - ct / st * p[2, k]) / st
