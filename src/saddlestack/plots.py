@@ -67,6 +67,8 @@ def save_figure(ax, path, *, dpi: int = 110) -> Path:
 #: between columns and rows (each column's colour bar sits inside its panel's box). Half the
 #: cost of matplotlib's constrained layout, which measures every tick label twice.
 PANEL_MARGINS = (0.62, 0.62, 0.52, 0.72, 0.95, 0.78)
+#: :data:`PANEL_MARGINS` for a grid whose inner rows have no x labels (:func:`plot_stack_comparison`)
+COMPARISON_MARGINS = (0.62, 0.62, 0.52, 0.72, 0.95, 0.45)
 
 
 def _axes(ax, shape=None, figsize=(5.5, 3.8), margins=None):
@@ -138,14 +140,20 @@ def polarization_rods(ax, q, u, x, y, *, n_rods: int = 15, color="k", scale=None
 
 
 def _panel(ax, image, x, y, title, vmax=None, *, colorbar=True, unit="µK", xlabel=True, ylabel=False):
+    """One image panel. ``xlabel``/``ylabel`` False: the axis keeps its ticks but not its label
+    nor tick labels (the outer panels of a grid carry them; text is most of a figure's cost)."""
     vmax = vmax if vmax is not None else _vmax(image)
     im = ax.imshow(image, origin="lower", extent=_extent(x, y), cmap=CMAP, vmin=-vmax, vmax=vmax,
                    interpolation="nearest")
     ax.set_title(title, fontsize=10)
     if xlabel:
         ax.set_xlabel("x [deg]")
+    else:
+        ax.tick_params(labelbottom=False)
     if ylabel:
         ax.set_ylabel("y [deg]")
+    else:
+        ax.tick_params(labelleft=False)
     if colorbar:
         cb = ax.figure.colorbar(im, ax=ax, shrink=0.85)
         cb.set_label(unit)
@@ -226,14 +234,16 @@ def plot_stack_comparison(stack, model, path=None, *, fields=("T", "Qr", "Ur"), 
     """Data, model and residual for each field (the paper's Figure 8). Data and model share a
     colour scale; the residual has its own (it is much fainter). Returns ``path`` or the Axes."""
     fields = list(fields)
-    axes = _axes(ax, (len(fields), 3), figsize=(9.6, 2.8 * len(fields) + 0.4), margins=PANEL_MARGINS)
-    for row, name in zip(axes, fields):
+    # x labels on the bottom row only: the rows sit closer than PANEL_MARGINS's gap
+    axes = _axes(ax, (len(fields), 3), figsize=(9.6, 2.55 * len(fields) + 0.65), margins=COMPARISON_MARGINS)
+    for k, (row, name) in enumerate(zip(axes, fields)):
         data, theory = stack.images[name], model[name]
         vmax = _vmax(_off_centre(data, name, stack.x, stack.y), _off_centre(theory, name, stack.x, stack.y))
         label = _LABELS.get(name, name)
-        _panel(row[0], data, stack.x, stack.y, f"{label} stack", vmax, ylabel=True)
-        _panel(row[1], theory, stack.x, stack.y, f"{label} model", vmax)
-        _panel(row[2], data - theory, stack.x, stack.y, f"{label} residual (own scale)")
+        bottom = k == len(fields) - 1
+        _panel(row[0], data, stack.x, stack.y, f"{label} stack", vmax, ylabel=True, xlabel=bottom)
+        _panel(row[1], theory, stack.x, stack.y, f"{label} model", vmax, xlabel=bottom)
+        _panel(row[2], data - theory, stack.x, stack.y, f"{label} residual (own scale)", xlabel=bottom)
     _figure_of(axes).suptitle(title or f"{_describe(stack)}: stack, model, residual")
     return _finish(axes, path)
 
