@@ -31,6 +31,32 @@ def test_a_failing_figure_raises_in_the_caller(tmp_path):
         jobs.close()
 
 
+def test_figures_whose_workers_died_are_drawn_here(tmp_path, caplog):
+    """A worker killed mid-run (or a script that starts a run at import time, which breaks
+    the spawned workers) must not fail the run: the figure is drawn in this process, with a
+    warning that says why, and later figures too."""
+    import os
+    import signal
+
+    r = np.linspace(0, 0.03, 10)
+    jobs = FigureJobs(2)
+    try:
+        jobs.submit("plot_profiles", r, {"stack": np.sin(r)}, tmp_path / "a.png")
+        jobs.names()  # the workers are up
+        for pid in list(jobs.pool._processes):
+            os.kill(pid, signal.SIGKILL)
+        jobs.submit("plot_profiles", r, {"stack": np.cos(r)}, tmp_path / "b.png")
+        jobs.submit("plot_profiles", r, {"stack": np.sin(2 * r)}, tmp_path / "c.png")
+        with caplog.at_level("WARNING", logger="saddlestack._figures"):
+            names = jobs.names()
+    finally:
+        jobs.close()
+    assert names == ["b.png", "c.png"]
+    assert jobs.pool is None and "__main__" in caplog.text
+    for name in names:
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def _stack(nbin=40, fields=("T", "Q", "U", "Qr", "Ur")):
     import saddlestack as ss
 

@@ -10,10 +10,13 @@ draws in this process, as before.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import logging
 import os
 from pathlib import Path
 
 __all__ = ["FigureJobs"]
+
+log = logging.getLogger(__name__)
 
 
 def _init() -> None:
@@ -48,17 +51,40 @@ class FigureJobs:
 
     def submit(self, name: str, *args, **kwargs) -> None:
         """``plots.<name>(*args, **kwargs)``, which must write and return a path."""
-        if self.pool is None:
-            self.jobs.append(_draw(name, args, kwargs))
-        else:
-            self.jobs.append(self.pool.submit(_draw, name, args, kwargs))
+        if self.pool is not None:
+            try:
+                self.jobs.append((name, args, kwargs, self.pool.submit(_draw, name, args, kwargs)))
+                return
+            except cf.process.BrokenProcessPool:
+                self._broken()
+        self.jobs.append((name, args, kwargs, _draw(name, args, kwargs)))
 
     def names(self) -> list[str]:
         """File names of every figure submitted so far, in order (waits for them; a failed
-        figure raises its error here)."""
-        out = [(j.result() if isinstance(j, cf.Future) else j).name for j in self.jobs]
+        figure raises its error here). A figure whose worker died is drawn in this process."""
+        out = []
+        for name, args, kwargs, job in self.jobs:
+            if isinstance(job, cf.Future):
+                try:
+                    job = job.result()
+                except cf.process.BrokenProcessPool:
+                    self._broken()
+                    job = _draw(name, args, kwargs)
+            out.append(job.name)
         self.jobs = []
         return out
+
+    def _broken(self) -> None:
+        """The workers are gone (killed, out of memory, or a script that starts a run at import
+        time: each spawned worker imports the main module, so a script must start the run
+        under ``if __name__ == "__main__":``). The figures are drawn here from now on."""
+        if self.pool is None:
+            return
+        log.warning("the figure worker processes stopped (a script that runs saddlestack must do so under "
+                    "'if __name__ == \"__main__\":', since the workers import the main module); drawing the "
+                    "figures in this process")
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        self.pool = None
 
     def close(self) -> None:
         if self.pool is not None:
