@@ -146,6 +146,7 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
     lost = np.zeros(n, bool)
     grad = np.zeros((2, n))
     hess = np.zeros((3, n))
+    positive = np.zeros(n, bool)  # det H > 0 at each point's last evaluation (the dedupe's sign)
     hess_at = start.copy() if full_iters is not None else None  # where each H was last evaluated
     best = np.full(n, np.inf)  # smallest |∇f|² so far (patience)
     improved_at = np.zeros(n, np.int64)
@@ -166,13 +167,13 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
         active_per_iter.append(int(idx.size))
         if full_iters is None or iterations <= full_iters:
             _, g, h = ev(theta[idx], phi[idx], value=False, **fast)
-            hess[:, idx] = h
-            if full_iters is not None:
+            if full_iters is not None:  # (the chord steps reuse every point's last H)
+                hess[:, idx] = h
                 hess_at[idx] = hp.ang2vec(theta[idx], phi[idx])
         else:
             g = ev.gradient(theta[idx], phi[idx], **fast)
             h = np.ascontiguousarray(hess[:, idx])
-        grad[:, idx] = g
+        positive[idx] = h[0] * h[1] - h[2] ** 2 > 0
         status = np.empty(idx.size, np.int8)
         newton_update(theta, phi, idx, g, h, start, tol, max_step, max_travel, status)
         if patience is not None:
@@ -183,7 +184,11 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
             stall = (status == ACTIVE) & (iterations - improved_at[idx] >= patience)
             status[stall] = LOST
             stalled += int(stall.sum())
-        converged[idx[status == CONVERGED]] = True
+        done = status == CONVERGED
+        converged[idx[done]] = True
+        # the derivatives of a point are kept when it converges (those of its last evaluation)
+        grad[:, idx[done]] = g[:, done]
+        hess[:, idx[done]] = h[:, done]
         lost[idx[status == LOST]] = True
         active[idx[status != ACTIVE]] = False
         per_iter.append(int(np.count_nonzero(status == CONVERGED)))
@@ -193,8 +198,7 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
             still = np.flatnonzero(active)
             grid = dedupe_nside if np.ndim(dedupe_nside) == 0 else dedupe_nside[min(iterations, len(dedupe_nside)) - 1]
             fine = _ang2pix(int(grid), theta[still], phi[still])
-            hs = hess[:, still]
-            fine = 2 * fine + (hs[0] * hs[1] - hs[2] ** 2 > 0)
+            fine = 2 * fine + positive[still]
             _, first = np.unique(fine, return_index=True)
             dup = np.ones(still.size, bool)
             dup[first] = False
