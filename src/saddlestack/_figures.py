@@ -21,7 +21,11 @@ log = logging.getLogger(__name__)
 
 def _init() -> None:
     os.environ.setdefault("MPLBACKEND", "Agg")
-    from . import plots  # noqa: F401  (imports matplotlib once, before the first job)
+    # matplotlib, and the modules of the figures' arguments (a Stack, a model stack), whose
+    # classes unpickling imports: 1.6 s for saddlestack.stacking (healpy) and 1.5 s more for
+    # saddlestack.theory, which each worker otherwise paid at its first figure, at the end of
+    # the run (the figure wait of `saddlestack run` at Nside 512: 5.6-5.9 s)
+    from . import plots, stacking, theory  # noqa: F401
 
 
 def _draw(name: str, args: tuple, kwargs: dict) -> Path:
@@ -47,7 +51,10 @@ class FigureJobs:
 
             self.pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                                                initializer=_init)
-            self.pool.submit(_init)  # start the workers now
+            # start every worker now: the pool spawns one only for a task that finds none idle,
+            # so one task here left the second to spawn (and import, ~3 s) at the first figures
+            for _ in range(workers):
+                self.pool.submit(_init)
 
     def submit(self, name: str, *args, **kwargs) -> None:
         """``plots.<name>(*args, **kwargs)``, which must write and return a path."""
