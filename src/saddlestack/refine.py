@@ -488,7 +488,7 @@ def region_indices(ev, nside_low: int, *, per_side: int, pixels=None, max_turn: 
     ga = _tangent(ev, a, ordered=True)
     t = np.empty(a.shape[0])
     loop_turns(a, ga, k, t)
-    split = np.abs(t) > max_turn
+    split = (np.abs(t) > max_turn) & (max_depth > 0)
     total = np.where(split, 0.0, t).reshape(npix_low, k).sum(1)
     # the sides along which ∇f turns by more than max_turn are halved, recursively
     rows = np.flatnonzero(split)
