@@ -250,6 +250,12 @@ def cell_indices(corners, vec, gvec, index, exact_area):
         index[c] = -w if area < 0.0 else w
 
 
+@njit(cache=True, inline="always")
+def _tangent_vector(st, ct, sp, cp, gt, gp):
+    """g_θ e_θ + g_φ e_φ as a 3-d vector at the point of sin θ, cos θ, sin φ, cos φ."""
+    return gt * ct * cp - gp * sp, gt * ct * sp + gp * cp, -gt * st
+
+
 @njit(cache=True, parallel=True)
 def ring_tangent_gradients(ring_theta, ring_phi0, ring_nphi, ring_start, g, vec, gvec):
     """Unit vectors ``vec`` (npix, 3) of the pixel centres of a RING grid and their gradients
@@ -263,10 +269,7 @@ def ring_tangent_gradients(ring_theta, ring_phi0, ring_nphi, ring_start, g, vec,
             ph = ring_phi0[r] + j * dphi
             sp, cp = math.sin(ph), math.cos(ph)
             vec[i, 0], vec[i, 1], vec[i, 2] = st * cp, st * sp, ct
-            gt, gp = g[0, i], g[1, i]
-            gvec[i, 0] = gt * ct * cp - gp * sp
-            gvec[i, 1] = gt * ct * sp + gp * cp
-            gvec[i, 2] = -gt * st
+            gvec[i, 0], gvec[i, 1], gvec[i, 2] = _tangent_vector(st, ct, sp, cp, g[0, i], g[1, i])
 
 
 @njit(cache=True, parallel=True)
@@ -337,12 +340,8 @@ def vec_angles(vec, lo, hi, theta, phi):
 def tangent_vectors(theta, phi, g, out):
     """Tangent vectors g_θ e_θ + g_φ e_φ (n, 3) at (θ, φ) from g (2, n)."""
     for r in prange(theta.size):
-        st, ct = math.sin(theta[r]), math.cos(theta[r])
-        sp, cp = math.sin(phi[r]), math.cos(phi[r])
-        gt, gp = g[0, r], g[1, r]
-        out[r, 0] = gt * ct * cp - gp * sp
-        out[r, 1] = gt * ct * sp + gp * cp
-        out[r, 2] = -gt * st
+        out[r, 0], out[r, 1], out[r, 2] = _tangent_vector(math.sin(theta[r]), math.cos(theta[r]), math.sin(phi[r]),
+                                                          math.cos(phi[r]), g[0, r], g[1, r])
 
 
 @njit(cache=True, parallel=True)
