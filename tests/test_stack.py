@@ -735,6 +735,32 @@ def test_mask_pixel_sampler(sky, masked_case):
         assert_stack_close(got, ref_k, field_rms(sky), 1e-11, what=f"min_patch_usable={min_cov}")
 
 
+def test_min_patch_usable_on_an_unmasked_sky(sky, masked_case):
+    """Without a mask every pixel is usable, so the coverage rule only drops patches that hold no
+    pixel centre; the stack skips its coverage pass there and must give the same result."""
+    import healpy as hp
+
+    _, pts = masked_case
+    size, npix = 8 * DEG, 16
+    plain = stack(sky, pts, size=size, npix=npix)
+    got = stack(sky, pts, size=size, npix=npix, min_patch_usable=0.9)
+    assert got.n_points == plain.n_points == len(pts) and got.meta["n_dropped"] == 0
+    np.testing.assert_array_equal(got.hits, plain.hits)
+    for f in plain.fields:
+        np.testing.assert_array_equal(got[f], plain[f])
+    # the smallest patch (0.1 deg, a fifth of this sky's pixel), half a pixel from the nearest
+    # centres, holds none: dropped by the rule (as a masked sky's coverage pass would), counted
+    # without it; its partner, on a pixel centre, holds that one
+    res = hp.nside2resol(sky.nside)
+    th, ph = hp.pix2ang(sky.nside, 1000)
+    empty_patch = make_points([th, th + 0.5 * res], [ph, ph], [0.0, 0.0])
+    tiny = np.radians(0.1)
+    assert tiny < 0.25 * res
+    got = stack(sky, empty_patch, size=tiny, npix=8, min_patch_usable=0.5)
+    assert got.n_points == 1 and got.meta["n_dropped"] == 1
+    assert stack(sky, empty_patch, size=tiny, npix=8).n_points == 2
+
+
 def _coverage(sky, pts, size, npix, usable):
     for th, ph, a in zip(pts.theta, pts.phi, pts.angle):
         g = pixel_patch_coords(sky.nside, th, ph, a, size, npix)

@@ -520,7 +520,10 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
         n_use[sl] = cnt_use
 
     with numba_threads(nth):
-        if min_usable is not None:
+        # the coverage pass (~45% of a stacking pass) only where pixels can be unusable: without
+        # a mask every pixel is usable and the rule keeps the patches that hold a pixel, found
+        # by the stacking pass itself (a patch without pixels adds nothing to the sums)
+        if min_usable is not None and mask.size:
             dummy = np.zeros((nchunk, 1, 1))
             for lo in range(0, npts, batch):
                 run(slice(lo, min(lo + batch, npts)), True, dummy)
@@ -534,6 +537,8 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
                 bar.update(sl.stop - sl.start)
         finally:
             bar.close()
+    if min_usable is not None and not mask.size:
+        keep = n_in > 0
     total = acc.sum(axis=0)
     sums = np.ascontiguousarray(total[:, 1:1 + nf].T).reshape(nf, npix, npix)
     plain = (np.ascontiguousarray(total[:, nf + 2:].T).reshape(nf, npix, npix) if weighted == 2 else None)
