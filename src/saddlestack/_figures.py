@@ -24,7 +24,8 @@ def _init() -> None:
     # matplotlib, and the modules of the figures' arguments (a Stack, a model stack), whose
     # classes unpickling imports: 1.6 s for saddlestack.stacking (healpy) and 1.5 s more for
     # saddlestack.theory, which each worker otherwise paid at its first figure, at the end of
-    # the run (the figure wait of `saddlestack run` at Nside 512: 5.6-5.9 s)
+    # the run (the figure wait of `saddlestack run` at Nside 512: 5.6-5.9 s -> 2.7 s). They now
+    # share the cores with the simulation and derivatives instead: ~1.8 s of those at Nside 1024
     from . import plots, stacking, theory  # noqa: F401
 
 
