@@ -1102,3 +1102,49 @@ def test_weighted_and_plain_pair_equals_two_stacks(sky, saddles, fields):
         stack_weighted_and_plain(sky, pts, w, method="exact", **kw)
     with pytest.raises(InputError, match="weights are required"):
         stack_weighted_and_plain(sky, pts, None, **kw)
+
+
+@pytest.mark.parametrize("case", ["hessian", "random-seed", "random-generator", "masked", "weighted"])
+def test_stack_groups_equals_one_stack_per_group(sky, saddles, masked_case, case):
+    """stack_groups (one pass, chunks that follow the groups) against one stack() call per group,
+    the reference that the jackknife regions used before. The points of a group meet the same
+    pixels in the same order either way; only the sums of a group split over several chunks
+    could be added in another order, so the images agree to 1e-12 of the field rms (rounding of
+    sums of ~10³ terms is ~1e-14 relative) and the hits exactly."""
+    from saddlestack.stacking import stack_groups
+
+    usable, masked_pts = masked_case
+    pts = masked_pts if case == "masked" else saddles
+    labels = np.array([3, 7, 40, 41])[np.random.default_rng(2).integers(0, 4, len(pts))]
+    kw = {"size": 6 * DEG, "npix": 24, "orientation": "random" if case.startswith("random") else "hessian"}
+    if case == "masked":
+        kw.update(mask=usable, min_patch_usable=0.85)
+    if case == "weighted":
+        kw["weights"] = np.random.default_rng(5).uniform(0.1, 3.0, len(pts))
+    for progress in (False, True):
+        rng = 11 if case != "random-generator" else np.random.default_rng(11)
+        got = stack_groups(sky, pts, labels, rng=rng, progress=progress, **kw)
+        assert list(got) == [3, 7, 40, 41]
+        ref_rng = np.random.default_rng(11)  # the Generator case: drawn in turn, label order
+        for g, st in got.items():
+            members = labels == g
+            one = dict(kw, weights=kw["weights"][members]) if case == "weighted" else kw
+            stream = np.random.default_rng((11, g)) if case == "random-seed" else ref_rng
+            ref = stack(sky, pts[members], rng=stream, **one)
+            np.testing.assert_array_equal(st.hits, ref.hits)
+            assert st.n_points == ref.n_points and st.meta == ref.meta
+            for f in ref.fields:
+                np.testing.assert_allclose(st[f], ref[f], rtol=0, atol=1e-12 * field_rms(sky)[f],
+                                           err_msg=f"{case}, group {g}, {f}")
+    if case == "masked":  # the rule dropped points, so the case tested the coverage pass
+        assert sum(st.meta["n_dropped"] for st in got.values()) >= 1
+
+
+def test_stack_groups_bad_input(sky, saddles):
+    from saddlestack.stacking import stack_groups
+
+    with pytest.raises(InputError, match="one integer label per point"):
+        stack_groups(sky, saddles, np.zeros(len(saddles) - 1, int))
+    with pytest.raises(InputError, match="one integer label per point"):
+        stack_groups(sky, saddles, np.zeros(len(saddles)))
+    assert stack_groups(sky, saddles[:0], np.zeros(0, int)) == {}

@@ -491,8 +491,8 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
 
 @njit(parallel=True, cache=True, fastmath=_FASTMATH, error_model="numpy", nogil=True)
 def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half, nbin, sign, rcoef,
-                count_only, acc, n_in, n_use, pweight, weighted):
-    """Accumulate field sums and pixel counts of every point into per-chunk accumulators.
+                count_only, acc, bounds, n_in, n_use, pweight, weighted):
+    """Accumulate field sums and pixel counts of the points of each chunk into its accumulator.
 
     Parameters
     ----------
@@ -522,20 +522,22 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
     count_only : bool
         Only fill ``n_in``/``n_use`` (coverage pass).
     acc : float64 (nchunk, nbin*nbin, nslot [+ 1 if weighted] [+ nslot − 1 if weighted = 2])
-        Accumulators, one per chunk of points (run in parallel), added to: [..., 0] pixel
+        Accumulators, one per chunk of points (the chunks run in parallel), added to: [..., 0] pixel
         counts (weighted: Σ weight), [..., slot] field sums (times the weight), and for a
         weighted stack [..., nslot] the pixel counts; with ``weighted`` = 2 also
         [..., nslot + slot] the plain (unweighted) field sums, so that one pass gives both
         stacks. With ``count_only``, shape (nchunk, 1, 1).
+    bounds : int64 (nchunk + 1,)
+        Chunk c holds the points ``bounds[c]:bounds[c + 1]`` (increasing, within 0..npts):
+        chunks can follow groups of points (:func:`saddlestack.stacking.stack_groups`).
     n_in, n_use : int64 (npts,)
-        Pixels inside each patch, and usable ones among them (overwritten).
+        Pixels inside each patch, and usable ones among them (overwritten for the chunks' points).
     pweight : float64 (npts,)
         Weight of each point (all 1.0 when not ``weighted``).
     weighted : int
         0: plain stack; 1: keep the pixel counts in the extra last slot; 2: also the plain
         field sums after them.
     """
-    npts = theta0.size
     nchunk = acc.shape[0]
     radius = math.sqrt(2.0) * half
     cos_r = math.cos(radius)
@@ -560,8 +562,8 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
         # scratch for one ring run; rows padded off multiples of 4 KiB (avoids 4K aliasing stalls)
         bidx = np.empty(maxn + 40, np.int64)
         w = (np.empty(maxn + 24), np.empty(maxn + 56), np.empty(maxn + 88), np.empty(maxn + 120))
-        lo = (npts * c) // nchunk
-        hi = (npts * (c + 1)) // nchunk
+        lo = bounds[c]
+        hi = bounds[c + 1]
         for i in range(lo, hi):
             th0 = theta0[i]
             st0 = math.sin(th0)

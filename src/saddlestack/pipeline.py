@@ -687,7 +687,7 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
     by ``jobs`` (:class:`saddlestack._figures.FigureJobs`)."""
     from .critical import find_critical_points
     from .hessian import derivatives
-    from .stacking import combine, stack
+    from .stacking import combine, stack, stack_groups
     from .theory import select_spots
     from .theory.compare import region_of
     from .threads import can_overlap
@@ -745,10 +745,8 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
         for kind, (pts, kw) in selections.items():
             # by sky region, for the profiles' jackknife covariance; the whole stack is their
             # hits-weighted combination (the same numbers, each point stacked once)
-            reg = region_of(pts)
-            regions[kind] = [stack(sky, pts[reg == r], **dict(common, progress=False),
-                                   **(dict(kw, rng=np.random.default_rng((config.seed, int(r)))) if "rng" in kw else kw))
-                             for r in np.unique(reg)]  # random orientations: one stream per region
+            # (random orientations: one stream per region, from the run's seed)
+            regions[kind] = list(stack_groups(sky, pts, region_of(pts), **dict(common, progress=False), **kw).values())
             stacks[kind] = combine(regions[kind], meta={"n_input": len(pts)}) if regions[kind] else stack(sky, pts, **common, **kw)
         if not side.jobs:
             for kind, pts in neighbour.items():

@@ -57,7 +57,7 @@ from .errors import InputError, check_choice
 from .sky import Sky, sky_fingerprint
 from .threads import n_threads, numba_threads
 
-__all__ = ["Stack", "stack", "stack_weighted_and_plain", "combine", "radial_stokes", "RADIAL_SIGN", "FIELDS",
+__all__ = ["Stack", "stack", "stack_groups", "stack_weighted_and_plain", "combine", "radial_stokes", "RADIAL_SIGN", "FIELDS",
            "ORIENTATIONS", "METHODS"]
 
 log = logging.getLogger(__name__)
@@ -211,7 +211,7 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
           method: str = "auto", oversample: int = 1, rng=None, radial_sign: int = RADIAL_SIGN,
           min_patch_usable: float | None = None, weights=None, progress: bool = False,
           nthreads: int | None = None, oriented: bool | None = None, min_coverage: float | None = None,
-          _pair: bool = False) -> Stack:
+          _pair: bool = False, _groups=None) -> Stack:
     """Stack sky patches (µK) around critical points, oriented or not (paper §3.1, App. A).
 
     Parameters
@@ -262,7 +262,8 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
     Returns
     -------
     Stack
-        (With the private ``_pair``, see :func:`stack_weighted_and_plain`.)
+        (With the private ``_pair``, see :func:`stack_weighted_and_plain`; with the private
+        ``_groups``, a list of stacks, see :func:`stack_groups`.)
     """
     if not isinstance(sky, Sky):
         raise InputError(f"sky must be a saddlestack.Sky, got {type(sky).__name__}")
@@ -309,33 +310,107 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
                       RuntimeWarning, stacklevel=2)
         return _empty_pair(fields, centres, meta) if _pair else _empty(fields, centres, meta)
 
-    angle = _angles(points, orientation, rng)
+    if _groups is None:
+        groups, rngs = np.zeros(len(points), np.int64), [rng]
+    else:
+        groups, rngs = _groups
+    if orientation == "random" and len(rngs) > 1:  # each group's angles from its own stream
+        angle = np.empty(len(points))
+        for k, stream in enumerate(rngs):
+            members = groups == k
+            angle[members] = np.random.default_rng(stream).uniform(0.0, 2.0 * math.pi, int(members.sum()))
+    else:
+        angle = _angles(points, orientation, rngs[0])
     nth = n_threads(nthreads)
     plain = None  # the plain sums of a pair (stack_weighted_and_plain checked weights and method)
     if method == "pixel":
         sums, hits, wsum, used, plain = _pixel_sums(sky, points, angle, fields, usable, size, npix, radial_sign,
-                                                    min_patch_usable, progress, nth, weights, pair=_pair)
+                                                    min_patch_usable, progress, nth, weights, pair=_pair,
+                                                    groups=groups, ngroups=len(rngs))
     else:
         sums, hits, wsum, used = _exact_sums(sky, points, angle, fields, usable, size, npix,
                                              oversample, radial_sign, min_patch_usable, progress, nth, weights)
+        sums, hits, wsum = sums[None], hits[None], wsum[None]
+    out = []
+    for k in range(len(rngs)):
+        members = groups == k
+        out.append(_finish(sums[k], hits[k], wsum[k], used[members], None if plain is None else plain[k],
+                           dict(meta, n_input=int(members.sum())), centres, fields,
+                           None if weights is None else weights[members], _pair))
+    return out if _groups is not None else out[0]
+
+
+def _finish(sums, hits, wsum, used, plain, meta, centres, fields, weights, pair):
+    """The :class:`Stack` (or pair) of one group of points from its sums (see :func:`stack`)."""
+    n_input = len(used)
     n_used = int(used.sum())
-    dropped = len(points) - n_used
-    meta["n_dropped"] = dropped
+    meta["n_dropped"] = n_input - n_used
     if weights is not None:
         w_used = weights[used]
         meta["n_eff"] = float(w_used.sum() ** 2 / np.sum(w_used ** 2)) if np.any(w_used > 0) else 0.0
     if n_used == 0:
-        warnings.warn(f"stack: all {len(points)} points fall below min_patch_usable={min_patch_usable}; "
-                      "returning an all-zero stack with n_points=0", RuntimeWarning, stacklevel=2)
-        return _empty_pair(fields, centres, meta) if _pair else _empty(fields, centres, meta)
+        warnings.warn(f"stack: all {n_input} points fall below min_patch_usable={meta['min_patch_usable']}; "
+                      "returning an all-zero stack with n_points=0", RuntimeWarning, stacklevel=3)
+        return _empty_pair(fields, centres, meta) if pair else _empty(fields, centres, meta)
     out = Stack(images=_means(sums, wsum, fields), x=centres, y=centres.copy(), hits=hits, n_points=n_used,
                 meta=meta)
     log.info("%r", out)
-    if _pair:
+    if pair:
         meta = {k: v for k, v in meta.items() if k not in ("weighted", "n_eff")}
         return out, Stack(images=_means(plain, hits, fields), x=centres.copy(), y=centres.copy(), hits=hits.copy(),
                           n_points=n_used, meta=meta)
     return out
+
+
+def stack_groups(sky: Sky, points: CriticalPoints, groups, *, rng=None, **kwargs) -> dict:
+    """Stacks of the points of each group, in one pass over all their patches (pixel sampler).
+
+    The same stacks as one :func:`stack` call per group (``points[groups == g]``), up to the
+    order of the float sums, without a call's start and end per group: its threads wait at
+    each call's end for the slowest one (48 jackknife regions of 100k saddles at Nside 1024
+    took 4-18% longer as 48 calls than as one on 2 threads).
+
+    Parameters
+    ----------
+    sky, points
+        As for :func:`stack`.
+    groups : array_like of int (len(points),)
+        Group label of each point (for example :func:`saddlestack.theory.compare.region_of`).
+    rng : int, numpy.random.Generator or None
+        For ``orientation="random"``. An int seed gives group g the stream
+        ``numpy.random.default_rng((rng, g))``, independent of the other groups (so a
+        group's angles do not depend on which groups are present); a Generator (or None)
+        draws the groups' angles in turn, in increasing label order.
+    **kwargs
+        Any other argument of :func:`stack`.
+
+    Returns
+    -------
+    dict of int -> Stack
+        One stack per label present, in increasing label order; a stack is empty (with a
+        ``RuntimeWarning``) only when ``min_patch_usable`` drops all its points.
+    """
+    if not isinstance(points, CriticalPoints):
+        raise InputError(f"points must be saddlestack CriticalPoints, got {type(points).__name__}")
+    try:
+        groups = np.asarray(groups)
+        ok = groups.shape == (len(points),) and (groups.size == 0 or np.issubdtype(groups.dtype, np.integer))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise InputError(f"groups must be one integer label per point ({len(points)}), "
+                         f"got {getattr(groups, 'shape', groups)!r}")
+    labels, inverse = np.unique(groups, return_inverse=True)
+    if labels.size == 0:
+        return {}
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
+        rngs = [np.random.default_rng((int(rng), int(g))) for g in labels]
+    else:
+        rngs = [np.random.default_rng(rng)] * labels.size
+    if kwargs.get("method", "auto") not in ("auto", "pixel") or kwargs.get("_pair"):
+        return {int(g): stack(sky, points[inverse == k], rng=rngs[k], **kwargs) for k, g in enumerate(labels)}
+    stacks = stack(sky, points, rng=rngs[0], _groups=(inverse.astype(np.int64), rngs), **kwargs)
+    return dict(zip((int(g) for g in labels), stacks))
 
 
 def _means(sums, denom, fields) -> dict:
@@ -426,6 +501,7 @@ def _check_catalogue(points: CriticalPoints, sky: Sky, fingerprint: str) -> None
 
 
 def _angles(points: CriticalPoints, orientation: str, rng) -> np.ndarray:
+    # (stack() draws the random angles of groups itself, the same way)
     if orientation == "hessian":
         return np.asarray(points.angle, np.float64)
     if orientation == "natural":
@@ -481,8 +557,37 @@ def _slots(fields) -> np.ndarray:
     return np.array([fields.index(f) + 1 if f in fields else -1 for f in SLOT_ORDER], np.int64)
 
 
+def _chunk_bounds(counts, nth: int, batch: int) -> tuple[np.ndarray, np.ndarray]:
+    """Chunks of the points, each within one group (``counts``: points of each group, in
+    order): a few chunks per thread and batch (they balance the threads' load), and never
+    fewer than one per group. Returns the bounds (nchunk + 1) and each chunk's group."""
+    total = int(sum(counts))
+    per = max(16, -(-min(batch, total) // (4 * nth)))
+    bounds, owner, start = [np.zeros(1, np.int64)], [], 0
+    for g, n in enumerate(counts):
+        k = max(1, round(n / per))
+        bounds.append(start + (n * np.arange(1, k + 1, dtype=np.int64)) // k)
+        owner.append(np.full(k, g, np.int64))
+        start += n
+    return np.concatenate(bounds), np.concatenate(owner)
+
+
+def _batches(bounds: np.ndarray, batch: int, max_chunks: int):
+    """Consecutive runs [c0, c1) of chunks holding about ``batch`` points and at most
+    ``max_chunks`` chunks (one accumulator each): the progress bar's steps, and the memory cap."""
+    c0, nchunk = 0, bounds.size - 1
+    while c0 < nchunk:
+        c1 = c0 + 1
+        while c1 < nchunk and c1 - c0 < max_chunks and bounds[c1 + 1] - bounds[c0] <= batch:
+            c1 += 1
+        yield c0, c1
+        c0 = c1
+
+
 def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable, progress, nth, weights,
-                pair=False):
+                pair=False, groups=None, ngroups=1):
+    """Sums of the pixel sampler, per group of points (``groups``: 0..ngroups−1 per point, or
+    None for one group): sums, hits, wsum, plain with a leading group axis; used per point."""
     from ._stack_kernels import asin_ratio_coefficients, pixel_stack, ring_layout
 
     rings = tuple(ring_layout(sky.nside))  # a plain tuple for the kernel (see RingLayout)
@@ -490,11 +595,14 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
     mask = np.zeros(0, bool) if usable is None else np.ascontiguousarray(usable)
     slots = _slots(fields)
     rcoef = asin_ratio_coefficients(math.sin(math.sqrt(0.5) * size) ** 2)
-    # Points in NESTED (z-order) sequence: consecutive patches overlap, so the map pixels a
-    # thread reads stay in its cache (faster than the catalogue's ring order).
+    # Points in NESTED (z-order) sequence (within each group): consecutive patches overlap, so
+    # the map pixels a thread reads stay in its cache (faster than the catalogue's ring order).
     import healpy as hp
 
-    order = np.argsort(hp.ang2pix(sky.nside, points.theta, points.phi, nest=True), kind="stable")
+    nest = hp.ang2pix(sky.nside, points.theta, points.phi, nest=True)
+    if groups is None:
+        groups = np.zeros(len(points), np.int64)
+    order = np.lexsort((nest, groups)) if ngroups > 1 else np.argsort(nest, kind="stable")
     theta0 = np.ascontiguousarray(points.theta[order], np.float64)
     phi0 = np.ascontiguousarray(points.phi[order], np.float64)
     angle = np.ascontiguousarray(np.asarray(angle)[order], np.float64)
@@ -508,45 +616,44 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
     n_use = np.zeros(npts, np.int64)
     keep = np.ones(npts, bool)
     batch = max(1024, -(-npts // 50)) if progress else npts
-    # a few chunks per thread balance the load; each holds a private accumulator
-    nchunk = max(1, min(4 * nth, -(-min(batch, npts) // 16), (256 << 20) // (8 * nbin2 * nslot) or 1))
+    bounds, owner = _chunk_bounds(np.bincount(groups, minlength=ngroups), nth, batch)
+    max_chunks = max(1, (256 << 20) // (8 * nbin2 * nslot))  # 256 MB of accumulators at most
+    steps = list(_batches(bounds, batch, max_chunks))
 
-    def run(sl, count_only, acc):
-        cnt_in = np.zeros(sl.stop - sl.start, np.int64)
-        cnt_use = np.zeros_like(cnt_in)
-        pixel_stack(theta0[sl], phi0[sl], angle[sl], keep[sl], rings, sky.maps, eb, mask, slots,
-                    0.5 * size, npix, float(sign), rcoef, count_only, acc, cnt_in, cnt_use, pweight[sl], weighted)
-        n_in[sl] = cnt_in
-        n_use[sl] = cnt_use
+    def run(c0, c1, count_only, acc):
+        pixel_stack(theta0, phi0, angle, keep, rings, sky.maps, eb, mask, slots, 0.5 * size, npix, float(sign),
+                    rcoef, count_only, acc, bounds[c0:c1 + 1], n_in, n_use, pweight, weighted)
 
+    total = np.zeros((ngroups, nbin2, nslot))
     with numba_threads(nth):
         # the coverage pass (~45% of a stacking pass) only where pixels can be unusable: without
         # a mask every pixel is usable and the rule keeps the patches that hold a pixel, found
         # by the stacking pass itself (a patch without pixels adds nothing to the sums)
         if min_usable is not None and mask.size:
-            dummy = np.zeros((nchunk, 1, 1))
-            for lo in range(0, npts, batch):
-                run(slice(lo, min(lo + batch, npts)), True, dummy)
+            for c0, c1 in steps:
+                run(c0, c1, True, np.zeros((c1 - c0, 1, 1)))
             keep = (n_use >= min_usable * n_in) & (n_in > 0)
-        acc = np.zeros((nchunk, nbin2, nslot))
+        acc = np.empty((max(c1 - c0 for c0, c1 in steps), nbin2, nslot))
         bar = _progress(npts, progress)
         try:
-            for lo in range(0, npts, batch):
-                sl = slice(lo, min(lo + batch, npts))
-                run(sl, False, acc)
-                bar.update(sl.stop - sl.start)
+            for c0, c1 in steps:
+                acc[:c1 - c0] = 0.0
+                run(c0, c1, False, acc[:c1 - c0])
+                for c in range(c0, c1):
+                    total[owner[c]] += acc[c - c0]
+                bar.update(int(bounds[c1] - bounds[c0]))
         finally:
             bar.close()
     if min_usable is not None and not mask.size:
         keep = n_in > 0
-    total = acc.sum(axis=0)
-    sums = np.ascontiguousarray(total[:, 1:1 + nf].T).reshape(nf, npix, npix)
-    plain = (np.ascontiguousarray(total[:, nf + 2:].T).reshape(nf, npix, npix) if weighted == 2 else None)
+    sums = np.ascontiguousarray(total[:, :, 1:1 + nf].transpose(0, 2, 1)).reshape(ngroups, nf, npix, npix)
+    plain = (np.ascontiguousarray(total[:, :, nf + 2:].transpose(0, 2, 1)).reshape(ngroups, nf, npix, npix)
+             if weighted == 2 else None)
     if weighted:
-        hits = np.rint(total[:, nf + 1]).astype(np.int64).reshape(npix, npix)
-        wsum = total[:, 0].reshape(npix, npix)
+        hits = np.rint(total[:, :, nf + 1]).astype(np.int64).reshape(ngroups, npix, npix)
+        wsum = total[:, :, 0].reshape(ngroups, npix, npix)
     else:
-        hits = np.rint(total[:, 0]).astype(np.int64).reshape(npix, npix)
+        hits = np.rint(total[:, :, 0]).astype(np.int64).reshape(ngroups, npix, npix)
         wsum = hits
     used = np.empty(npts, bool)
     used[order] = keep
