@@ -108,3 +108,18 @@ def test_fixed_panel_layout_keeps_every_label_on_the_canvas(tmp_path, which):
             overlap_y = min(a.y1, b.y1) - max(a.y0, b.y0)
             assert overlap_x <= 1 or overlap_y <= 1, (i, j, a, b)
     plots._pyplot().close(fig)
+
+
+def test_figure_workers_start_without_healpy_or_scipy_stats():
+    """A figure worker imports the modules of its arguments' classes (Stack, the model stacks)
+    while the simulation and the derivatives run on the same cores; those modules import
+    healpy, scipy.stats and scipy.integrate (2.5 s of the 3.3 s a worker spent) only inside
+    the functions that need them. A fresh interpreter shows what the worker's start imports."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from saddlestack import _figures; _figures._init(); "
+            "print(sorted(m for m in ('healpy', 'scipy.stats', 'scipy.integrate', 'numba', 'ducc0', 'camb') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr

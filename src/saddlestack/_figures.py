@@ -22,11 +22,13 @@ log = logging.getLogger(__name__)
 def _init() -> None:
     os.environ.setdefault("MPLBACKEND", "Agg")
     # matplotlib, and the modules of the figures' arguments (a Stack, a model stack), whose
-    # classes unpickling imports: 1.6 s for saddlestack.stacking (healpy) and 1.5 s more for
-    # saddlestack.theory, which each worker otherwise paid at its first figure, at the end of
-    # the run (the figure wait of `saddlestack run` at Nside 512: 5.6-5.9 s -> 2.7 s). They now
-    # share the cores with the simulation and derivatives instead: ~1.8 s of those at Nside 1024
+    # classes unpickling imports; each worker otherwise paid them at its first figure, at the
+    # end of the run. They share the cores with the simulation and the derivatives, so those
+    # modules keep their heavy imports (healpy, scipy.stats, scipy.integrate) inside the
+    # functions that use them: 2.5-3.3 s of CPU per worker here before, 0.86 s now
     from . import plots, stacking, theory  # noqa: F401
+
+    plots._pyplot()
 
 
 def _draw(name: str, args: tuple, kwargs: dict) -> Path:

@@ -18,7 +18,6 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-import healpy as hp
 import numpy as np
 
 from .errors import InputError, check_choice
@@ -182,6 +181,7 @@ def _grid_minima(values: np.ndarray, nside: int):
 def _disc_usable(usable: np.ndarray, radius: float, pix: np.ndarray) -> np.ndarray:
     """Fraction of usable sky within ``radius`` of each pixel centre (top-hat smoothing of the
     mask in harmonic space; accurate to ~1% for discs spanning many pixels)."""
+    import healpy as hp
     from scipy.special import eval_legendre
 
     nside = hp.npix2nside(usable.size)
@@ -238,6 +238,8 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
     CriticalPoints
         Possibly empty, never None.
     """
+    import healpy as hp
+
     if not isinstance(sky, Sky):
         raise InputError(f"sky must be a saddlestack.Sky, got {type(sky).__name__}")
     check_choice(field, ("T", "E", "B"), "field")
@@ -325,6 +327,7 @@ def _catalogue(theta, phi, kind, pix, value, grad2, hess, sigma, meta, converged
 def _refined(sky, field, lmax, derivs, grid_pix, sigma, meta, nthreads, *, exhaustive) -> CriticalPoints:
     """Catalogue of the exact roots of ∇f (:func:`saddlestack.refine.refine_points`), in RING pixel
     order; ``meta`` gains the refinement's statistics and how many grid candidates were not zeros."""
+    import healpy as hp
     from scipy.spatial import cKDTree
 
     from .refine import refine_points

@@ -6,7 +6,6 @@ from dataclasses import dataclass, field, replace
 from importlib import metadata
 from typing import Any
 
-import healpy as hp
 import numpy as np
 
 from .conventions import POLARIZATION_CONVENTION
@@ -44,6 +43,8 @@ class Sky:
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
+        import healpy as hp
+
         maps = np.asarray(self.maps, dtype=np.float64)
         if maps.ndim != 2 or maps.shape[0] != 3:
             raise InputError(f"Sky maps must have shape (3, npix) for T, Q, U; got {maps.shape}")
@@ -85,6 +86,8 @@ class Sky:
     @property
     def lmax(self) -> int | None:
         """Band limit of ``alm`` (None when the harmonic coefficients are not known)."""
+        import healpy as hp
+
         return None if self.alm is None else hp.Alm.getlmax(self.alm.shape[1])
 
     @functools.cached_property
@@ -120,6 +123,8 @@ class Sky:
 
         Raises InputError for a mask of another size, or UNSEEN/NaN in a usable pixel.
         """
+        import healpy as hp
+
         from .errors import check_finite_maps
 
         usable = self.mask

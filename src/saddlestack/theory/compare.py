@@ -26,7 +26,6 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from ..conventions import RADIAL_SIGN
 from ..errors import InputError
@@ -161,6 +160,8 @@ def compare(stack, model, *, fields=None, noise_rms=None, covariance=None, r_max
     -------
     Comparison
     """
+    from scipy import stats
+
     images = model.images if hasattr(model, "images") else dict(model)
     if isinstance(model, ModelStack):
         if fields is None:
@@ -574,6 +575,8 @@ def _simulated_covariance(simulated, data: dict, nbins: int):
 def _compare_with(data, theory, cov_k, stack, nbins, meta) -> ProfileComparison:
     """χ², p-values and amplitudes of each profile and of all together (when the k samples
     behind ``cov`` outnumber its length + 2), with the Hartlap-corrected inverse."""
+    from scipy import stats
+
     cov, k = cov_k
     d_all = np.concatenate([data[n] for n in data])
     m_all = np.concatenate([theory[n] for n in data])

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field as dc_field
 from typing import Any
 
 import numpy as np
-from scipy import integrate, special
+from scipy import special
 
 from ..errors import InputError, check_choice, check_fwhm, check_nside
 from ..spectra import Spectra, beam_window
@@ -334,6 +334,8 @@ def kac_rice_integral(f, kind: str, rho: float, nu_min: float = -math.inf,
     -------
     float
     """
+    from scipy import integrate
+
     lo, hi = nu_min, nu_max
     s = math.sqrt(max(0.0, 1.0 - rho * rho))
     if s < _MIN_CONDITIONAL_SD:  # ν is (to that accuracy) a function of κ: use the step
