@@ -113,8 +113,9 @@ def test_fixed_panel_layout_keeps_every_label_on_the_canvas(tmp_path, which):
 def test_figure_workers_start_without_healpy_or_scipy_stats():
     """A figure worker imports the modules of its arguments' classes (Stack, the model stacks)
     while the simulation and the derivatives run on the same cores; those modules import
-    healpy, scipy.stats and scipy.integrate (2.5 s of the 3.3 s a worker spent) only inside
-    the functions that need them. A fresh interpreter shows what the worker's start imports."""
+    healpy and scipy.integrate only inside the functions that need them, and scipy.stats not
+    at all (together 2.5 s of the 3.3 s a worker spent). A fresh interpreter shows what the
+    worker's start imports."""
     import subprocess
     import sys
 

@@ -24,8 +24,8 @@ def _init() -> None:
     # matplotlib, and the modules of the figures' arguments (a Stack, a model stack), whose
     # classes unpickling imports; each worker otherwise paid them at its first figure, at the
     # end of the run. They share the cores with the simulation and the derivatives, so those
-    # modules keep their heavy imports (healpy, scipy.stats, scipy.integrate) inside the
-    # functions that use them: 2.5-3.3 s of CPU per worker here before, 0.86 s now
+    # modules import healpy and scipy.integrate inside the functions that use them, and take
+    # the χ² tail from scipy.special, not scipy.stats: 2.5-3.3 s of CPU per worker before, 0.86 s now
     from . import plots, stacking, theory  # noqa: F401
 
     plots._pyplot()

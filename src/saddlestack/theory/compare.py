@@ -26,6 +26,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+from scipy import special
 
 from ..conventions import RADIAL_SIGN
 from ..errors import InputError
@@ -160,8 +161,6 @@ def compare(stack, model, *, fields=None, noise_rms=None, covariance=None, r_max
     -------
     Comparison
     """
-    from scipy import stats
-
     images = model.images if hasattr(model, "images") else dict(model)
     if isinstance(model, ModelStack):
         if fields is None:
@@ -225,7 +224,9 @@ def compare(stack, model, *, fields=None, noise_rms=None, covariance=None, r_max
         out["residuals"][f] = resid
         out["chi2"][f] = chi2
         out["dof"][f] = int(d.size)
-        out["p_value"][f] = float(stats.chi2.sf(chi2, d.size))
+        # the χ² survival function: chdtrc(k, x) is scipy.stats.chi2.sf(x, k), without
+        # scipy.stats (1.2 s to import, a tenth of the run's theory and figures budget)
+        out["p_value"][f] = float(special.chdtrc(d.size, chi2))
         out["amplitude"][f] = float(m @ icov(d)) / fisher if fisher > 0 else math.nan
         out["amplitude_error"][f] = 1.0 / math.sqrt(fisher) if fisher > 0 else math.nan
     return Comparison(**out, covariance=label, meta={"r_max": r_max, "n_points": stack.n_points})
@@ -575,8 +576,6 @@ def _simulated_covariance(simulated, data: dict, nbins: int):
 def _compare_with(data, theory, cov_k, stack, nbins, meta) -> ProfileComparison:
     """χ², p-values and amplitudes of each profile and of all together (when the k samples
     behind ``cov`` outnumber its length + 2), with the Hartlap-corrected inverse."""
-    from scipy import stats
-
     cov, k = cov_k
     d_all = np.concatenate([data[n] for n in data])
     m_all = np.concatenate([theory[n] for n in data])
@@ -592,7 +591,7 @@ def _compare_with(data, theory, cov_k, stack, nbins, meta) -> ProfileComparison:
         r = d - m
         chi2, fisher = float(r @ prec @ r), float(m @ prec @ m)
         out["chi2"][name], out["dof"][name] = chi2, p
-        out["p_value"][name] = float(stats.chi2.sf(chi2, p))
+        out["p_value"][name] = float(special.chdtrc(p, chi2))
         # a model below 3σ of the profile's noise (e.g. T m = 0 on saddles) has no amplitude to fit
         out["amplitude"][name] = float(m @ prec @ d) / fisher if fisher > 9 else math.nan
         out["amplitude_error"][name] = 1.0 / math.sqrt(fisher) if fisher > 9 else math.nan
