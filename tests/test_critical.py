@@ -54,6 +54,20 @@ def test_grid_method_matches_brute_force(sky, derivs):
     np.testing.assert_array_equal(pts.theta, theta)
 
 
+@pytest.mark.parametrize("nside", [1, 2, 8, 32])
+def test_grid_minima_with_ties_and_nan_match_brute_force(nside):
+    """The grid minima on rough data (every pixel a candidate of the ring prefilter, ties,
+    NaN, the polar rings of 4 pixels and the rings' wrap-around) against healpy's neighbour
+    lists: strictly below every neighbour, NaN never a minimum nor below one."""
+    from saddlestack.critical import _grid_minima
+
+    v = np.round(np.random.default_rng(nside).normal(size=12 * nside * nside), 1)
+    v[::7] = np.nan
+    got = _grid_minima(v, nside)
+    np.testing.assert_array_equal(got, brute_minima(v, nside))
+    assert got.size > 0 or nside < 8  # (12 or 48 pixels may hold none)
+
+
 def test_neighbour_method_matches_brute_force(sky, derivs):
     pts = find_critical_points(sky, method="neighbour", derivs=derivs)
     np.testing.assert_array_equal(np.sort(pts.select("max").pix), brute_minima(-derivs.value, NSIDE))

@@ -161,20 +161,19 @@ def _grid_minima(values: np.ndarray, nside: int):
     """Pixels strictly below all their HEALPix neighbours (RING indices)."""
     import ducc0
 
-    v = values
-    npix = v.size
-    # Cheap prefilter with the two same-ring (west/east) neighbours, which are pixels p∓1
-    # in RING ordering except across a ring's ends.
-    cand = np.zeros(npix, bool)
-    cand[1:-1] = (v[1:-1] < v[:-2]) & (v[1:-1] < v[2:])
+    from ._grid_kernels import below_neighbours, ring_minima
+
+    v = np.ascontiguousarray(values, np.float64)
+    # Cheap prefilter with the two same-ring (west/east) neighbours; the neighbours of the
+    # third of the pixels that pass it are looked up (numpy's version of the two passes took
+    # 0.5 s a call at Nside 1024)
+    cand = np.empty(v.size, bool)
     start, nphi = _ring_layout(nside)
-    end = start + nphi - 1
-    for edge, other, inner in ((start, end, start + 1), (end, start, end - 1)):
-        cand[edge] = (v[edge] < v[other]) & (v[edge] < v[inner])
+    ring_minima(v, start, nphi, cand)
     pix = np.flatnonzero(cand)
     nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(pix, nthreads=n_threads())
-    nbv = np.where(nb >= 0, v[np.maximum(nb, 0)], np.inf)
-    keep = np.all(v[pix, None] < nbv, axis=1)
+    keep = np.empty(pix.size, bool)
+    below_neighbours(v, pix, nb, keep)
     return pix[keep]
 
 
