@@ -146,15 +146,15 @@ class TorusEvaluator:
         band = w // 2 + 2
         self._band = band
         inv_ft = 1.0 / _window_ft(np.arange(lmax + 1) * self.h, w, beta)
-        # Clenshaw–Curtis rings θ_j = jπ/(ntheta − 1), j = 0..ntheta − 1 (poles included).
-        f = ducc0.sht.synthesis_2d(alm=self.alm[None], spin=0, lmax=lmax, geometry="CC", ntheta=ntheta,
-                                   nphi=m, nthreads=nt)[0]
-        # Along φ: Fourier coefficients, deconvolved by ψ̂, resampled on n points.
-        c = fft.rfft(f, axis=1, workers=nt)
-        del f
-        c = c[:, :lmax + 1] * (inv_ft * (n / m))
-        rows = fft.irfft(c, n=n, axis=1, workers=nt)  # (ntheta, n)
-        del c
+        # Clenshaw–Curtis rings θ_j = jπ/(ntheta − 1), j = 0..ntheta − 1 (poles included), on
+        # the n points of the grid along φ, deconvolved by ψ̂ there: the φ-Fourier mode m of
+        # the field is Σ_ℓ a_ℓm Y_ℓm, so the deconvolution scales a_ℓm by 1/ψ̂(m h). (The same
+        # rows, to 1e-13, as synthesising on m points and resampling by FFT, without that FFT
+        # pair: 0.4-0.9 s at ℓ_max 3000 on 2 threads.)
+        per_m = np.repeat(inv_ft, lmax + 1 - np.arange(lmax + 1))  # healpy order: m-major
+        rows = ducc0.sht.synthesis_2d(alm=(self.alm * per_m)[None], spin=0, lmax=lmax, geometry="CC",
+                                      ntheta=ntheta, nphi=n, nthreads=nt)[0]  # (ntheta, n)
+        del per_m
         # Along θ, column by column: the doubled circle is rows 0..lmax+1 then, going on
         # past the south pole, rows lmax..1 of the column half a turn away in φ. The column
         # at φ + π is the same circle run backwards (f(θ, φ + π) = f(−θ, φ)), so only the
