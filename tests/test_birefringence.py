@@ -1,6 +1,7 @@
 """Birefringence from stacks (ss.birefringence): Fisher bound, templates, fits, weights, CLI."""
 import json
 import math
+import warnings
 
 import healpy as hp
 import numpy as np
@@ -235,7 +236,9 @@ def test_fit_bad_input(scalar_spectra):
 def sky_points(scalar_spectra):
     """A 256 sky's T critical points; T does not change with α, so they serve every rotation."""
     sky = ss.simulate_sky(scalar_spectra, 256, fwhm=FWHM, rng=5, pol_noise=13.4)
-    return sky, ss.find_critical_points(sky, refine=True)
+    with warnings.catch_warnings():  # a 10′ beam is 0.73 pixels at Nside 256, so the refinement
+        warnings.simplefilter("ignore", ss.PerformanceWarning)  # says its search runs long: known here
+        return sky, ss.find_critical_points(sky, refine=True)
 
 
 def _saddle_alpha(spectra, points, alpha, noise=13.4, seed=5):

@@ -171,7 +171,10 @@ def test_default_refinement_carries_its_certificate(sky, derivs):
 def test_thread_count_is_honoured_and_changes_no_result(scalar_spectra, monkeypatch):
     """``nthreads`` (or $SADDLESTACK_THREADS) sets the numba kernels' threads too, not only
     ducc0's: an ensemble worker told to use one thread must not launch every kernel on all
-    cores. Every kernel works point by point, so the catalogue is the same bit for bit."""
+    cores. Every kernel works point by point, so the catalogue is the same up to the rounding
+    of ducc0's synthesis_general (the exact evaluator of points near the poles and of the
+    catalogue's final values and Hessians), whose sums depend on its thread count: 3.5e-16
+    relative between 1 and 2 threads, measured on 50 polar points at lmax 191."""
     import numba
 
     from saddlestack import refine, threads
@@ -201,8 +204,13 @@ def test_thread_count_is_honoured_and_changes_no_result(scalar_spectra, monkeypa
     seen.clear()
     two = find_critical_points(sky, refine=True, nthreads=2)
     assert set(seen) == {2}
-    for name in ("theta", "phi", "value", "hessian", "kind"):
-        np.testing.assert_array_equal(getattr(one, name), getattr(two, name))
+    np.testing.assert_array_equal(one.kind, two.kind)
+    # (a 1-ulp rounding difference moves a Newton root by ~1e-16 rad, a value by ~1e-16 of it)
+    np.testing.assert_allclose(one.theta, two.theta, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(one.phi, two.phi, rtol=0, atol=1e-13)
+    for name in ("value", "hessian"):
+        scale = np.abs(getattr(one, name)).max()
+        np.testing.assert_allclose(getattr(one, name), getattr(two, name), rtol=0, atol=1e-12 * scale)
 
 
 def test_mask_and_thresholds(sky, derivs):
@@ -272,3 +280,31 @@ def test_bad_input(sky, derivs, tmp_path):
     with pytest.raises(ss.InputError, match="not a saddlestack catalogue|cannot read"):
         ss.write_sky(sky, tmp_path / "sky.fits")
         CriticalPoints.load(tmp_path / "sky.fits")
+
+
+def test_refining_under_a_beam_of_under_two_pixels_warns(scalar_spectra, monkeypatch):
+    """A beam narrower than two pixels crowds the critical points at the pixel scale and
+    slows the complete search (Nside 512, 10′: 44 s against 25 s at Nside 1024): from Nside
+    256 on, the refinement says so, names the beam and suggests the 2-pixel beam. The search
+    itself is not run here (the sky's usable(), called right after the check, stops it): the
+    suite's narrow-beam skies at Nside <= 128 cost seconds and must not warn (the pytest
+    configuration turns any warning into an error)."""
+    from saddlestack.critical import FINE_BEAM_MIN_NSIDE, FINE_BEAM_PIXELS
+    from saddlestack.errors import PerformanceWarning
+
+    class Stop(Exception):
+        pass
+
+    def stop(self, mask=None):
+        raise Stop
+
+    assert (FINE_BEAM_PIXELS, FINE_BEAM_MIN_NSIDE) == (2.0, 256)
+    skies = {(nside, px): ss.simulate_sky(scalar_spectra, nside, fwhm=px * hp.nside2resol(nside), rng=1, lmax=95)
+             for nside, px in ((256, 1.5), (256, 2.5), (128, 1.5))}
+    monkeypatch.setattr(ss.Sky, "usable", stop)
+    with pytest.warns(PerformanceWarning, match=r"spans 1\.5 pixels of Nside 256.*2 pixels or more \(27\.5′"):
+        with pytest.raises(Stop):
+            find_critical_points(skies[256, 1.5], refine=True)
+    for key, refine in (((256, 1.5), False), ((256, 2.5), True), ((128, 1.5), True)):
+        with pytest.raises(Stop):  # (an unexpected warning would be raised as an error first)
+            find_critical_points(skies[key], refine=refine)

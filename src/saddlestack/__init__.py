@@ -6,7 +6,7 @@ using saddle points". Conventions: HEALPix RING, µK, radians, COSMO polarisatio
 from importlib import import_module as _import_module
 from importlib import metadata as _metadata
 
-from .errors import InputError
+from .errors import InputError, PerformanceWarning
 
 #: Public name -> the submodule that defines it. They are imported on first use (PEP 562), so
 #: ``import saddlestack`` and ``saddlestack --help`` do not pay for healpy, scipy and astropy
@@ -48,6 +48,7 @@ except _metadata.PackageNotFoundError:  # running from a source tree
 
 __all__ = [
     "InputError",
+    "PerformanceWarning",
     "Sky",
     "Spectra",
     "FIDUCIAL_PARAMS",

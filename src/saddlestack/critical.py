@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError, check_choice
+from .errors import InputError, PerformanceWarning, check_choice
 from .hessian import KINDS, Derivatives, classify_hessian, derivatives, field_alm, hessian_frame
 from .sky import Sky, sky_fingerprint
 from .threads import n_threads, with_numba_threads
@@ -196,6 +196,14 @@ def _disc_usable(usable: np.ndarray, radius: float, pix: np.ndarray) -> np.ndarr
     return np.clip(cov[pix], 0.0, 1.0)
 
 
+#: Beams narrower than this many pixels (``healpy.nside2resol``) make the refinement warn, from
+#: Nside :data:`FINE_BEAM_MIN_NSIDE` on, where it costs: the critical points crowd at the pixel
+#: scale and the complete search slows down (Nside 512 and a 10′ beam, 1.5 pixels: 44 s on 2
+#: cores, against 25 s for the same beam at Nside 1024 and 7 s for 20′ at Nside 512).
+FINE_BEAM_PIXELS = 2.0
+FINE_BEAM_MIN_NSIDE = 256
+
+
 @with_numba_threads
 def find_critical_points(sky, *, field: str = "T", method: str = "gradient", refine: bool = False, mask=None,
                          nu_min: float | None = None, nu_max: float | None = None,
@@ -257,6 +265,14 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
                                             else (min_disc_usable, value))
     if deprecated:
         raise InputError(f"find_critical_points() got unexpected keyword(s) {', '.join(sorted(deprecated))}")
+    pixel = hp.nside2resol(sky.nside)
+    if refine is True and sky.nside >= FINE_BEAM_MIN_NSIDE and 0 < sky.fwhm < FINE_BEAM_PIXELS * pixel:
+        warnings.warn(
+            f"the {math.degrees(sky.fwhm) * 60:.3g}′ beam spans {sky.fwhm / pixel:.2g} pixels of Nside {sky.nside}: "
+            "the field has critical points on the scale of the pixel, so the complete catalogue's searches "
+            f"run long (measured, 2 cores: 10′ at Nside 512 took 44 s, 20′ there 7 s and 10′ at Nside 1024 "
+            f"25 s); a beam of {FINE_BEAM_PIXELS:g} pixels or more ({math.degrees(FINE_BEAM_PIXELS * pixel) * 60:.3g}′ "
+            f"here) or a finer Nside keeps them apart", PerformanceWarning, stacklevel=3)
     usable = sky.usable(mask)
     if nu_min is not None and nu_max is not None and not nu_min < nu_max:
         raise InputError(f"nu_min={nu_min} must be below nu_max={nu_max}")

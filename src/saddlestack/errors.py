@@ -9,12 +9,17 @@ import math
 
 import numpy as np
 
-__all__ = ["InputError", "check_nside", "check_fwhm", "check_nonnegative", "check_choice", "bad_pixels",
+__all__ = ["InputError", "PerformanceWarning", "check_nside", "check_fwhm", "check_nonnegative", "check_choice", "bad_pixels",
            "check_finite_maps", "lmax_of_alm", "nside_from_npix"]
 
 
 class InputError(ValueError):
     """Bad input to a saddlestack function: the message names the problem."""
+
+
+class PerformanceWarning(UserWarning):
+    """Valid settings that make a step much slower than it need be; the message says why
+    and what avoids it. Silence it with ``warnings.simplefilter("ignore", PerformanceWarning)``."""
 
 
 def check_nside(nside, name: str = "nside") -> int:
