@@ -377,9 +377,16 @@ def _clip_camb_noise(cl: np.ndarray, mode: str) -> np.ndarray:
 
 
 def _camb_version() -> str:
-    import camb
+    """CAMB's version (part of the cache key) from its package metadata: importing camb to ask
+    costs ~0.9 s, which a run from cached spectra otherwise pays for nothing."""
+    from importlib import metadata
 
-    return camb.__version__
+    try:
+        return metadata.version("camb")
+    except metadata.PackageNotFoundError:  # (a camb without metadata, e.g. built in place)
+        import camb
+
+        return camb.__version__
 
 
 def _camb_params(mode: str, lmax: int, lensed: bool, cosmo: dict):
