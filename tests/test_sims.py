@@ -224,3 +224,22 @@ def test_analyse_recovers_band_limited_alm(scalar_spectra, caplog):
     assert "ill determined" in caplog.text and "did not reach" in caplog.text
     with pytest.raises(ss.InputError, match="lmax must be an integer in 0..95"):
         ss.sims.analyse(sky.maps, 96)
+
+
+def test_correlated_alm_kernel_is_the_per_ell_formula():
+    """The simulation's mixing kernel against the formula written with healpy's (ℓ, m) index
+    lists: out = b_ℓ L_ℓ z per coefficient, in numpy's order of operations, so bit for bit."""
+    from saddlestack._alm_kernels import correlated_alm
+
+    lmax = 37
+    rng = np.random.default_rng(4)
+    nalm = (lmax + 1) * (lmax + 2) // 2
+    chol = rng.normal(size=(6, lmax + 1))
+    z = [rng.normal(size=nalm) + 1j * rng.normal(size=nalm) for _ in range(3)]
+    bt, bp = rng.uniform(size=lmax + 1), rng.uniform(size=lmax + 1)
+    out = np.empty((3, nalm), complex)
+    correlated_alm(chol, z[0], z[1], z[2], bt, bp, out)
+    ell = hp.Alm.getlm(lmax)[0]
+    np.testing.assert_array_equal(out[0], chol[0][ell] * z[0] * bt[ell])
+    np.testing.assert_array_equal(out[1], (chol[1][ell] * z[0] + chol[2][ell] * z[1]) * bp[ell])
+    np.testing.assert_array_equal(out[2], (chol[3][ell] * z[0] + chol[4][ell] * z[1] + chol[5][ell] * z[2]) * bp[ell])

@@ -267,27 +267,27 @@ def simulate_alm(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: i
     seed = rng if isinstance(rng, (int, np.integer)) else None
     rng = np.random.default_rng(rng)
 
-    chol = _cholesky3(spectra, lmax)
-    ell = hp.Alm.getlm(lmax)[0]
-    alm = np.empty((3, ell.size), dtype=np.complex128)
+    from ._alm_kernels import correlated_alm
+
+    chol = np.ascontiguousarray(_cholesky3(spectra, lmax), np.float64)
+    alm = np.empty((3, (lmax + 1) * (lmax + 2) // 2), dtype=np.complex128)
     z = [_gaussian_alm(rng, lmax) for _ in range(3)]
-    alm[0] = chol[0][ell] * z[0]
-    alm[1] = chol[1][ell] * z[0] + chol[2][ell] * z[1]
-    alm[2] = chol[3][ell] * z[0] + chol[4][ell] * z[1] + chol[5][ell] * z[2]
-    del z
     bt, bp = beam_window(fwhm, lmax, pixwin_nside=nside if pixwin else None)
-    alm[0] *= bt[ell]
-    alm[1:] *= bp[ell]
+    # b_ℓ L_ℓ z in one parallel pass (numpy's gathers and temporaries took ~0.9 s at lmax 3000)
+    correlated_alm(chol, z[0], z[1], z[2], np.ascontiguousarray(bt, np.float64),
+                   np.ascontiguousarray(bp, np.float64), alm)
+    del z
+    low = [0, 1, lmax + 1]  # the (ℓ, m) = (0, 0), (1, 0), (1, 1) entries of healpy's order
     if alpha:
         rotate_eb(alm, alpha)
     if pol_noise > 0:
         sigma = pol_noise * ARCMIN
         for i in (1, 2):
             noise = _gaussian_alm(rng, lmax)
-            noise[ell < 2] = 0
+            noise[low] = 0
             alm[i] += sigma * noise
     for i in (1, 2):  # E and B have no monopole or dipole
-        alm[i, ell < 2] = 0
+        alm[i, low] = 0
     meta = {
         "source": "simulation",
         "mode": spectra.mode,
