@@ -318,7 +318,7 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
         angle = np.empty(len(points))
         for k, stream in enumerate(rngs):
             members = groups == k
-            angle[members] = np.random.default_rng(stream).uniform(0.0, 2.0 * math.pi, int(members.sum()))
+            angle[members] = _random_angles(stream, int(members.sum()))
     else:
         angle = _angles(points, orientation, rngs[0])
     nth = n_threads(nthreads)
@@ -501,12 +501,16 @@ def _check_catalogue(points: CriticalPoints, sky: Sky, fingerprint: str) -> None
 
 
 def _angles(points: CriticalPoints, orientation: str, rng) -> np.ndarray:
-    # (stack() draws the random angles of groups itself, the same way)
     if orientation == "hessian":
         return np.asarray(points.angle, np.float64)
     if orientation == "natural":
         return np.zeros(len(points))
-    return np.random.default_rng(rng).uniform(0.0, 2.0 * math.pi, len(points))
+    return _random_angles(rng, len(points))
+
+
+def _random_angles(rng, n: int) -> np.ndarray:
+    """n uniform orientations in [0, 2π) from ``rng`` (seed, Generator or None)."""
+    return np.random.default_rng(rng).uniform(0.0, 2.0 * math.pi, n)
 
 
 def _empty_pair(fields, centres, meta) -> tuple[Stack, Stack]:
