@@ -10,7 +10,6 @@ from __future__ import annotations
 import logging
 import math
 
-import healpy as hp
 import numpy as np
 
 from .errors import InputError, check_fwhm, check_nonnegative, check_nside, lmax_of_alm, nside_from_npix
