@@ -28,7 +28,7 @@ def _init() -> None:
     # the χ² tail from scipy.special, not scipy.stats: 2.5-3.3 s of CPU per worker before, 0.86 s now
     from . import plots, stacking, theory  # noqa: F401
 
-    plots._pyplot()
+    plots._pyplot()  # 0.65 s more, which each worker's first figure paid before
 
 
 def _draw(name: str, args: tuple, kwargs: dict) -> Path:

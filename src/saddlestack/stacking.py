@@ -589,9 +589,9 @@ def _batches(bounds: np.ndarray, batch: int, max_chunks: int):
 
 
 def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable, progress, nth, weights,
-                pair=False, groups=None, ngroups=1):
-    """Sums of the pixel sampler, per group of points (``groups``: 0..ngroups−1 per point, or
-    None for one group): sums, hits, wsum, plain with a leading group axis; used per point."""
+                pair, groups, ngroups):
+    """Sums of the pixel sampler, per group of points (``groups``: 0..ngroups−1 per point):
+    sums, hits, wsum, plain with a leading group axis; used per point."""
     from ._stack_kernels import asin_ratio_coefficients, pixel_stack, ring_layout
 
     rings = tuple(ring_layout(sky.nside))  # a plain tuple for the kernel (see RingLayout)
@@ -604,8 +604,6 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
     import healpy as hp
 
     nest = hp.ang2pix(sky.nside, points.theta, points.phi, nest=True)
-    if groups is None:
-        groups = np.zeros(len(points), np.int64)
     order = np.lexsort((nest, groups)) if ngroups > 1 else np.argsort(nest, kind="stable")
     theta0 = np.ascontiguousarray(points.theta[order], np.float64)
     phi0 = np.ascontiguousarray(points.phi[order], np.float64)
