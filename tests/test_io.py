@@ -177,16 +177,46 @@ def test_write_overwrite_false_refuses(tmp_path):
 
 def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
     path = tmp_path / "sky.fits"
+    headers = []
 
-    def write_then_crash(self, name, *args, **kwargs):
-        real_writeto(self, name, *args, **kwargs)  # a (temporary) file now exists ...
-        raise RuntimeError("disk full")            # ... and the write fails after it
+    def header_then_crash(self, *args, **kwargs):
+        headers.append(self)
+        if len(headers) == 2:  # the primary header is in the (temporary) file ...
+            raise RuntimeError("disk full")  # ... and the write fails at the table's
+        return real_tostring(self, *args, **kwargs)
 
-    real_writeto = fits.HDUList.writeto
-    monkeypatch.setattr(fits.HDUList, "writeto", write_then_crash)
+    real_tostring = fits.Header.tostring
+    monkeypatch.setattr(fits.Header, "tostring", header_then_crash)
     with pytest.raises(RuntimeError, match="disk full"):
         write_sky(make_sky(), path)
-    assert os.listdir(tmp_path) == []
+    assert len(headers) == 2 and os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("mask, alm, block", [(True, True, 1000), (False, True, 100), (True, False, 3072),
+                                              (False, False, 1 << 20)])
+def test_sky_file_is_the_bytes_astropy_writes(tmp_path, mask, alm, block):
+    """write_sky writes its tables itself, in big-endian blocks of rows (astropy's from_columns
+    copies and byte-swaps each column three times: 2.8-3.4 s for a sky of Nside 1024, ~1 s
+    this way). The file must be, byte for byte, the one astropy writes from the same columns:
+    blocks that divide the rows and blocks that do not (3,072 sky rows, 861 alm rows)."""
+    from saddlestack.io import _alm_table, _sky_table, _write_numeric_tables
+
+    sky = make_sky(mask=mask, alm=alm)
+
+    def tables():
+        return [_sky_table(sky)] + ([_alm_table(sky.alm)] if alm else [])
+
+    ours, ref = tmp_path / "ours.fits", tmp_path / "astropy.fits"
+    _write_numeric_tables(ours, tables(), block=block)
+    hdus = [fits.BinTableHDU.from_columns([fits.Column(name=n, format=f, unit=u, array=a) for n, f, u, a in cols],
+                                          header=hdr) for hdr, cols in tables()]
+    fits.HDUList([fits.PrimaryHDU(), *hdus]).writeto(ref)
+    assert ours.read_bytes() == ref.read_bytes()
+    write_sky(sky, tmp_path / "sky.fits")
+    assert (tmp_path / "sky.fits").read_bytes() == ref.read_bytes()
+    with pytest.raises(TypeError, match="do not hold the dtypes"):  # a format that is not the array's
+        _write_numeric_tables(tmp_path / "bad.fits", [(fits.Header(), [("X", "K", None, np.zeros(3))])])
+    assert not (tmp_path / "bad.fits").exists()
 
 
 def test_unserialisable_meta_raises_before_writing(tmp_path):

@@ -90,10 +90,10 @@ def write_sky(sky: Sky, path, *, overwrite: bool = True) -> None:
     if not isinstance(sky, Sky):
         raise InputError(f"write_sky expects a Sky, got {type(sky).__name__}")
     path = _check_output(path, overwrite)
-    hdus = [fits.PrimaryHDU(), _sky_hdu(sky)]
+    tables = [_sky_table(sky)]
     if sky.alm is not None:
-        hdus.append(_alm_hdu(sky.alm))
-    _write_hdus(hdus, path)
+        tables.append(_alm_table(sky.alm))
+    _write_numeric_tables(path, tables)
     log.info("wrote %s (nside %d, alm %s)", path, sky.nside, sky.lmax)
 
 
@@ -765,14 +765,14 @@ def _load_map_file(path: Path, *, nest, field_mask, unit) -> _Raw:
     return _Raw(maps, fmask, meta)
 
 
-def _sky_hdu(sky: Sky) -> fits.BinTableHDU:
-    """HDU1 of a Sky file: T, Q, U (and MASK) columns with the HEALPix and saddlestack cards."""
+def _sky_table(sky: Sky) -> tuple:
+    """HDU1 of a Sky file (:func:`_write_numeric_tables`): T, Q, U (and MASK) columns with the
+    HEALPix and saddlestack cards."""
     hdr = fits.Header()
     _meta_to_header(hdr, sky.meta, "sky")  # first: bad meta raises before anything is written
-    cols = [fits.Column(name=name, format="D", unit="uK_CMB", array=sky.maps[i])
-            for i, name in enumerate(_COLUMNS)]
+    cols = [(name, "D", "uK_CMB", sky.maps[i]) for i, name in enumerate(_COLUMNS)]
     if sky.mask is not None:
-        cols.append(fits.Column(name="MASK", format="B", array=sky.mask.astype(np.uint8)))
+        cols.append(("MASK", "B", None, sky.mask.astype(np.uint8)))
     hdr["EXTNAME"] = "SKYMAP"
     hdr["PIXTYPE"] = ("HEALPIX", "HEALPIX pixelisation")
     hdr["ORDERING"] = ("RING", "Pixel ordering scheme")
@@ -789,7 +789,7 @@ def _sky_hdu(sky: Sky) -> fits.BinTableHDU:
     if isinstance(sky.meta.get("coordsys"), str):
         hdr["COORDSYS"] = (sky.meta["coordsys"], "Coordinate system")
     hdr["SS_VERS"] = (package_version(), "saddlestack version that wrote this file")
-    return fits.BinTableHDU.from_columns(cols, header=hdr)
+    return hdr, cols
 
 
 # -- the one meta serialiser, and file output ---------------------------------------------------
@@ -836,6 +836,45 @@ def _write_hdus(hdus, path: Path) -> None:
         fits.HDUList(hdus).writeto(tmp)
 
 
+#: Rows per block of :func:`_write_numeric_tables` (a block of the sky table is 24 MiB).
+TABLE_BLOCK_ROWS = 1 << 20
+
+
+def _write_numeric_tables(path: Path, tables, *, block: int = TABLE_BLOCK_ROWS) -> None:
+    """Write, atomically, an empty primary HDU and binary tables of scalar numeric columns:
+    ``tables`` = [(header, [(name, FITS format, unit or None, 1-d array), ...]), ...].
+
+    The bytes are those of ``fits.HDUList([PrimaryHDU(), BinTableHDU.from_columns(...)])
+    .writeto`` (tests/test_io.py compares them): astropy builds each table's header from an
+    empty table of the same columns, and the rows go out as big-endian blocks of ``block``
+    rows. ``from_columns`` copies every column twice and byte-swaps it again, chunk by chunk,
+    as it writes: the sky file of Nside 1024 (555 MB) took 2.8-3.4 s of CPU, beside the
+    critical points, which have no core to spare.
+    """
+    with atomic_path(path) as tmp, open(tmp, "wb") as out:
+        out.write(fits.PrimaryHDU().header.tostring().encode("ascii"))
+        for header, columns in tables:
+            dtype = np.dtype([(name, np.asarray(a).dtype.newbyteorder(">")) for name, _, _, a in columns])
+            nrows = len(columns[0][3])
+            if any(len(a) != nrows for *_, a in columns):
+                raise ValueError(f"columns of different lengths: {[len(a) for *_, a in columns]}")
+            hdu = fits.BinTableHDU.from_columns(
+                [fits.Column(name=name, format=fmt, unit=unit, array=np.empty(0, dtype[name]))
+                 for name, fmt, unit, _ in columns], header=header)
+            fits_types = [hdu.data.dtype[k].newbyteorder(">") for k in range(len(hdu.data.dtype))]
+            if fits_types != [dtype[k] for k in range(len(dtype))]:  # each format must be its array's type
+                raise TypeError(f"FITS formats {[c[1] for c in columns]} do not hold the dtypes {dtype}")
+            hdu.header["NAXIS2"] = nrows
+            out.write(hdu.header.tostring().encode("ascii"))
+            buf = np.empty(min(nrows, block), dtype)
+            for start in range(0, nrows, block):
+                rows = buf[:min(nrows - start, block)]
+                for name, _, _, a in columns:
+                    rows[name] = a[start:start + rows.size]
+                rows.tofile(out)
+            out.write(bytes(-nrows * dtype.itemsize % 2880))  # FITS blocks of 2880 bytes
+
+
 def _json_default(obj):
     if isinstance(obj, np.generic):
         return obj.item()
@@ -846,21 +885,21 @@ def _json_default(obj):
     raise TypeError(f"{type(obj).__name__} {obj!r} is not JSON-serialisable")
 
 
-def _alm_hdu(alm: np.ndarray) -> fits.BinTableHDU:
-    """HDU2 of a Sky file: INDEX = l*l + l + m + 1 and the real/imaginary parts of T, E, B."""
+def _alm_table(alm: np.ndarray) -> tuple:
+    """HDU2 of a Sky file (:func:`_write_numeric_tables`): INDEX = l*l + l + m + 1 and the
+    real/imaginary parts of T, E, B."""
     lmax = hp.Alm.getlmax(alm.shape[1])
     ell, m = hp.Alm.getlm(lmax)
-    cols = [fits.Column(name="INDEX", format="K", array=ell.astype(np.int64) ** 2 + ell + m + 1)]
+    cols = [("INDEX", "K", None, ell.astype(np.int64) ** 2 + ell + m + 1)]
     for i, part in enumerate(_ALM_PARTS):
         comp = alm[i // 2]
-        values = comp.imag if i % 2 else comp.real
-        cols.append(fits.Column(name=part, format="D", unit="uK_CMB", array=values))
+        cols.append((part, "D", "uK_CMB", comp.imag if i % 2 else comp.real))
     hdr = fits.Header()
     hdr["EXTNAME"] = "ALM_TEB"
     hdr["LMAX"] = (lmax, "Maximum multipole")
     hdr["MMAX"] = (lmax, "Maximum m")
     hdr["COMMENT"] = "T, E, B a_lm of the maps (beam included); INDEX = l*l + l + m + 1"
-    return fits.BinTableHDU.from_columns(cols, header=hdr)
+    return hdr, cols
 
 
 def _read_alm(hdul, path) -> np.ndarray:
