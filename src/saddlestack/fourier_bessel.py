@@ -53,7 +53,6 @@ from typing import Iterable
 
 import numpy as np
 from scipy import ndimage, special
-from scipy.interpolate import CubicSpline
 
 from ._atomic import atomic_path
 from .errors import InputError
@@ -609,6 +608,8 @@ def m_filter(image, x, y, m_keep, *, complement: bool = False, r_max: float | No
     inside = rr <= r_max
     kept = np.zeros(int(inside.sum()), dtype=np.complex128)
     if keep:
+        from scipy.interpolate import CubicSpline  # (here: its import costs the main job's theory 0.3 s)
+
         # Quarter-pixel radial spacing: the cubic spline of f_m(r) then adds an error
         # ~(1/4)^4 of the image's own interpolation error.
         r = np.linspace(0.0, r_max, int(math.ceil(4 * r_max / h)) + 1)
