@@ -147,9 +147,20 @@ def _frame(tc, ts, t, geom):
     return cd, sd, ca * ne_t + sa * ne_p, ca * ne_p - sa * ne_t
 
 
+#: A run's bins travel as float64 codes: 2^52 + 2 + bin (−1 outside the patch, −2 at its
+#: centre), whose bit pattern, read as int64, is BIN_CODE + bin. The projection passes then
+#: make no float -> int64 conversion, which AVX2 lacks (LLVM split it into scalar ones, with
+#: 64-bit multiplies emulated): 7% off the 5-field stacks, 11% off Q_r, U_r alone, on 1 and 2
+#: threads, with the same sums bit for bit (40k random points at Nside 1024, interleaved).
+#: The accumulation reads the codes through an int64 view and subtracts BIN_CODE.
+BIN_CODE = np.int64(0x4330000000000002)  # the bits of 2^52 + 2.0
+_TWO_52 = 4503599627370496.0
+
+
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy", inline="always")
 def _bin(xx, yy, grid, rcoef):
-    """Flat bin of the pixel at X, Y: −1 outside the patch, −2 at its centre."""
+    """The code (:data:`BIN_CODE`) of the flat bin of the pixel at X, Y: bin −1 outside the
+    patch, −2 at its centre; exact, since bins stay far below 2^52."""
     half, inv_dx, nbin, eps2 = grid
     s2 = xx * xx + yy * yy       # sin²ϖ
     # ϖ / sin ϖ = asin(s)/s (ϖ < 15° < 90°), Horner in s² (unrolled: rcoef is a tuple)
@@ -160,13 +171,14 @@ def _bin(xx, yy, grid, rcoef):
     ux = (ratio * xx + half) * inv_dx
     uy = (ratio * yy + half) * inv_dx
     inside = (ux >= 0.0) & (uy >= 0.0) & (ux < fnbin) & (uy < fnbin)
-    # int64 bins: int32 ones vectorise this pass better on AVX2 (1.5x alone), but made the
-    # whole kernel 10-30% slower on 2 threads (interleaved A/B, 60k saddles at Nside 1024)
-    ix = int(min(max(ux, 0.0), fnbin - 1.0))
-    iy = int(min(max(uy, 0.0), fnbin - 1.0))
-    b = iy * nbin + ix
-    b = b if inside else -1
-    return -2 if s2 <= eps2 else b
+    # (int32 bins vectorised this pass too, but made the whole kernel 10-30% slower on 2
+    # threads; for a value >= 0, np.floor is the truncation int() made)
+    ix = np.floor(min(max(ux, 0.0), fnbin - 1.0))
+    iy = np.floor(min(max(uy, 0.0), fnbin - 1.0))
+    code = iy * fnbin + ix + 2.0
+    code = code if inside else 1.0
+    code = 0.0 if s2 <= eps2 else code
+    return code + _TWO_52
 
 
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy", inline="always")
@@ -181,7 +193,7 @@ def _geodesic_phase(cd, sd, xx, yy, geom):
 
 @njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
 def _project(tc, ts, t0, k0, n, geom, grid, rcoef, bidx):
-    """Branch-free (SIMD) pass over ``n`` pixels of one ring (table rows t0.., outputs k0..): bins.
+    """Branch-free (SIMD) pass over ``n`` pixels of one ring (table rows t0.., outputs k0..): bin codes.
 
     The passes index views by the loop counter alone: numba wraps negative indices, so an
     index such as ``t0 + k`` (signed, of unknown sign) costs a test and a select per access
@@ -429,10 +441,10 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
     cnt_use = 0
     # the square cuts the ring's run in one interval: find it, then work only there
     k_lo = 0
-    while k_lo < count and bidx[k_lo] == -1:
+    while k_lo < count and bidx[k_lo] - BIN_CODE == -1:
         k_lo += 1
     k_hi = count - 1
-    while k_hi >= k_lo and bidx[k_hi] == -1:
+    while k_hi >= k_lo and bidx[k_hi] - BIN_CODE == -1:
         k_hi -= 1
     if dense > 0 and accumulate and not has_mask:
         # the fast paths of an unmasked stack: every pixel in the patch is used, and the
@@ -444,7 +456,7 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
         v0s, v1s = w0[k_lo:k_lo + m], w1[k_lo:k_lo + m]
         trow = maps[0]
         for kk in range(m):
-            b = bs[kk]
+            b = bs[kk] - BIN_CODE
             if b == -1:
                 continue
             cnt_in += 1
@@ -466,7 +478,7 @@ def _accumulate_run(acc, run, bidx, w, maps, eb, usable, slots, mode, centre_rot
     bs, v0s, v1s, v2s, v3s = bidx[k_lo:k_lo + m], w0[k_lo:k_lo + m], w1[k_lo:k_lo + m], w2[k_lo:k_lo + m], w3[k_lo:k_lo + m]
     trow = maps[0]
     for kk in range(m):
-        b = bs[kk]
+        b = bs[kk] - BIN_CODE
         if b == -1:
             continue
         k = k_lo + kk
@@ -560,7 +572,8 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
     maxn = ring_nphi.max()
     for c in prange(nchunk):
         # scratch for one ring run; rows padded off multiples of 4 KiB (avoids 4K aliasing stalls)
-        bidx = np.empty(maxn + 40, np.int64)
+        bidx = np.empty(maxn + 40, np.int64)  # bin codes, written through a float64 view (BIN_CODE)
+        bidx_f = bidx.view(np.float64)
         w = (np.empty(maxn + 24), np.empty(maxn + 56), np.empty(maxn + 88), np.empty(maxn + 120))
         lo = bounds[c]
         hi = bounds[c + 1]
@@ -603,13 +616,13 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
                         continue
                     t_seg = ring_trig[r] + j_seg
                     if dense == 2:
-                        _project_radial(tc, ts, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx, qrow, urow,
+                        _project_radial(tc, ts, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx_f, qrow, urow,
                                         start + j_seg, sign, w[2], w[3])
                     elif need_pol:
-                        _project_stokes(tc, ts, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx, qrow, urow,
+                        _project_stokes(tc, ts, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx_f, qrow, urow,
                                         start + j_seg, sign, w[0], w[1], w[2], w[3])
                     else:
-                        _project(tc, ts, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx)
+                        _project(tc, ts, t_seg, k_seg, n_seg, geom, grid, rcoef, bidx_f)
                 n_r, u_r = _accumulate_run(acc[c], (jj0, count, nphi, start), bidx, w, maps, eb, usable, slots,
                                            mode, centre_rot, centre_bins, pweight[i], weighted)
                 cnt_in += n_r
