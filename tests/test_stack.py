@@ -1078,6 +1078,23 @@ def test_radial_polynomial_is_asin_ratio_at_every_size(size_deg):
     assert rel < (5e-16 if size_deg <= 4.0 else 1.2e-15 if size_deg <= 10.0 else 1e-14), rel
 
 
+
+def test_ring_run_arccos_is_within_its_stated_bound():
+    """The ring runs bound their Δφ ranges with a polynomial arccos widened by ACOS_ERR: the
+    runs stay supersets of the patch's pixels only if the polynomial is within ACOS_ERR of
+    arccos everywhere on [−1, 1]. Against numpy's arccos on 2·10⁵ points, the ends, both
+    sides of 0 and the neighbourhoods of ±1 (where √(1 − |x|) is steepest); measured 2.2e-8,
+    the bound 5e-8 (the brute-force tests above would also miss any pixel left out)."""
+    from saddlestack._stack_kernels import ACOS_ERR, _acos_approx
+
+    x = np.concatenate([np.linspace(-1.0, 1.0, 200001), [-0.0, 0.0, 5e-324, -5e-324],
+                        1.0 - np.logspace(-16, -1, 300), -1.0 + np.logspace(-16, -1, 300)])
+    approx = np.array([_acos_approx(v) for v in x])
+    err = np.max(np.abs(approx - np.arccos(x)))
+    assert err < ACOS_ERR, err
+    assert err > 1e-9  # it is an approximation: the widening is needed, and it is what is tested
+    assert _acos_approx(1.0) == 0.0 and abs(_acos_approx(-1.0) - math.pi) < ACOS_ERR
+
 @pytest.mark.parametrize("fields", [FIELDS, ("Qr", "Ur"), ("Ur", "T", "Qr")])
 def test_weighted_and_plain_pair_equals_two_stacks(sky, saddles, fields):
     """One pass for the weighted and the plain stack (the kernel's third weighting mode, on

@@ -251,6 +251,31 @@ def _project_radial(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, 
 # (LLVM still inlines what pays): 35-43 s, bit for bit the same stacks and the same speed
 # (interleaved A/B, 30k saddles at Nside 1024, seven field/mask/weight cases: 0.93-1.08x).
 # The per-pixel deposits stay inlined: as calls they made the general path 3x slower.
+#: Bound on the error of :func:`_acos_approx` (2.2e-8 measured on [−1, 1]), by which the run
+#: bounds below are widened: they need only hold every pixel that can fall in the patch.
+ACOS_ERR = 5e-8
+
+
+@njit(cache=True, inline="always")
+def _acos_approx(x):
+    """acos(x) on [−1, 1] within :data:`ACOS_ERR`, without a libm call (Abramowitz & Stegun
+    4.4.46: √(1 − |x|) times a degree-7 polynomial). The 3-5 acos of each ring's run took
+    about half of its set-up; this made the 5-field stacks 6% and Q_r, U_r 7-8% faster on 1
+    and 2 threads, with the same sums and pixel counts bit for bit (40k random points at
+    Nside 1024, interleaved)."""
+    ax = abs(x)
+    p = -0.0012624911
+    p = p * ax + 0.0066700901
+    p = p * ax - 0.0170881256
+    p = p * ax + 0.0308918810
+    p = p * ax - 0.0501743046
+    p = p * ax + 0.0889789874
+    p = p * ax - 0.2145988016
+    p = p * ax + 1.5707963050
+    r = math.sqrt(max(1.0 - ax, 0.0)) * p
+    return r if x >= 0.0 else math.pi - r
+
+
 @njit(cache=True)
 def _slab_hull(m, alpha, rc, h, delta):
     """Hull [u0, u1] of the Δφ in [−δ, δ] where |m cos(Δφ − α) + R| <= h (empty: u0 > u1).
@@ -268,8 +293,8 @@ def _slab_hull(m, alpha, rc, h, delta):
         return 1.0, -1.0
     if lo <= -1.0 and hi >= 1.0:
         return -delta, delta
-    c_near = math.acos(min(hi, 1.0))   # |Δφ − α| >= c_near ...
-    c_far = math.acos(max(lo, -1.0))   # ... and <= c_far
+    c_near = max(_acos_approx(min(hi, 1.0)) - ACOS_ERR, 0.0)      # |Δφ − α| >= c_near ...
+    c_far = min(_acos_approx(max(lo, -1.0)) + ACOS_ERR, math.pi)  # ... and <= c_far
     u0 = 1e300
     u1 = -1e300
     twopi = 2.0 * math.pi
@@ -315,7 +340,7 @@ def _ring_run(ct_r, phi0_r, nphi, phi, geom, ct0, cos_r, half, phases):
         if cmin <= -1.0:
             full = True
         elif cmin < 1.0:
-            delta = math.acos(cmin)
+            delta = _acos_approx(cmin) + ACOS_ERR
     u_max = math.pi if full else delta
     # X = n·x̂ = ca a1 cos Δφ + sa st sin Δφ − ca a2 = st mx cos(Δφ − αx) − ca a2; Y likewise
     mx, ax, my, ay = phases
