@@ -245,12 +245,6 @@ def _project_radial(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, 
 
 
 # -- the run of one ring, and its accumulation ----------------------------------------------------
-# Compile time: numba's own inlining (``inline="always"``) re-simplifies the caller's IR at every
-# inlined call, and the kernel took 60-76 s to compile per signature on a cold cache. The
-# scalar helpers of the ring runs and the rare central-pixel deposits are ordinary calls
-# (LLVM still inlines what pays): 35-43 s, bit for bit the same stacks and the same speed
-# (interleaved A/B, 30k saddles at Nside 1024, seven field/mask/weight cases: 0.93-1.08x).
-# The per-pixel deposits stay inlined: as calls they made the general path 3x slower.
 #: Bound on the error of :func:`_acos_approx` (2.2e-8 measured on [−1, 1]), by which the run
 #: bounds below are widened: they need only hold every pixel that can fall in the patch.
 ACOS_ERR = 5e-8
@@ -276,6 +270,12 @@ def _acos_approx(x):
     return r if x >= 0.0 else math.pi - r
 
 
+# Compile time: numba's own inlining (``inline="always"``) re-simplifies the caller's IR at every
+# inlined call, and the kernel took 60-76 s to compile per signature on a cold cache. The
+# scalar helpers of the ring runs and the rare central-pixel deposits are ordinary calls
+# (LLVM still inlines what pays): 35-43 s, bit for bit the same stacks and the same speed
+# (interleaved A/B, 30k saddles at Nside 1024, seven field/mask/weight cases: 0.93-1.08x).
+# The per-pixel deposits stay inlined: as calls they made the general path 3x slower.
 @njit(cache=True)
 def _slab_hull(m, alpha, rc, h, delta):
     """Hull [u0, u1] of the Δφ in [−δ, δ] where |m cos(Δφ − α) + R| <= h (empty: u0 > u1).
