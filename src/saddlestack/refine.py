@@ -405,7 +405,8 @@ def _cell_seeds(cells: Cells, derivs: Derivatives, pixsize: float, rows=None):
     safe = np.where(have, corners, 0)
     centre = (cells.vec[safe] * have[..., None]).sum(1)
     centre /= np.linalg.norm(centre, axis=1)[:, None]
-    out_t, out_p = list(hp.vec2ang(centre))[:1], list(hp.vec2ang(centre))[1:]
+    theta, phi = hp.vec2ang(centre)
+    out_t, out_p = [theta], [phi]
     nside = derivs.nside
     pix = _sorted_unique(corners[have])
     g, h = derivs.grad[:, pix], derivs.hessian[:, pix]
