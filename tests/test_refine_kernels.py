@@ -278,3 +278,21 @@ def test_poincare_hopf_cells_hold_the_known_critical_points(rotation):
     expected = np.zeros(cells.index.size, int)
     np.add.at(expected, rows, charge)
     np.testing.assert_array_equal(cells.index, expected)
+
+
+def test_dual_corners_are_built_once_per_nside_and_read_only():
+    """The dual cells depend on the grid alone, so an ensemble's skies of one Nside share one
+    build (1.3 s at Nside 1024). Shared arrays must be read-only: a consumer writing into them
+    would corrupt every later search. Another Nside replaces the cached one."""
+    from saddlestack.refine import _dual_corners
+
+    corners, south = _dual_corners(16)
+    again = _dual_corners(16)
+    assert again[0] is corners and again[1] is south
+    assert not corners.flags.writeable and not south.flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        corners[0, 0] = 1
+    other, _ = _dual_corners(8)
+    assert other.shape == (12 * 8**2 + 4 * 8 + 1, 4)
+    assert _dual_corners(16)[0] is not corners  # rebuilt (maxsize 1), with the same cells
+    np.testing.assert_array_equal(_dual_corners(16)[0], corners)

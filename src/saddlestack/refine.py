@@ -31,6 +31,7 @@ them into a :class:`~saddlestack.critical.CriticalPoints` catalogue.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from typing import NamedTuple
@@ -229,8 +230,13 @@ class Cells(NamedTuple):
     """(4 nside + 1,) the pixels whose south-vertex cells follow the npix north-vertex rows."""
 
 
+@functools.lru_cache(maxsize=1)
 def _dual_corners(nside: int, chunk: int = 1 << 20):
     """Corner pixels (RING) of the cells of pixel centres about each vertex of the pixel grid.
+
+    Kept for the last Nside (read-only arrays): the cells depend on the grid alone, and an
+    ensemble searches many skies of one Nside in a process (Nside 1024: 1.3 s a sky, for
+    400 MB that the search holds anyway at its peak).
 
     In a base face's own coordinates a pixel (x, y) has its north vertex at (x+1, y+1), so
     the north vertices of its pixels are all the face's vertices but those on its two
@@ -266,6 +272,8 @@ def _dual_corners(nside: int, chunk: int = 1 << 20):
     corners[seam[seam != 0]] = -1
     nb = base.neighbors(south, nthreads=n_threads())
     corners[npix:] = np.stack([south, nb[:, 6], nb[:, 7], nb[:, 0]], axis=1)
+    corners.setflags(write=False)
+    south.setflags(write=False)
     return corners, south
 
 
