@@ -196,8 +196,8 @@ def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
                                               (False, False, 1 << 20)])
 def test_sky_file_is_the_bytes_astropy_writes(tmp_path, mask, alm, block):
     """write_sky writes its tables itself, in big-endian blocks of rows (astropy's from_columns
-    copies and byte-swaps each column three times: 2.8-3.4 s for a sky of Nside 1024, ~1 s
-    this way). The file must be, byte for byte, the one astropy writes from the same columns:
+    copies each column twice and byte-swaps it again as it writes: 2.8-3.4 s for a sky of
+    Nside 1024, ~1 s this way). The file must be, byte for byte, the one astropy writes from the same columns:
     blocks that divide the rows and blocks that do not (3,072 sky rows, 861 alm rows)."""
     from saddlestack.io import _alm_table, _sky_table, _write_numeric_tables
 
