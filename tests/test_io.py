@@ -216,6 +216,9 @@ def test_sky_file_is_the_bytes_astropy_writes(tmp_path, mask, alm, block):
     assert (tmp_path / "sky.fits").read_bytes() == ref.read_bytes()
     with pytest.raises(TypeError, match="do not hold the dtypes"):  # a format that is not the array's
         _write_numeric_tables(tmp_path / "bad.fits", [(fits.Header(), [("X", "K", None, np.zeros(3))])])
+    with pytest.raises(ValueError, match="columns of different lengths"):  # rows would be misaligned
+        _write_numeric_tables(tmp_path / "bad.fits", [(fits.Header(), [("X", "D", None, np.zeros(3)),
+                                                                       ("Y", "D", None, np.zeros(4))])])
     assert not (tmp_path / "bad.fits").exists()
 
 
