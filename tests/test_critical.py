@@ -121,6 +121,11 @@ def test_default_refinement(sky, derivs, exact):
     # One-to-one with the exhaustive search for 99.8% of its points (measured 99.83%: the
     # rest are saddle-extremum pairs closer than ~0.3 pixel inside one cell).
     assert np.unique(j).size == len(fast) and len(fast) >= 0.998 * len(exact)
+    # ... and no root found twice: the default path merges as it adds roots, not at its end
+    from saddlestack import refine
+
+    radius = refine.MERGE_RADIUS * hp.nside2resol(sky.nside)
+    assert refine._merge(fast.theta, fast.phi, radius, fast.hessian.T).size == len(fast)
     # Same kinds; Hessians evaluated at the roots themselves by the same evaluator, so they
     # differ only by |dH/ds| times the two searches' position difference (< 2e-9 rad):
     # measured 8e-7 of max |lambda| at worst here, bound 1e-5.

@@ -771,6 +771,8 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
         seed_t, seed_p = _all_pixel_seeds(nside, pixsize)
         theta, phi, g, h, stats = newton(ev, seed_t, seed_p, max_step=0.3 * pixsize, max_travel=3 * pixsize,
                                          tol=tol, max_iter=30, dedupe_nside=fine)
+        keep = _merge(theta, phi, MERGE_RADIUS * pixsize, h)
+        theta, phi = theta[keep], phi[keep]
     else:
         seed_t, seed_p = _seeds(derivs, pixsize, claim=claim, soft_ratio=soft_ratio, soft_reach=soft_reach)
         clock("seeds")
@@ -883,8 +885,8 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
             clock(f"complete_{r}")
         stats["completion"] = completion
         stats["windings"] = {"nside": nside_low, "per_side": per_side, "sum": int(wind.sum())}
-    keep = _merge(theta, phi, MERGE_RADIUS * pixsize, h)
-    theta, phi = theta[keep], phi[keep]
+        # (no merge here: the first pass's roots were merged, and _add_roots keeps them merged;
+        # a merge of the final roots found nothing to merge and cost 0.35-0.4 s at Nside 1024)
     stats["seconds"] = clock.times
     log.info("refined: %d seeds -> %d exact roots (%d iterations)", stats["seeds"], theta.size, stats["iterations"])
     # Value, gradient and Hessian evaluated at the returned positions themselves.
