@@ -257,6 +257,53 @@ def test_cell_indices_with_small_triangle_areas_are_the_geodesic_ones(nside, lma
     assert int(exact.sum(dtype=np.int64)) == 2
 
 
+def test_atan2_approx_is_within_its_bound_and_keeps_atan2s_branch():
+    # The cells' turns (cell_indices): |error| <= ATAN2_ERR against math.atan2 over 12 decades
+    # of |x|, |y| and around the unit circle, and the same value at the axes and the signed
+    # zeros (the branch at ±π decides which of two cells gets a turn of π).
+    import math
+
+    from numba import njit
+
+    from saddlestack._refine_kernels import ATAN2_ERR, _atan2_approx
+
+    f = njit(lambda y, x: _atan2_approx(y, x))
+    rng = np.random.default_rng(0)
+    n = 100_000
+    ys = rng.normal(size=n) * 10.0 ** rng.uniform(-6, 6, n)
+    xs = rng.normal(size=n) * 10.0 ** rng.uniform(-6, 6, n)
+    a = np.linspace(-np.pi, np.pi, 20001)
+    ys, xs = np.concatenate([ys, np.sin(a)]), np.concatenate([xs, np.cos(a)])
+    err = max(abs(f(y, x) - math.atan2(y, x)) for y, x in zip(ys, xs))
+    assert err <= ATAN2_ERR
+    for y in (0.0, -0.0, 1.0, -1.0, 1e-300, -1e-300):
+        for x in (0.0, -0.0, 1.0, -1.0):
+            exact = math.atan2(y, x)
+            assert abs(f(y, x) - exact) <= ATAN2_ERR and math.copysign(1.0, f(y, x)) == math.copysign(1.0, exact)
+            if y == 0.0 or x == 0.0:
+                assert f(y, x) == exact
+
+
+@pytest.mark.parametrize("nside, lmax", [(8, 23), (64, 190), (256, 700)])
+def test_cell_indices_with_approximate_turns_are_the_exact_ones(nside, lmax):
+    # Every index is an integer rounded from a sum within 2e-6 rad of 2π times it: the
+    # polynomial atan2 must give the same integers as math.atan2, cell for cell, down to
+    # 1.4 pixels per wavelength.
+    from saddlestack._refine_kernels import cell_indices, ring_tangent_gradients
+
+    d = derivatives(_random_alm(np.random.default_rng(nside + 1), lmax), nside)
+    cells = refine.poincare_hopf(d)
+    theta, phi = hp.pix2ang(nside, np.arange(12 * nside * nside))
+    info = {"theta": np.unique(theta), "nphi": np.unique(theta, return_counts=True)[1]}
+    start = np.concatenate([[0], np.cumsum(info["nphi"])[:-1]])
+    vec, gvec = np.empty((2, theta.size, 3))
+    ring_tangent_gradients(info["theta"], phi[start], info["nphi"], start, np.ascontiguousarray(d.grad), vec, gvec)
+    exact = np.empty(cells.corners.shape[0], np.int8)
+    cell_indices(cells.corners, vec, gvec, exact, False, True)
+    np.testing.assert_array_equal(cells.index, exact)
+    assert np.count_nonzero(exact) > 0
+
+
 def _random_alm(rng, lmax):
     alm = (rng.normal(size=hp.Alm.getsize(lmax)) + 1j * rng.normal(size=hp.Alm.getsize(lmax))) / np.sqrt(2)
     alm[:lmax + 1] = alm[:lmax + 1].real * np.sqrt(2)

@@ -150,10 +150,44 @@ def classify_seeds(g, h, claim, soft_ratio, soft_reach, kind, a, b, c, d):
 
 
 # -- Poincaré–Hopf cells -----------------------------------------------------------------------
+#: Bound on |:func:`_atan2_approx` − atan2| (radians; 2.5e-7 measured), for the turns of the
+#: Poincaré–Hopf cells (:func:`cell_indices`).
+ATAN2_ERR = 5e-7
+
+#: atan(a) ≈ a Σ_k c_k a^{2k} on [0, 1], highest power first: a near-minimax fit (Lawson's
+#: reweighted least squares, 7 terms), within 2.5e-7 rad of arctan on 2·10⁵ points of [0, 1].
+_ATAN_COEF = (0.006811788887756312, -0.0336042145096814, 0.07962367821059893, -0.13233343542092985,
+              0.19807816452819532, -0.3331736826067906, 0.9999961116920002)
+
+
 @njit(cache=True, inline="always")
-def _turn(vec, gvec, i, j):
+def _atan2_approx(y, x):
+    """atan2(y, x) to :data:`ATAN2_ERR`, with atan2's sign and branch: (−π, π], and the sign of
+    y, −0.0 included (so ±π falls where atan2 puts it). atan on [0, 1] by the odd polynomial
+    :data:`_ATAN_COEF`, then the octant's reflections."""
+    ay = abs(y)
+    ax = abs(x)
+    hi = max(ax, ay)
+    if hi == 0.0:
+        return math.copysign(math.pi if math.copysign(1.0, x) < 0.0 else 0.0, y)
+    a = min(ax, ay) / hi
+    s = a * a
+    p = 0.0
+    for c in _ATAN_COEF:
+        p = p * s + c
+    r = a * p
+    if ay > ax:
+        r = 0.5 * math.pi - r
+    if math.copysign(1.0, x) < 0.0:
+        r = math.pi - r
+    return math.copysign(r, y)
+
+
+@njit(cache=True, inline="always")
+def _turn(vec, gvec, i, j, approx=False):
     """Angle, in (−π, π], from the parallel transport of the tangent vector gvec[i] along the
-    great circle from vec[i] to vec[j], to gvec[j] (positive anticlockwise about vec[j])."""
+    great circle from vec[i] to vec[j], to gvec[j] (positive anticlockwise about vec[j]);
+    ``approx``: by :func:`_atan2_approx`."""
     ax = vec[i, 1] * vec[j, 2] - vec[i, 2] * vec[j, 1]
     ay = vec[i, 2] * vec[j, 0] - vec[i, 0] * vec[j, 2]
     az = vec[i, 0] * vec[j, 1] - vec[i, 1] * vec[j, 0]
@@ -172,7 +206,9 @@ def _turn(vec, gvec, i, j):
     cx = vy * uz - vz * uy
     cy = vz * ux - vx * uz
     cz = vx * uy - vy * ux
-    return math.atan2(vec[j, 0] * cx + vec[j, 1] * cy + vec[j, 2] * cz, vx * ux + vy * uy + vz * uz)
+    sy = vec[j, 0] * cx + vec[j, 1] * cy + vec[j, 2] * cz
+    sx = vx * ux + vy * uy + vz * uz
+    return _atan2_approx(sy, sx) if approx else math.atan2(sy, sx)
 
 
 @njit(cache=True, inline="always")
@@ -212,7 +248,7 @@ def _present(corners, c):
 
 
 @njit(cache=True, parallel=True)
-def cell_indices(corners, vec, gvec, index, exact_area):
+def cell_indices(corners, vec, gvec, index, exact_area, exact_turns=False):
     """Poincaré–Hopf index of ∇f around each cell of pixel centres.
 
     ``corners`` (n, 4): the pixel indices of each cell in cyclic order, −1 for a missing
@@ -228,8 +264,15 @@ def cell_indices(corners, vec, gvec, index, exact_area):
     near π. ``exact_area`` False (cells far smaller: Nside >= 8) takes the sign and size from
     the triple products (the small-triangle limit, area ≈ triple / 2, whose sign is exact);
     True, the geodesic areas (:func:`_triangle_area`).
+
+    For the same reason the turns need not be exact: they come from :func:`_atan2_approx`
+    (within :data:`ATAN2_ERR`; ``exact_turns`` True: ``math.atan2``), which moves the at most
+    four turns' sum by < 2e-6 rad from 2π times the index, and keeps each edge's two turns
+    exactly opposite. 27% off this kernel (1.24 → 0.91 s at Nside 1024, 2 threads), with
+    every index of that sky the same.
     """
     two_pi = 2.0 * math.pi
+    approx = not exact_turns
     for c in prange(corners.shape[0]):
         loop = _present(corners, c)
         k = _count(corners, c)
@@ -237,9 +280,9 @@ def cell_indices(corners, vec, gvec, index, exact_area):
         for m in range(k):
             i, j = loop[m], loop[(m + 1) % k]
             if i < j:
-                total += _turn(vec, gvec, i, j)
+                total += _turn(vec, gvec, i, j, approx)
             else:
-                total -= _turn(vec, gvec, j, i)
+                total -= _turn(vec, gvec, j, i, approx)
         area = 0.0
         for m in range(1, k - 1):
             if exact_area:
