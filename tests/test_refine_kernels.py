@@ -304,6 +304,25 @@ def test_cell_indices_with_approximate_turns_are_the_exact_ones(nside, lmax):
     assert np.count_nonzero(exact) > 0
 
 
+@pytest.mark.parametrize("nside", [1, 4, 64])
+def test_cell_centroids_are_the_numpy_ones_bit_for_bit(nside):
+    # The cell seeds' centroids (refine._cell_seeds): the kernel must add the corners in
+    # NumPy's order, so the seeds, and with them the catalogue, stay the same bits. Every cell,
+    # the three-corner ones included (the 8 vertices where base pixels meet in threes).
+    from saddlestack._refine_kernels import cell_centroids
+
+    cells = refine.poincare_hopf(derivatives(_random_alm(np.random.default_rng(1), 2 * nside), nside))
+    rows = np.flatnonzero((cells.corners >= 0).any(1))  # (rows of a dropped vertex have none)
+    corners = cells.corners[rows]
+    have = corners >= 0
+    assert (~have).any()
+    ref = (cells.vec[np.where(have, corners, 0)] * have[..., None]).sum(1)
+    ref /= np.linalg.norm(ref, axis=1)[:, None]
+    out = np.empty((rows.size, 3))
+    cell_centroids(cells.corners, rows, cells.vec, out)
+    np.testing.assert_array_equal(out, ref)
+
+
 def _random_alm(rng, lmax):
     alm = (rng.normal(size=hp.Alm.getsize(lmax)) + 1j * rng.normal(size=hp.Alm.getsize(lmax))) / np.sqrt(2)
     alm[:lmax + 1] = alm[:lmax + 1].real * np.sqrt(2)

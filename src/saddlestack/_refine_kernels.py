@@ -293,6 +293,31 @@ def cell_indices(corners, vec, gvec, index, exact_area, exact_turns=False):
         index[c] = -w if area < 0.0 else w
 
 
+@njit(cache=True, parallel=True)
+def cell_centroids(corners, rows, vec, out):
+    """Unit vector of the centroid of each cell ``rows`` (the mean of its corners' unit vectors,
+    normalised; each row must have a corner) into ``out`` (n, 3): the sums in NumPy's order, so the same bits as
+    ``(vec[corners[rows]] * have).sum(1)`` divided by its ``np.linalg.norm`` (0.3 s of NumPy
+    gathers at Nside 1024)."""
+    for k in prange(rows.size):
+        c = rows[k]
+        x = y = z = 0.0
+        for m in range(corners.shape[1]):
+            i = corners[c, m]
+            if i >= 0:
+                x += vec[i, 0]
+                y += vec[i, 1]
+                z += vec[i, 2]
+            else:  # as the NumPy form did (0 times row 0): the same signed zeros
+                x += 0.0 * vec[0, 0]
+                y += 0.0 * vec[0, 1]
+                z += 0.0 * vec[0, 2]
+        norm = math.sqrt(x * x + y * y + z * z)
+        out[k, 0] = x / norm
+        out[k, 1] = y / norm
+        out[k, 2] = z / norm
+
+
 @njit(cache=True, inline="always")
 def _tangent_vector(st, ct, sp, cp, gt, gp):
     """g_θ e_θ + g_φ e_φ as a 3-d vector at the point of sin θ, cos θ, sin φ, cos φ."""

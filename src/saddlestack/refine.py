@@ -39,9 +39,9 @@ from typing import NamedTuple
 import healpy as hp
 import numpy as np
 
-from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_indices, classify_seeds, locate_in_cells, loop_turns,
-                              move_points, newton_update, pair_turns, polygon_areas, ring_tangent_gradients,
-                              tangent_vectors, vec_angles)
+from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_centroids, cell_indices, classify_seeds, locate_in_cells,
+                              loop_turns, move_points, newton_update, pair_turns, polygon_areas,
+                              ring_tangent_gradients, tangent_vectors, vec_angles)
 from .hessian import Derivatives, PointEvaluator
 from .threads import n_threads, with_numba_threads
 
@@ -407,12 +407,11 @@ def _seeds(derivs: Derivatives, pixsize: float, *, claim: float, soft_ratio: flo
 def _cell_seeds(cells: Cells, derivs: Derivatives, pixsize: float, rows=None):
     """Seeds in the cells of non-zero index (or in ``rows``): each cell's centroid, and the
     one-step Newton estimate from each corner pixel that lands within a pixel of it."""
-    rows = np.flatnonzero(cells.index) if rows is None else np.asarray(rows)
+    rows = np.flatnonzero(cells.index) if rows is None else np.asarray(rows, np.int64)
     corners = cells.corners[rows]
     have = corners >= 0
-    safe = np.where(have, corners, 0)
-    centre = (cells.vec[safe] * have[..., None]).sum(1)
-    centre /= np.linalg.norm(centre, axis=1)[:, None]
+    centre = np.empty((rows.size, 3))
+    cell_centroids(cells.corners, rows, cells.vec, centre)
     theta, phi = hp.vec2ang(centre)
     out_t, out_p = [theta], [phi]
     nside = derivs.nside
