@@ -296,9 +296,9 @@ def cell_indices(corners, vec, gvec, index, exact_area, exact_turns=False):
 @njit(cache=True, parallel=True)
 def cell_centroids(corners, rows, vec, out):
     """Unit vector of the centroid of each cell ``rows`` (the mean of its corners' unit vectors,
-    normalised; each row must have a corner) into ``out`` (n, 3): the sums in NumPy's order, so the same bits as
-    ``(vec[corners[rows]] * have).sum(1)`` divided by its ``np.linalg.norm`` (0.3 s of NumPy
-    gathers at Nside 1024)."""
+    normalised; each row must have a corner) into ``out`` (n, 3). The sums run in NumPy's
+    order, so the bits are those of ``(vec[corners[rows]] * have).sum(1)`` divided by its
+    ``np.linalg.norm`` (which took 0.3 s of gathers at Nside 1024)."""
     for k in prange(rows.size):
         c = rows[k]
         x = y = z = 0.0
