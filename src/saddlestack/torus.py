@@ -172,7 +172,7 @@ class TorusEvaluator:
             full = fft.irfft(a, n=n, axis=0, workers=nt)
             del a
             # rows k % n and (−k) % n of the doubled circle, k = −band..half + band: as slices
-            # (the same copies as indexing by those arrays, 0.3 s faster at ℓ_max 3000)
+            # (the same copies as indexing by those arrays, 0.2-0.3 s faster at ℓ_max 3000)
             grid[:band, lo:hi] = full[n - band:]
             grid[band:, lo:hi] = full[:half + band + 1]
             grid[:band + 1, lo + half:hi + half] = full[band::-1]
