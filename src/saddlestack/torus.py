@@ -172,11 +172,17 @@ class TorusEvaluator:
             full = fft.irfft(a, n=n, axis=0, workers=nt)
             del a
             # rows k % n and (−k) % n of the doubled circle, k = −band..half + band: as slices
-            # (the same copies as indexing by those arrays, 0.2-0.3 s faster at ℓ_max 3000)
-            grid[:band, lo:hi] = full[n - band:]
-            grid[band:, lo:hi] = full[:half + band + 1]
-            grid[:band + 1, lo + half:hi + half] = full[band::-1]
-            grid[band + 1:, lo + half:hi + half] = full[n - 1:n - half - band - 1:-1]
+            # (the same copies as indexing by those arrays, 0.2-0.3 s faster at ℓ_max 3000),
+            # which hold while half + band < n, i.e. but for a circle of fewer than w + 6 points
+            if half + band < n:
+                grid[:band, lo:hi] = full[n - band:]
+                grid[band:, lo:hi] = full[:half + band + 1]
+                grid[:band + 1, lo + half:hi + half] = full[band::-1]
+                grid[band + 1:, lo + half:hi + half] = full[n - 1:n - half - band - 1:-1]
+            else:
+                k = np.arange(-band, half + band + 1)
+                grid[:, lo:hi] = full[k % n]
+                grid[:, lo + half:hi + half] = full[(-k) % n]
             del full
         self._grid = grid
 
