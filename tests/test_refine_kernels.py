@@ -238,17 +238,13 @@ def test_cell_indices_with_small_triangle_areas_are_the_geodesic_ones(nside, lma
     # and its size against π enter the rounding. Every cell's index must be the one from the
     # exact geodesic areas, exactly (integers); Nside 1-4 check that the approximation would
     # hold even where the pipeline keeps the exact areas (cells of up to ~1 sr).
-    from saddlestack._refine_kernels import cell_indices, ring_tangent_gradients
+    from saddlestack._refine_kernels import cell_indices
 
     d = derivatives(_random_alm(np.random.default_rng(nside), lmax), nside)
     cells = refine.poincare_hopf(d)
-    theta, phi = hp.pix2ang(nside, np.arange(12 * nside * nside))
-    info = {"theta": np.unique(theta), "nphi": np.unique(theta, return_counts=True)[1]}
-    start = np.concatenate([[0], np.cumsum(info["nphi"])[:-1]])
-    vec, gvec = np.empty((2, theta.size, 3))
-    ring_tangent_gradients(info["theta"], phi[start], info["nphi"], start, np.ascontiguousarray(d.grad), vec, gvec)
+    vec, gvec = _pixel_vectors(d)
     # the pixel centres are healpy's to rounding (sin, cos of θ and φ: a few ulp, 1.8e-15 seen)
-    np.testing.assert_allclose(vec, np.array(hp.pix2vec(nside, np.arange(theta.size))).T, rtol=0, atol=4e-15)
+    np.testing.assert_allclose(vec, np.array(hp.pix2vec(nside, np.arange(vec.shape[0]))).T, rtol=0, atol=4e-15)
     exact, small = (np.empty(cells.corners.shape[0], np.int8) for _ in range(2))
     cell_indices(cells.corners, vec, gvec, exact, True)
     cell_indices(cells.corners, vec, gvec, small, False)
@@ -289,15 +285,11 @@ def test_cell_indices_with_approximate_turns_are_the_exact_ones(nside, lmax):
     # Every index is an integer rounded from a sum within 2e-6 rad of 2π times it: the
     # polynomial atan2 must give the same integers as math.atan2, cell for cell, down to
     # 1.4 pixels per wavelength.
-    from saddlestack._refine_kernels import cell_indices, ring_tangent_gradients
+    from saddlestack._refine_kernels import cell_indices
 
     d = derivatives(_random_alm(np.random.default_rng(nside + 1), lmax), nside)
     cells = refine.poincare_hopf(d)
-    theta, phi = hp.pix2ang(nside, np.arange(12 * nside * nside))
-    info = {"theta": np.unique(theta), "nphi": np.unique(theta, return_counts=True)[1]}
-    start = np.concatenate([[0], np.cumsum(info["nphi"])[:-1]])
-    vec, gvec = np.empty((2, theta.size, 3))
-    ring_tangent_gradients(info["theta"], phi[start], info["nphi"], start, np.ascontiguousarray(d.grad), vec, gvec)
+    vec, gvec = _pixel_vectors(d)
     exact = np.empty(cells.corners.shape[0], np.int8)
     cell_indices(cells.corners, vec, gvec, exact, False, True)
     np.testing.assert_array_equal(cells.index, exact)
@@ -321,6 +313,19 @@ def test_cell_centroids_are_the_numpy_ones_bit_for_bit(nside):
     out = np.empty((rows.size, 3))
     cell_centroids(cells.corners, rows, cells.vec, out)
     np.testing.assert_array_equal(out, ref)
+
+
+def _pixel_vectors(d):
+    """Pixel centres and gradients as 3-d vectors (ring_tangent_gradients), from healpy's
+    ring layout: the vectors cell_indices takes."""
+    from saddlestack._refine_kernels import ring_tangent_gradients
+
+    theta, phi = hp.pix2ang(d.nside, np.arange(12 * d.nside * d.nside))
+    info = {"theta": np.unique(theta), "nphi": np.unique(theta, return_counts=True)[1]}
+    start = np.concatenate([[0], np.cumsum(info["nphi"])[:-1]])
+    vec, gvec = np.empty((2, theta.size, 3))
+    ring_tangent_gradients(info["theta"], phi[start], info["nphi"], start, np.ascontiguousarray(d.grad), vec, gvec)
+    return vec, gvec
 
 
 def _random_alm(rng, lmax):
