@@ -256,7 +256,8 @@ def test_cell_indices_with_small_triangle_areas_are_the_geodesic_ones(nside, lma
 def test_atan2_approx_is_within_its_bound_and_keeps_atan2s_branch():
     # The cells' turns (cell_indices): |error| <= ATAN2_ERR against math.atan2 over 12 decades
     # of |x|, |y| and around the unit circle, and the same value at the axes and the signed
-    # zeros (the branch at ±π decides which of two cells gets a turn of π).
+    # zeros (the branch at ±π decides which of two cells gets a turn of π). ATAN2_ERR is twice
+    # the polynomial's measured 2.5e-7: the indices only need the turns within ~π/4 each.
     import math
 
     from numba import njit

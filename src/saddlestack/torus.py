@@ -140,7 +140,9 @@ class TorusEvaluator:
         # never spans the circle at tiny ℓ_max)
         m = max(2 * lmax + 2, 2 * w)
         ntheta = m // 2 + 1
-        n = _even_fast_len(int(math.ceil(sigma * m)))
+        # (and at least w + 6 points, so that the rows kept below, half the circle and a band
+        # of w/2 + 2 either side, are distinct rows of it: only a tiny ℓ_max with σ < 1 needs more)
+        n = _even_fast_len(max(int(math.ceil(sigma * m)), w + 6))
         self.n = n
         self.h = 2.0 * math.pi / n
         band = w // 2 + 2
@@ -171,18 +173,13 @@ class TorusEvaluator:
             a *= (inv_ft * (n / m))[:, None]
             full = fft.irfft(a, n=n, axis=0, workers=nt)
             del a
-            # rows k % n and (−k) % n of the doubled circle, k = −band..half + band: as slices
-            # (the same copies as indexing by those arrays, 0.2-0.3 s faster at ℓ_max 3000),
-            # which hold while half + band < n, i.e. but for a circle of fewer than w + 6 points
-            if half + band < n:
-                grid[:band, lo:hi] = full[n - band:]
-                grid[band:, lo:hi] = full[:half + band + 1]
-                grid[:band + 1, lo + half:hi + half] = full[band::-1]
-                grid[band + 1:, lo + half:hi + half] = full[n - 1:n - half - band - 1:-1]
-            else:
-                k = np.arange(-band, half + band + 1)
-                grid[:, lo:hi] = full[k % n]
-                grid[:, lo + half:hi + half] = full[(-k) % n]
+            # rows k % n and (−k) % n of the doubled circle, k = −band..half + band, as slices
+            # (half + band < n; the same copies as indexing by those arrays, 0.2-0.3 s faster at
+            # ℓ_max 3000)
+            grid[:band, lo:hi] = full[n - band:]
+            grid[band:, lo:hi] = full[:half + band + 1]
+            grid[:band + 1, lo + half:hi + half] = full[band::-1]
+            grid[band + 1:, lo + half:hi + half] = full[n - 1:n - half - band - 1:-1]
             del full
         self._grid = grid
 
