@@ -191,21 +191,29 @@ def _geodesic_phase(cd, sd, xx, yy, geom):
     return (aa * aa - bb * bb) * inv, 2.0 * aa * bb * inv, inv
 
 
-@njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
+@njit(cache=True, fastmath=_FASTMATH, error_model="numpy", inline="always")
 def _project(tc, ts, t0, k0, n, geom, grid, rcoef, bidx):
     """Branch-free (SIMD) pass over ``n`` pixels of one ring (table rows t0.., outputs k0..): bin codes.
 
     The passes index views by the loop counter alone: numba wraps negative indices, so an
     index such as ``t0 + k`` (signed, of unknown sign) costs a test and a select per access
     and turns LLVM's vector loads and stores into single-element moves (the views made the
-    stacks 16-23% faster, bit for bit; interleaved A/B, 40k saddles at Nside 1024)."""
+    stacks 16-23% faster, bit for bit; interleaved A/B, 40k saddles at Nside 1024).
+
+    The three passes are inlined into :func:`pixel_stack`: as ordinary calls, each cost
+    ~60 ns for its arguments, once per ring run, and a 4° patch at Nside 1024 has ~130 runs
+    of ~40 pixels. Inlined, the stacks are 4-6% faster on 2 threads (5 fields, Q_r, U_r alone
+    and T alone; the same sums bit for bit; 40k random points, interleaved), for 6 s more of
+    compilation on a cold cache (25 -> 31 s). (Projecting a block of runs per call instead,
+    the accumulation after it, was slower: the accumulation's stores no longer overlap the
+    next run's projection.)"""
     tcs, tss, bs = tc[t0:t0 + n], ts[t0:t0 + n], bidx[k0:k0 + n]
     for k in range(n):
         _, _, xx, yy = _frame(tcs, tss, k, geom)
         bs[k] = _bin(xx, yy, grid, rcoef)
 
 
-@njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
+@njit(cache=True, fastmath=_FASTMATH, error_model="numpy", inline="always")
 def _project_stokes(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, sign, w0, w1, w2, w3):
     """:func:`_project` plus the rotated Stokes parameters, in one pass (polarised stacks).
 
@@ -231,7 +239,7 @@ def _project_stokes(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, 
         v2[k], v3[k] = _radial_rotation(q, u, c2g, s2g, sign)
 
 
-@njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
+@njit(cache=True, fastmath=_FASTMATH, error_model="numpy", inline="always")
 def _project_radial(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, sign, w2, w3):
     """:func:`_project_stokes` for the radial Stokes parameters alone (w2, w3): the patch-frame
     rotation e^{−2iβ} that Q and U need is skipped (the Q_r, U_r fast path)."""
@@ -275,7 +283,8 @@ def _acos_approx(x):
 # scalar helpers of the ring runs and the rare central-pixel deposits are ordinary calls
 # (LLVM still inlines what pays): 35-43 s, bit for bit the same stacks and the same speed
 # (interleaved A/B, 30k saddles at Nside 1024, seven field/mask/weight cases: 0.93-1.08x).
-# The per-pixel deposits stay inlined: as calls they made the general path 3x slower.
+# The per-pixel deposits stay inlined: as calls they made the general path 3x slower; so do
+# the projection passes, once per ring run (see :func:`_project`).
 @njit(cache=True)
 def _slab_hull(m, alpha, rc, h, delta):
     """Hull [u0, u1] of the Δφ in [−δ, δ] where |m cos(Δφ − α) + R| <= h (empty: u0 > u1).
