@@ -204,9 +204,9 @@ def _project(tc, ts, t0, k0, n, geom, grid, rcoef, bidx):
     ~60 ns for its arguments, once per ring run, and a 4° patch at Nside 1024 has ~130 runs
     of ~40 pixels. Inlined, the stacks are 4-6% faster on 2 threads (5 fields, Q_r, U_r alone
     and T alone; the same sums bit for bit; 40k random points, interleaved), for 6 s more of
-    compilation on a cold cache (25 -> 31 s). (Projecting a block of runs per call instead,
-    the accumulation after it, was slower: the accumulation's stores no longer overlap the
-    next run's projection.)"""
+    compilation on a cold cache (25 -> 31 s for the one signature, in one period). (Projecting
+    a block of runs per call instead, the accumulation after it, was slower: the
+    accumulation's stores no longer overlap the next run's projection.)"""
     tcs, tss, bs = tc[t0:t0 + n], ts[t0:t0 + n], bidx[k0:k0 + n]
     for k in range(n):
         _, _, xx, yy = _frame(tcs, tss, k, geom)
@@ -283,8 +283,8 @@ def _acos_approx(x):
 # scalar helpers of the ring runs and the rare central-pixel deposits are ordinary calls
 # (LLVM still inlines what pays): 35-43 s, bit for bit the same stacks and the same speed
 # (interleaved A/B, 30k saddles at Nside 1024, seven field/mask/weight cases: 0.93-1.08x).
-# The per-pixel deposits stay inlined: as calls they made the general path 3x slower; so do
-# the projection passes, once per ring run (see :func:`_project`).
+# The per-pixel deposits stay inlined: as calls they made the general path 3x slower. The
+# projection passes, called once per ring run, are inlined too (see :func:`_project`).
 @njit(cache=True)
 def _slab_hull(m, alpha, rc, h, delta):
     """Hull [u0, u1] of the Δφ in [−δ, δ] where |m cos(Δφ − α) + R| <= h (empty: u0 > u1).
