@@ -368,3 +368,20 @@ def test_dual_corners_are_built_once_per_nside_and_read_only():
     assert other.shape == (12 * 8**2 + 4 * 8 + 1, 4)
     assert _dual_corners(16)[0] is not corners  # rebuilt (maxsize 1), with the same cells
     np.testing.assert_array_equal(_dual_corners(16)[0], corners)
+
+
+@pytest.mark.parametrize("n, span", [(0, 10), (1, 10), (7, 3), (5000, 100), (200_000, 2**44)])
+def test_first_occurrences_are_the_ones_np_unique_indexes(n, span):
+    """Newton's dedupe keeps the first point of each (fine pixel, sign) key: the hash-table
+    kernel must mark exactly the elements ``np.unique(return_index=True)`` picks, the first
+    of each key in index order, with many repeats (span << n) and with few (keys up to 2⁴⁵,
+    the range of the Nside-2²⁰ keys)."""
+    from saddlestack._refine_kernels import first_occurrences
+
+    rng = np.random.default_rng(n)
+    keys = rng.integers(0, span, n).astype(np.int64) * 2 + rng.integers(0, 2, n)
+    out = np.empty(n, bool)
+    first_occurrences(keys, out)
+    ref = np.zeros(n, bool)
+    ref[np.unique(keys, return_index=True)[1]] = True
+    assert np.array_equal(out, ref)

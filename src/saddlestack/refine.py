@@ -39,8 +39,8 @@ from typing import NamedTuple
 import healpy as hp
 import numpy as np
 
-from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_centroids, cell_indices, classify_seeds, locate_in_cells,
-                              loop_turns, move_points, newton_update, pair_turns, polygon_areas,
+from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_centroids, cell_indices, classify_seeds, first_occurrences,
+                              locate_in_cells, loop_turns, move_points, newton_update, pair_turns, polygon_areas,
                               ring_tangent_gradients, tangent_vectors, vec_angles)
 from .hessian import Derivatives, PointEvaluator
 from .threads import n_threads, with_numba_threads
@@ -200,10 +200,9 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
             grid = dedupe_nside if np.ndim(dedupe_nside) == 0 else dedupe_nside[min(iterations, len(dedupe_nside)) - 1]
             fine = _ang2pix(int(grid), theta[still], phi[still])
             fine = 2 * fine + positive[still]
-            _, first = np.unique(fine, return_index=True)
-            dup = np.ones(still.size, bool)
-            dup[first] = False
-            active[still[dup]] = False
+            first = np.empty(still.size, bool)
+            first_occurrences(fine, first)
+            active[still[~first]] = False
     lag = (np.linalg.norm(hp.ang2vec(theta[converged], phi[converged]) - hess_at[converged], axis=1)
            if full_iters is not None else np.zeros(0))
     stats = {"iterations": iterations, "seeds": n, "lost": int(lost.sum()),
