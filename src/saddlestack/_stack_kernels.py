@@ -202,7 +202,7 @@ def _project(tc, ts, t0, k0, n, geom, grid, rcoef, bidx):
 
     The three passes are inlined into :func:`pixel_stack`: as ordinary calls, each cost
     ~60 ns for its arguments, once per ring run, and a 4° patch at Nside 1024 has ~130 runs
-    of ~40 pixels. Inlined, the stacks are 4-6% faster on 2 threads (5 fields, Q_r, U_r alone
+    of ~40 pixels. Inlined, the stacks are 2-7% faster on 2 threads (5 fields, Q_r, U_r alone
     and T alone; the same sums bit for bit; 40k random points, interleaved), for 6 s more of
     compilation on a cold cache (25 -> 31 s for the one signature, in one period). (Projecting
     a block of runs per call instead, the accumulation after it, was slower: the
