@@ -1,10 +1,11 @@
 """Numba kernels of the Newton refinement (:mod:`saddlestack.refine`); see only clean arrays.
 
-Each is one pass without temporaries over ~10⁶ points (seeds, Newton steps) or ~10⁷
-pixels (seed classification). The Hessian eigenvalues are
-:func:`saddlestack.hessian.hessian_eigenvalues` itself, compiled here. Tested against
-independent references in ``tests/test_refine_kernels.py``: spherical-trigonometry
-destinations, LAPACK solves and eigenvectors, and a field with known critical points.
+Each is one pass over ~10⁶ points (seeds, Newton steps) or ~10⁷ pixels (seed
+classification), without temporaries but the hash table of :func:`first_occurrences`. The
+Hessian eigenvalues are :func:`saddlestack.hessian.hessian_eigenvalues` itself, compiled here.
+Tested against independent references in ``tests/test_refine_kernels.py``:
+spherical-trigonometry destinations, LAPACK solves and eigenvectors, ``np.unique``, and a
+field with known critical points.
 """
 from __future__ import annotations
 
