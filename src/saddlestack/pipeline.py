@@ -582,7 +582,7 @@ def _theory(config: RunConfig, sky: Sky, rms: dict, spec, stacks: dict, regions:
             r, q0 = fb.radial_profile(st["Q"], st.x, st.y, 20)
             _, q0_model = fb.radial_profile(model["Q"], st.x, st.y, 20)
             jobs.submit("plot_profiles", r, {"stack": q0, "theory": q0_model}, out / "profile-saddle-Q-m0.png",
-                        ylabel="Q, m = 0 [µK]", title=f"Q m = 0 profile, {st.n_points} saddles")
+                        ylabel="Q, m = 0 [µK]", title=f"Q m = 0 profile, {st.n_points:,} saddles")
             results[kind]["Q_m0_profile"] = {"r_deg": np.degrees(r).tolist(), "stack_uK": q0.tolist(),
                                              "theory_uK": q0_model.tolist()}
         spectra = {}  # paper Figure 3: <|P_nm|^2>_n against m
@@ -760,7 +760,7 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
                      "min": "minima, ν < 0 (un-oriented)", "max-neighbour": "hot spots (neighbour method), ν > 0",
                      "min-neighbour": "cold spots (neighbour method), ν < 0"}[kind]
             jobs.submit("plot_stack", st, out / f"stack-{kind}.png",
-                        title=f"{config.field} {label}: {st.n_points} points")
+                        title=f"{config.field} {label}: {st.n_points:,} points")
 
     simulated = None
     if config.covariance_sims:
