@@ -201,12 +201,13 @@ def _project(tc, ts, t0, k0, n, geom, grid, rcoef, bidx):
     stacks 16-23% faster, bit for bit; interleaved A/B, 40k saddles at Nside 1024).
 
     The three passes are inlined into :func:`pixel_stack`: as ordinary calls, each cost
-    ~60 ns for its arguments, once per ring run, and a 4° patch at Nside 1024 has ~130 runs
-    of ~40 pixels. Inlined, the stacks are 2-7% faster on 2 threads (5 fields, Q_r, U_r alone
-    and T alone; the same sums bit for bit; 40k random points, interleaved), for 6 s more of
-    compilation on a cold cache (25 -> 31 s for the one signature, in one period). (Projecting
-    a block of runs per call instead, the accumulation after it, was slower: the
-    accumulation's stores no longer overlap the next run's projection.)"""
+    ~60 ns (an empty pass, called against inlined), once per ring run, and a 4° patch at
+    Nside 1024 has ~130 runs of ~40 pixels. Inlined, the stacks are 2-7% faster on 2 threads
+    (5 fields, Q_r, U_r alone and T alone; the same sums bit for bit; 40k random points,
+    interleaved), for 6 s more on a cold cache (25 -> 31 s to compile the one signature and
+    run once, in a harness). (Projecting a block of runs per call instead, the accumulation
+    after it, was slower: the accumulation lost 1 ns a pixel, presumably because its stores
+    no longer overlap the next run's projection.)"""
     tcs, tss, bs = tc[t0:t0 + n], ts[t0:t0 + n], bidx[k0:k0 + n]
     for k in range(n):
         _, _, xx, yy = _frame(tcs, tss, k, geom)
