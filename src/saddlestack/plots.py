@@ -145,7 +145,7 @@ def _panel(ax, image, x, y, title, vmax=None, *, colorbar=True, unit="µK", xlab
     vmax = vmax if vmax is not None else _vmax(image)
     im = ax.imshow(image, origin="lower", extent=_extent(x, y), cmap=CMAP, vmin=-vmax, vmax=vmax,
                    interpolation="nearest")
-    ax.set_title(title, fontsize=10)
+    ax.set_title(title, fontsize=10, y=1.0)
     if xlabel:
         ax.set_xlabel("x [deg]")
     else:
