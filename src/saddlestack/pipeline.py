@@ -307,15 +307,17 @@ class RunConfig:
 
 def sky_summary(sky: Sky) -> dict:
     """Plain-number description of a sky: resolution, beam, rms of T, Q, U in µK, provenance."""
-    usable = np.ones(sky.npix, bool) if sky.mask is None else sky.mask
-    rms = {name: float(np.sqrt(np.mean(m[usable] ** 2))) for name, m in zip("TQU", sky.maps)}
+    def rms(m):  # a dot product: no copy of an unmasked map (the mean of m[all True] ** 2 took 0.38 s at Nside 1024)
+        v = m if sky.mask is None else m[sky.mask]
+        return float(np.sqrt(np.dot(v, v) / v.size)) if v.size else math.nan
+
     return {
         "nside": sky.nside,
         "npix": sky.npix,
         "fwhm_arcmin": math.degrees(sky.fwhm) * 60,
         "lmax": sky.lmax,
-        "usable_fraction": float(usable.mean()),
-        "rms_uK": rms,
+        "usable_fraction": 1.0 if sky.mask is None else float(np.mean(sky.mask)),
+        "rms_uK": {name: rms(m) for name, m in zip("TQU", sky.maps)},
         "meta": sky.meta,
     }
 
