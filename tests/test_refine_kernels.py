@@ -385,3 +385,57 @@ def test_first_occurrences_are_the_ones_np_unique_indexes(n, span):
     ref = np.zeros(n, bool)
     ref[np.unique(keys, return_index=True)[1]] = True
     assert np.array_equal(out, ref)
+
+
+@pytest.mark.parametrize("ncell, nroot", [(1, 0), (50, 200), (100_000, 30_000)])
+def test_index_mismatch_is_the_dense_difference(ncell, nroot):
+    """The completeness check's cells of non-zero mismatch, found per root, must be exactly
+    those of the dense formula it replaced: index − (np.add.at of the roots' signs into their
+    cells), its np.flatnonzero and values; with roots outside every cell (row −1), signs 0
+    (det H = 0), several roots in a cell and indices beyond ±1."""
+    from saddlestack._refine_kernels import index_mismatch
+
+    rng = np.random.default_rng(ncell + nroot)
+    index = rng.choice(np.array([-1, 0, 0, 0, 1, 2], np.int8), ncell)
+    rows = rng.integers(-1, ncell, nroot).astype(np.int64)
+    signs = rng.integers(-1, 2, nroot).astype(np.int64)
+    total = np.zeros(ncell, np.int64)
+    np.add.at(total, rows[rows >= 0], signs[rows >= 0])
+    dense = index - total
+    cells, values = index_mismatch(index, np.flatnonzero(index).astype(np.int64), rows, signs)
+    np.testing.assert_array_equal(cells, np.flatnonzero(dense))
+    np.testing.assert_array_equal(values, dense[np.flatnonzero(dense)])
+
+
+@pytest.mark.parametrize("n, radius", [(0, 1e-3), (1, 1e-3), (3000, 2e-2), (20000, 3e-8), (20000, 1e-6)])
+def test_cluster_firsts_are_the_kd_tree_components_firsts(n, radius):
+    """The root merge keeps the lowest index of each cluster of equal-sign points within
+    ``radius`` (chord), chains included. Reference: scipy's cKDTree.query_pairs, its pairs
+    of equal sign, connected_components and np.unique(return_index=True), the code it
+    replaced. The points come in tight groups (copies moved by up to ~1.5 radius, so that
+    chains form and some pairs straddle the radius) about random centres, at the poles and on
+    the grid's cube faces (x = 0), with random signs in -1, 0, +1."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    from saddlestack._refine_kernels import cluster_firsts
+
+    rng = np.random.default_rng(n)
+    centres = rng.normal(size=(max(n // 4, 4), 3))
+    centres[:4] = [[0, 0, 1], [0, 0, -1], [0, 1, 0], [1e-9, 0.6, 0.8]]
+    centres /= np.linalg.norm(centres, axis=1)[:, None]
+    vec = centres[rng.integers(0, len(centres), n)] + rng.normal(size=(n, 3)) * 0.9 * radius
+    vec /= np.maximum(np.linalg.norm(vec, axis=1)[:, None], 1e-300)
+    sign = rng.integers(-1, 2, n).astype(np.int64)
+    out = np.empty(n, bool)
+    cluster_firsts(vec.reshape(n, 3), sign, radius, out)
+    ref = np.zeros(n, bool)
+    if n:
+        pairs = cKDTree(vec).query_pairs(radius, output_type="ndarray")
+        pairs = pairs[sign[pairs[:, 0]] == sign[pairs[:, 1]]]
+        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+        _, labels = connected_components(graph, directed=False)
+        ref[np.unique(labels, return_index=True)[1]] = True
+        assert 0 < ref.sum() < n or n < 3  # the groups do merge
+    np.testing.assert_array_equal(out, ref)

@@ -1,11 +1,12 @@
 """Numba kernels of the Newton refinement (:mod:`saddlestack.refine`); see only clean arrays.
 
-Each is one pass over ~10⁶ points (seeds, Newton steps) or ~10⁷ pixels (seed
-classification), without temporaries but the hash table of :func:`first_occurrences`. The
-Hessian eigenvalues are :func:`saddlestack.hessian.hessian_eigenvalues` itself, compiled here.
+Each is one pass over ~10⁶ points (seeds, Newton steps, root merges) or ~10⁷ pixels (seed
+classification), without temporaries but the hash tables of :func:`first_occurrences` and
+:func:`cluster_firsts` and the per-cell counts of :func:`index_mismatch`. The Hessian
+eigenvalues are :func:`saddlestack.hessian.hessian_eigenvalues` itself, compiled here.
 Tested against independent references in ``tests/test_refine_kernels.py``:
-spherical-trigonometry destinations, LAPACK solves and eigenvectors, ``np.unique``, and a
-field with known critical points.
+spherical-trigonometry destinations, LAPACK solves and eigenvectors, ``np.unique``, scipy's
+k-d tree and connected components, dense numpy sums, and a field with known critical points.
 """
 from __future__ import annotations
 
@@ -340,6 +341,116 @@ def ring_tangent_gradients(ring_theta, ring_phi0, ring_nphi, ring_start, g, vec,
             sp, cp = math.sin(ph), math.cos(ph)
             vec[i, 0], vec[i, 1], vec[i, 2] = st * cp, st * sp, ct
             gvec[i, 0], gvec[i, 1], gvec[i, 2] = _tangent_vector(st, ct, sp, cp, g[0, i], g[1, i])
+
+
+@njit(cache=True, inline="always")
+def _find(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]  # path halving
+        i = parent[i]
+    return i
+
+
+@njit(cache=True)
+def cluster_firsts(vec, sign, radius, out):
+    """``out[i]``: point i is the lowest-numbered of its cluster, the points joined by chords
+    <= ``radius`` between points of equal ``sign`` (and their chains); the points that
+    ``np.unique(labels, return_index=True)`` of the connected components of
+    ``cKDTree.query_pairs(radius)`` (kept to equal signs) picks, which this replaced.
+
+    The points (unit vectors ``vec``, n × 3) are put in cubes of side L >= ``radius`` of a
+    grid over [−1, 1]³, each cube's points chained from an open-addressing hash table of the
+    cube keys; a point's neighbours within ``radius`` lie in its cube or in the adjacent ones
+    on the sides it is within ``radius`` of, and are joined by union-find whose roots are the
+    lowest indices."""
+    n = vec.shape[0]
+    side = max(radius, 4.0 / 2.0**20)  # <= 2^19 + 1 cubes an axis: 20 bits each in a key
+    r2 = radius * radius
+    cube = np.empty((n, 3), np.int64)
+    keys = np.empty(n, np.int64)
+    for i in range(n):
+        for a in range(3):
+            cube[i, a] = int(math.floor((vec[i, a] + 1.0) / side))
+        keys[i] = (cube[i, 0] << 40) | (cube[i, 1] << 20) | cube[i, 2]
+    size = 2
+    bits = 1
+    while size < 2 * n:
+        size *= 2
+        bits += 1
+    mask = size - 1
+    shift = np.uint64(64 - bits)
+    table = np.full(size, -1, np.int64)  # a cube key's slot: the last point put in that cube
+    chain = np.empty(n, np.int64)        # the point put in the same cube before, or −1
+    for i in range(n):
+        j = np.int64((np.uint64(keys[i]) * np.uint64(0x9E3779B97F4A7C15)) >> shift) & mask
+        while table[j] >= 0 and keys[table[j]] != keys[i]:
+            j = (j + 1) & mask
+        chain[i] = table[j]
+        table[j] = i
+    parent = np.arange(n)
+    lo = np.empty(3, np.int64)
+    hi = np.empty(3, np.int64)
+    for i in range(n):
+        for a in range(3):  # adjacent cubes only on the sides within radius (radius <= side)
+            f = (vec[i, a] + 1.0) / side - cube[i, a]
+            lo[a] = -1 if f * side <= radius else 0
+            hi[a] = 1 if (1.0 - f) * side <= radius else 0
+        for dx in range(lo[0], hi[0] + 1):
+            for dy in range(lo[1], hi[1] + 1):
+                for dz in range(lo[2], hi[2] + 1):
+                    cx, cy, cz = cube[i, 0] + dx, cube[i, 1] + dy, cube[i, 2] + dz
+                    if cx < 0 or cy < 0 or cz < 0:
+                        continue
+                    key = (cx << 40) | (cy << 20) | cz
+                    t = np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> shift) & mask
+                    while table[t] >= 0 and keys[table[t]] != key:
+                        t = (t + 1) & mask
+                    j = table[t]
+                    while j >= 0:
+                        jj = j
+                        j = chain[j]
+                        if jj <= i or sign[jj] != sign[i]:
+                            continue
+                        d0 = vec[i, 0] - vec[jj, 0]
+                        d1 = vec[i, 1] - vec[jj, 1]
+                        d2 = vec[i, 2] - vec[jj, 2]
+                        if d0 * d0 + d1 * d1 + d2 * d2 <= r2:
+                            ri = _find(parent, i)
+                            rj = _find(parent, jj)
+                            if ri < rj:
+                                parent[rj] = ri
+                            elif rj < ri:
+                                parent[ri] = rj
+    for i in range(n):
+        out[i] = _find(parent, i) == i
+
+
+@njit(cache=True)
+def index_mismatch(index, nonzero, rows, signs):
+    """Cells where ``index`` differs from the sum of ``signs`` (+1, −1) of the roots in them
+    (``rows``: each root's cell, −1 for none), given ``nonzero``, the cells of non-zero index:
+    (cells, sorted; index less that sum in each). The cells are those of ``nonzero`` and
+    ``rows``, so the work is per root, not per cell: :func:`saddlestack.refine.cell_mismatch`
+    on 12.6M cells at Nside 1024 made and subtracted full-size arrays (0.13 s a call)."""
+    acc = np.zeros(index.size, np.int32)
+    for c in nonzero:
+        acc[c] = index[c]
+    for r in range(rows.size):
+        if rows[r] >= 0:
+            acc[rows[r]] -= signs[r]
+    cells = np.empty(nonzero.size + rows.size, np.int64)
+    values = np.empty(nonzero.size + rows.size, np.int64)
+    n = 0
+    for src in range(2):
+        group = nonzero if src == 0 else rows
+        for c in group:
+            if c >= 0 and acc[c] != 0:
+                cells[n] = c
+                values[n] = acc[c]
+                acc[c] = 0  # reported once
+                n += 1
+    order = np.argsort(cells[:n])
+    return cells[:n][order], values[:n][order]
 
 
 @njit(cache=True)

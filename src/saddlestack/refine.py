@@ -328,25 +328,18 @@ def _merge(theta, phi, radius, hessian=None):
     """Indices of unique points: one per cluster of points closer than ``radius`` (chord) and,
     given their Hessians, of the same index sign: a saddle and an extremum are two roots
     however close (a pair 2.7e-4 pixel apart was found at Nside 1024), while one root reached
-    from several seeds is found to within ~``tol``."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
+    from several seeds is found to within ~``tol``. The lowest index of each cluster is kept
+    (:func:`saddlestack._refine_kernels.cluster_firsts`)."""
+    from ._refine_kernels import cluster_firsts
 
     n = theta.size
     if n == 0:
         return np.arange(0)
-    # (an unbalanced tree builds 1.7x faster and finds the same pairs)
-    pairs = cKDTree(hp.ang2vec(theta, phi), balanced_tree=False).query_pairs(radius, output_type="ndarray")
-    if hessian is not None and pairs.size:
-        sign = np.sign(hessian[0] * hessian[1] - hessian[2] ** 2)
-        pairs = pairs[sign[pairs[:, 0]] == sign[pairs[:, 1]]]
-    if pairs.size == 0:
-        return np.arange(n)
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
-    _, first = np.unique(labels, return_index=True)
-    return np.sort(first)
+    sign = np.zeros(n, np.int64) if hessian is None else \
+        np.sign(hessian[0] * hessian[1] - hessian[2] ** 2).astype(np.int64)
+    first = np.empty(n, bool)
+    cluster_firsts(hp.ang2vec(theta, phi), sign, float(radius), first)
+    return np.flatnonzero(first)
 
 
 def _sorted_unique(x: np.ndarray) -> np.ndarray:
@@ -593,28 +586,31 @@ def _pairs_midpoints(theta, phi, sign, radius):
     return hp.vec2ang(m / np.linalg.norm(m, axis=1)[:, None])
 
 
-def cell_mismatch(cells: Cells, theta, phi, hessian, rows=None) -> np.ndarray:
-    """Per cell, its Poincaré–Hopf index less the sum of the indices (+1 extremum, −1 saddle)
-    of the roots that lie in it: zero everywhere for a complete catalogue whose cells'
-    indices are right. ``rows``: the roots' cells (:func:`locate`), if already known."""
+def cell_mismatch(cells: Cells, theta, phi, hessian, rows=None, nonzero=None):
+    """The cells whose Poincaré–Hopf index differs from the sum of the indices (+1 extremum,
+    −1 saddle) of the roots that lie in them, none for a complete catalogue whose cells'
+    indices are right: (cells, sorted; the index less that sum in each). ``rows``: the roots'
+    cells (:func:`locate`), if already known; ``nonzero``: the cells of non-zero index
+    (``np.flatnonzero(cells.index)``), likewise."""
+    from ._refine_kernels import index_mismatch
+
     det = hessian[0] * hessian[1] - hessian[2] ** 2
     row = locate(cells, theta, phi) if rows is None else rows
-    total = np.zeros(cells.index.size, np.int64)
-    ok = row >= 0
-    np.add.at(total, row[ok], np.sign(det[ok]).astype(np.int64))
-    return cells.index - total
+    nonzero = np.flatnonzero(cells.index) if nonzero is None else nonzero
+    return index_mismatch(cells.index, nonzero.astype(np.int64, copy=False), np.asarray(row, np.int64),
+                          np.sign(det).astype(np.int64))
 
 
-def mismatched_regions(cells: Cells, mismatch: np.ndarray):
-    """Cells of non-zero ``mismatch``, grouped into regions of cells that share a corner pixel;
-    returns (cells, region label of each, net mismatch of each region). A region whose net
+def mismatched_regions(cells: Cells, bad: np.ndarray, mismatch: np.ndarray):
+    """The cells ``bad`` of non-zero ``mismatch`` (:func:`cell_mismatch`), grouped into regions of
+    cells that share a corner pixel; returns the region label of each and the net mismatch of
+    each region. A region whose net
     mismatch is zero is explained by roots that sit in a neighbouring cell (near a cell edge the
     grid's winding gives a root to the cell next door); a non-zero net means missing roots, or
     a cell whose index the grid got wrong (∇f turning by more than π between two pixels)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    bad = np.flatnonzero(mismatch)
     corners = cells.corners[bad]
     rows = np.repeat(np.arange(bad.size), corners.shape[1])
     pix = corners.ravel()
@@ -626,8 +622,8 @@ def mismatched_regions(cells: Cells, mismatch: np.ndarray):
     _, label = connected_components(graph, directed=False)
     label = label[:bad.size]
     _, label = np.unique(label, return_inverse=True)
-    net = np.bincount(label, weights=mismatch[bad]).astype(np.int64) if bad.size else np.zeros(0, np.int64)
-    return bad, label, net
+    net = np.bincount(label, weights=mismatch).astype(np.int64) if bad.size else np.zeros(0, np.int64)
+    return label, net
 
 
 def _pixel_seeds(nside, pix, pixsize, offsets):
@@ -649,39 +645,13 @@ def _with_neighbours(nside, pix):
 
 def _add_roots(old, new, radius):
     """Concatenate two (θ, φ, grad, hessian, *per-root columns) sets of roots and merge the
-    duplicates: :func:`_merge` of the concatenation, which keeps the old root of a cluster.
-    ``old`` must be the output of a merge (no two of its roots of the same index sign closer
-    than ``radius``), so only the pairs that involve a new root are searched: the new roots'
-    four nearest old ones within ``radius`` (every thread; all of them, for the rare root with
-    four), and the pairs among the new roots."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
-
+    duplicates: :func:`_merge` of the concatenation, which keeps the old root of a cluster
+    (the lowest index). ``old`` must be the output of a merge (no two of its roots of the same
+    index sign closer than ``radius``)."""
     cols = [np.concatenate([a, b], axis=a.ndim - 1) for a, b in zip(old, new)]
-    n_old, n = old[0].size, cols[0].size
-    if n == n_old:
+    if cols[0].size == old[0].size:
         return tuple(cols)
-    v_old, v_new = hp.ang2vec(old[0], old[1]), hp.ang2vec(new[0], new[1])
-    pairs = [cKDTree(v_new, balanced_tree=False).query_pairs(radius, output_type="ndarray") + n_old]
-    if n_old:
-        tree = cKDTree(v_old, balanced_tree=False)
-        dist, idx = tree.query(v_new, k=4, distance_upper_bound=radius, workers=n_threads())
-        found = np.isfinite(dist)
-        pairs.append(np.stack([idx[found], n_old + np.nonzero(found)[0]], -1))
-        for j in np.flatnonzero(found[:, -1]):  # four or more old roots that close: all of them
-            near = np.asarray(tree.query_ball_point(v_new[j], radius), np.int64)
-            pairs.append(np.stack([near, np.full(near.size, n_old + j)], -1))
-    pairs = np.concatenate(pairs).astype(np.int64, copy=False)
-    h = cols[3]
-    sign = np.sign(h[0] * h[1] - h[2] ** 2)
-    pairs = pairs[sign[pairs[:, 0]] == sign[pairs[:, 1]]]
-    if not pairs.size:
-        return tuple(cols)
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
-    _, first = np.unique(labels, return_index=True)
-    keep = np.sort(first)
+    keep = _merge(cols[0], cols[1], radius, cols[3])
     return tuple(c[..., keep] for c in cols)
 
 
@@ -792,14 +762,14 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
         # lattice in each pixel and its neighbours, until N_ext − N_saddle = 2.
         search = []
         rows = locate(cells, theta, phi)  # each root's cell, carried along through the merges
+        nonzero = np.flatnonzero(cells.index)
         for r in range(rounds + 1):
-            mismatch = cell_mismatch(cells, theta, phi, h, rows)
-            bad = np.flatnonzero(mismatch)
+            bad, mismatch = cell_mismatch(cells, theta, phi, h, rows, nonzero)
             record = {"round": r, "roots": int(theta.size), "euler": _euler(h), "cells_mismatched": int(bad.size)}
             if r > 0:
                 # A region of disagreeing cells whose net disagreement is zero is explained by
                 # roots that the grid assigns to the next cell; the others are searched again.
-                _, label, net = mismatched_regions(cells, mismatch)
+                label, net = mismatched_regions(cells, bad, mismatch)
                 cand = bad[net[label] != 0]
                 record["regions_net_mismatch"] = int(np.count_nonzero(net))
             clock(f"check_{r}")
