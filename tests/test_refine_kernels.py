@@ -412,9 +412,10 @@ def test_cluster_firsts_are_the_kd_tree_components_firsts(n, radius):
     """The root merge keeps the lowest index of each cluster of equal-sign points within
     ``radius`` (chord), chains included. Reference: scipy's cKDTree.query_pairs, its pairs
     of equal sign, connected_components and np.unique(return_index=True), the code it
-    replaced. The points come in tight groups (copies moved by up to ~1.5 radius, so that
-    chains form and some pairs straddle the radius) about random centres, at the poles and on
-    the grid's cube faces (x = 0), with random signs in -1, 0, +1."""
+    replaced. The points come in tight groups (copies moved by Gaussian offsets of 0.9 radius
+    an axis, so that chains form and some pairs straddle the radius) about random centres, at
+    the poles and on cube faces of the kernel's grid (x = 0 and z = 0 are faces for the two
+    small radii), with random signs in -1, 0, +1."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree

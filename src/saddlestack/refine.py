@@ -604,10 +604,10 @@ def cell_mismatch(cells: Cells, theta, phi, hessian, rows=None, nonzero=None):
 def mismatched_regions(cells: Cells, bad: np.ndarray, mismatch: np.ndarray):
     """The cells ``bad`` of non-zero ``mismatch`` (:func:`cell_mismatch`), grouped into regions of
     cells that share a corner pixel; returns the region label of each and the net mismatch of
-    each region. A region whose net
-    mismatch is zero is explained by roots that sit in a neighbouring cell (near a cell edge the
-    grid's winding gives a root to the cell next door); a non-zero net means missing roots, or
-    a cell whose index the grid got wrong (∇f turning by more than π between two pixels)."""
+    each region. A region whose net mismatch is zero is explained by roots that sit in a
+    neighbouring cell (near a cell edge the grid's winding gives a root to the cell next door);
+    a non-zero net means missing roots, or a cell whose index the grid got wrong (∇f turning
+    by more than π between two pixels)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
