@@ -166,9 +166,9 @@ def analyse(maps: np.ndarray, lmax: int | None = None, *, epsilon: float = ANALY
     iterations, converged = [], True
     common = dict(lmax=lmax, maxiter=int(maxiter), epsilon=float(epsilon), nthreads=nth, **info)
     for rows, spin in (((0, 1), 0), ((1, 3), 2))[: 1 if maps.shape[0] == 1 else 2]:
-        # a silent step otherwise: at Nside 2048 (lmax 5120, 2 threads) one iteration for T, a
-        # synthesis and its adjoint, takes 14.6 + 8.9 s (Q, U at spin 2 presumably about twice
-        # that, not timed); maps at Nside 512 needed 14-29 iterations
+        # a silent step otherwise: at Nside 2048 (lmax 5120, 2 threads) one iteration, a synthesis
+        # and its adjoint, takes 6.4 + 3.8 s for T and 13.0 + 8.8 s for Q, U; maps at Nside 512
+        # needed 14-29 iterations
         log.info("least-squares a_lm of %s (spin %d) to lmax %d: up to %d iterations of a synthesis and its adjoint",
                  "T" if spin == 0 else "Q, U", spin, lmax, maxiter)
         start = time.perf_counter()
