@@ -447,7 +447,7 @@ def test_read_planck_resmooth_matches_direct_synthesis(pr3):
     sky = read_planck(pr3["path"], fwhm=fwhm, lmax=LMAX)
     target = beamed(pr3["alm"], fwhm)
     ref = hp.alm2map(target, NSIDE, lmax=LMAX, pol=True)
-    # Measured with this seed (sims.analyse: ducc0 pseudo_analysis to 1e-10, 12 iterations):
+    # Measured with this seed (sims.analyse to 1e-10: 7 iterations; ducc0's LSMR took 12, same errors):
     # max|alm - target| / max|target| = 2.1e-9 (T), 9.5e-10 (E), 2.3e-9 (B) and max|map - ref| /
     # rms(ref) = 1.0e-7 (T), 1.3e-7 (Q, U): the float32 storage of the file (its pixel residual is
     # 2e-8 rms). healpy map2alm (iter=3) gave 3.6e-7..1.5e-6 and 3e-5..2.4e-4 here. Tolerances sit
@@ -487,8 +487,13 @@ def test_halfdiff_is_half_the_difference(pr3, tmp_path):
     assert "half-difference" in half.meta["halfdiff"] and half.meta["product"][1].endswith("hm2")
     smooth = read_planck_halfdiff(pa, pb, fwhm=20 * ARCMIN, lmax=LMAX)
     each = [read_planck(p, fwhm=20 * ARCMIN, lmax=LMAX) for p in (pa, pb)]
-    # smoothing is linear: only rounding (1e-12 of the map scale) separates the two orders
-    np.testing.assert_allclose(smooth.maps, (each[0].maps - each[1].maps) / 2, rtol=0, atol=1e-9)
+    # smoothing is linear, but the iterative analysis behind it is not: each one stops when its a_lm
+    # change by less than ANALYSIS_EPSILON (1e-10) of their norm, so the two orders differ by about
+    # that fraction of the maps (measured: 2.6e-9 µK on maps of 285 µK). The smoothing itself (beams,
+    # lmax) is checked by test_read_planck_resmooth_matches_direct_synthesis.
+    scale = np.abs(each[0].maps).max()
+    np.testing.assert_allclose(smooth.maps, (each[0].maps - each[1].maps) / 2, rtol=0,
+                               atol=ss.sims.ANALYSIS_EPSILON * scale)
 
 
 def test_halfdiff_nside_mismatch(pr3, tmp_path):

@@ -56,7 +56,10 @@ def test_run_on_a_planck_map_with_a_mask(planck_like, tmp_path, capsys):
     # 128 < 160, so only the float32 rounding of the file (2e-8 rms) is left
     analysis = summary["provenance"]["analysis"]
     assert analysis["lmax"] == 160 and analysis["converged"] and max(analysis["residual"].values()) < 1e-6
-    assert "a_lm from the maps: ducc0.sht.pseudo_analysis" in text and "unit" not in summary["provenance"]
+    assert "a_lm from the maps: least squares" in text and "unit" not in summary["provenance"]
+    # a search in T analyses T alone (one transform), to RUN_ANALYSIS_EPSILON
+    assert analysis["fields"].startswith("T only") and len(analysis["iterations"]) == 1
+    assert analysis["epsilon"] == ss.pipeline.RUN_ANALYSIS_EPSILON
     # the mask rule: every kept point sits in a usable pixel with no masked pixel centre within
     # the margin (half the 5' beam), checked by brute force with query_disc
     points = ss.CriticalPoints.load(out / "points.fits")
@@ -76,6 +79,19 @@ def test_run_on_a_planck_map_with_a_mask(planck_like, tmp_path, capsys):
     np.testing.assert_array_equal(on_disk.hits, ref.hits)
     assert on_disk.hits.sum() < ss.stack(sky.with_mask(None), saddles, size=np.radians(4), npix=16).hits.sum()
     assert "profiles" in summary["theory"]["saddle"]["profiles"]
+    # and the catalogue is the one of the true a_lm, filtered by the same mask rule: the analysis
+    # and the file's float32 rounding (6e-8 relative) move the points by at most 4.2e-6 pixel
+    # (measured on the full sky); an analysis to 1e-4 instead of 1e-7 moves them 1.4e-3 pixel
+    from scipy.spatial import cKDTree
+
+    from saddlestack.pipeline import _mask_rule
+
+    truth = ss.Sky(maps=planck_like["maps_uk"], fwhm=ss.io.PLANCK_NATIVE_FWHM, alm=planck_like["alm"])
+    expected, _ = _mask_rule(ss.find_critical_points(truth, refine=True), usable, margin, 1.0, NSIDE)
+    dist, j = cKDTree(hp.ang2vec(expected.theta, expected.phi)).query(hp.ang2vec(points.theta, points.phi))
+    assert len(points) == len(expected) and len(set(j)) == len(j), (len(points), len(expected))
+    np.testing.assert_array_equal(points.kind, expected.kind[j])
+    assert dist.max() < 1e-3 * hp.nside2resol(NSIDE), dist.max() / hp.nside2resol(NSIDE)
 
 
 def test_mask_rule_keeps_what_the_neighbour_rule_drops(planck_like):

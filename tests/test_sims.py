@@ -204,14 +204,15 @@ def test_bad_spectra_type():
 
 def test_analyse_recovers_band_limited_alm(scalar_spectra, caplog):
     """sims.analyse inverts synthesize: a sky band-limited at 2.5 nside, whose a_lm are known,
-    comes back to the LSMR tolerance; healpy map2alm (iter=3), the old path, is compared."""
+    comes back to the analysis tolerance; healpy map2alm (iter=3), the old path, is compared."""
     nside = 32
     lmax = int(ss.sims.ANALYSIS_LMAX_PER_NSIDE * nside)  # 80
     sky = ss.simulate_sky(scalar_spectra, nside, fwhm=np.radians(1.0), rng=7, lmax=lmax)
     alm, info = ss.sims.analyse(sky.maps, lmax)
     err = np.abs(alm - sky.alm).max(axis=1) / np.abs(sky.alm).max(axis=1)
-    # Measured: 5e-11, 5e-12, 2e-10 (T, E, B) for epsilon 1e-10; healpy's map2alm (iter=3) gives
-    # 8e-5, 1.4e-4, 9.5e-4 here. 1e-8 leaves room for other thread orders and is 1e4x below healpy.
+    # Measured: 6e-12, 6e-13, 2e-11 (T, E, B) for epsilon 1e-10 (ducc0's LSMR, used before: 5e-11,
+    # 5e-12, 2e-10); healpy's map2alm (iter=3) gives 8e-5, 1.4e-4, 9.5e-4 here. 1e-8 leaves room
+    # for other thread orders and is 1e4x below healpy.
     assert np.all(err < 1e-8), err
     assert info["converged"] and max(info["residual"].values()) < 1e-8, info
     healpy_err = np.abs(hp.map2alm(sky.maps, lmax=lmax, iter=3, pol=True) - sky.alm).max(axis=1)
@@ -224,6 +225,28 @@ def test_analyse_recovers_band_limited_alm(scalar_spectra, caplog):
     assert "ill determined" in caplog.text and "did not reach" in caplog.text
     with pytest.raises(ss.InputError, match="lmax must be an integer in 0..95"):
         ss.sims.analyse(sky.maps, 96)
+
+
+def test_analyse_stops_at_its_accuracy_on_a_map_that_is_not_band_limited(scalar_spectra):
+    """A sky with power to 3 nside - 1 analysed to 2.5 nside: the residual never vanishes, so the
+    stopping rule is the a_lm's own change. Against a 1e-13 analysis, epsilon 1e-6 and 1e-9 land
+    within that fraction of the a_lm (measured: at most 8.5e-8 in 7-8 iterations and 1.0e-10 in
+    10-11, against 14-15 for 1e-13; the rule stops when the change is below epsilon, and the
+    error left is a fraction of the last change)."""
+    nside = 32
+    sky = ss.simulate_sky(scalar_spectra, nside, fwhm=np.radians(1.0), rng=3, lmax=3 * nside - 1)
+    best, info = ss.sims.analyse(sky.maps, 80, epsilon=1e-13)
+    assert info["converged"] and info["residual"]["T"] > 1e-4  # the power above 80 stays
+    for eps in (1e-6, 1e-9):
+        alm, loose = ss.sims.analyse(sky.maps, 80, epsilon=eps)
+        err = np.linalg.norm(alm - best, axis=1) / np.linalg.norm(best, axis=1)
+        assert np.all(err < eps), (eps, err)
+        assert loose["converged"] and max(loose["iterations"]) < min(info["iterations"])
+    for bad in (0, 1.5, "1e-6"):
+        with pytest.raises(ss.InputError, match="epsilon must be"):
+            ss.sims.analyse(sky.maps, 80, epsilon=bad)
+    with pytest.raises(ss.InputError, match="maxiter must be"):
+        ss.sims.analyse(sky.maps, 80, maxiter=0)
 
 
 def test_correlated_alm_kernel_is_the_per_ell_formula():

@@ -45,6 +45,11 @@ log = logging.getLogger(__name__)
 STACK_FIELDS = ("T", "Q", "U", "Qr", "Ur")
 
 MODES = ("scalar", "vector", "tensor")
+#: Relative accuracy of the run's analysis of maps given without a_ℓm (:func:`saddlestack.sims.analyse`).
+#: Measured on a sky with power to 3 nside at Nside 512 (20′, seed 7), against the catalogue of a
+#: 1e-12 analysis: 1e-7 (7 iterations, a_ℓm within 1.8e-8) and even 1e-5 (4) find the same 146,632
+#: points, moved by at most 2e-4 and 6e-3 pixel. 1e-7 is also the precision of a float32 map file.
+RUN_ANALYSIS_EPSILON = 1e-7
 #: Ranges of the run's numeric settings (radians for angles, µK·arcmin for the noise):
 #: one table, read by RunConfig (errors in radians) and by the CLI (errors in its units).
 LIMITS = {
@@ -438,9 +443,10 @@ def simulate_with_derivatives(spectra, nside: int, *, fwhm: float, rng=None, lma
 def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Background):
     """The sky (with a_ℓm: stored, or from :func:`saddlestack.sims.analyse`), the spectra for
     the theory (a file's: the fiducial spectra of its mode, rotated by its birefringence angle),
-    a provenance dict (the analysis record, a unit warning) and, for a simulated sky searched
-    in T, its derivatives (their value row is its T map: :func:`simulate_with_derivatives`;
-    else None)."""
+    a provenance dict (the analysis record, a unit warning), for a simulated sky searched
+    in T its derivatives (their value row is its T map: :func:`simulate_with_derivatives`;
+    else None), and for maps with polarisation but no a_ℓm searched in T the a_ℓm of the search
+    (T analysed, E and B rows zero; else None: the sky's own)."""
     from .io import read_mask, read_planck, read_sky
     from .sims import analyse, simulate_sky
     from .spectra import camb_spectra
@@ -459,7 +465,7 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
                 sky = simulate_sky(spec, config.nside, **kw)
         # the seed reproduces the sky: the later steps need not wait for its file
         background.submit("write_sky", write_sky, sky, out / "sky.fits")
-        return sky, (spec.rotated(config.alpha) if config.alpha else spec), provenance, derivs
+        return sky, (spec.rotated(config.alpha) if config.alpha else spec), provenance, derivs, None
     lmax, _ = config.band_limit()
     if config.map is not None:
         with timer("read_map"):
@@ -475,22 +481,30 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
             if config.mask is not None:
                 user = read_mask(config.mask, sky.nside)
                 sky = sky.with_mask(user if sky.mask is None else sky.mask & user)
+    search_alm = None
     if sky.alm is None:
+        # A search in T needs only T's a_lm: the stacks are of the pixel maps. Analysing Q, U too
+        # would cost twice as much again (a spin-2 iteration takes ~2x a spin-0 one).
+        t_only = config.field == "T" or not sky.has_polarization
         with timer("analysis"):
-            maps = sky.maps if sky.has_polarization else sky.maps[:1]
-            alm, info = analyse(maps, lmax)
-            if alm.ndim == 1 or alm.shape[0] == 1:
-                alm = np.vstack([np.atleast_2d(alm), np.zeros((2, alm.shape[-1]), complex)])
+            alm, info = analyse(sky.maps[:1] if t_only else sky.maps, lmax, epsilon=RUN_ANALYSIS_EPSILON)
+            alm = np.atleast_2d(alm)
+            if t_only:
+                alm = np.vstack([alm, np.zeros((2, alm.shape[-1]), complex)])
+        if t_only and sky.has_polarization:
+            info["fields"] = "T only: the search is in T and the stacks use the Q, U maps"
+            search_alm = alm  # for the search alone: its E, B rows are not the sky's
+        else:
             sky = dataclasses.replace(sky, alm=alm, meta=dict(sky.meta, analysis=info))
         provenance["analysis"] = info
         log.info("analysed the maps to lmax %d: residual %s, %s iterations", info["lmax"],
                  ", ".join(f"{k} {v:.2e}" for k, v in info["residual"].items()), info["iterations"])
     mode = sky.meta.get("mode") if sky.meta.get("mode") in MODES else "scalar"
     with timer("spectra"):
-        spec = camb_spectra(mode, lmax=max(sky.lmax, 2))
+        spec = camb_spectra(mode, lmax=max(lmax if sky.lmax is None else sky.lmax, 2))
         alpha = float(sky.meta.get("alpha") or 0.0)
         spec = spec.rotated(alpha) if alpha else spec
-    return sky, spec, provenance, None
+    return sky, spec, provenance, None, search_alm
 
 
 def _mask_rule(points, usable, margin: float, sigma: float, nside: int):
@@ -694,13 +708,15 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
     from .theory.compare import region_of
     from .threads import can_overlap
 
-    sky, spec, provenance, derivs = _get_sky(config, out, timer, background)
+    sky, spec, provenance, derivs, search_alm = _get_sky(config, out, timer, background)
     lmax, lmax_why = config.band_limit()
     if config.field == "E" and not sky.has_polarization:
         raise InputError("field='E' needs a sky with polarisation")
 
     usable = sky.usable()
     search = sky if usable is None else dataclasses.replace(sky, mask=None)
+    if search_alm is not None:
+        search = dataclasses.replace(search, alm=search_alm)
     if derivs is None:  # (a simulated sky has no mask: its derivatives are the search's)
         with timer("derivatives"):
             derivs = derivatives(search, field=config.field)

@@ -107,19 +107,26 @@ def _synthesize_into(alm: np.ndarray, nside: int, maps: np.ndarray, nthreads: in
 #: 2.75-3 nside (tests/test_sims.py::test_analyse_recovers_band_limited_alm; healpy map2alm with
 #: 3 iterations: 5e-2 at 3 nside - 1, 1e-5 at 2.5 nside).
 ANALYSIS_LMAX_PER_NSIDE = 2.5
-#: Relative tolerance of the iterative analysis (LSMR stopping criterion).
+#: Relative accuracy of the iterative analysis: it stops once an iteration changes the a_ℓm by less
+#: than this fraction of their norm.
 ANALYSIS_EPSILON = 1e-10
 
 
 def analyse(maps: np.ndarray, lmax: int | None = None, *, epsilon: float = ANALYSIS_EPSILON, maxiter: int = 100,
             nthreads: int | None = None) -> tuple[np.ndarray, dict]:
-    """Harmonic coefficients (µK) of HEALPix RING maps by iterative least squares (ducc0).
+    """Harmonic coefficients (µK) of HEALPix RING maps by iterative least squares.
 
-    The inverse of :func:`synthesize`: ``ducc0.sht.pseudo_analysis`` (LSMR) finds the a_ℓm
-    minimising the pixel residual |map − Y a|², spin 0 for T and spin 2 for (Q, U) → (E, B).
-    A map band-limited at ``lmax`` ≤ :data:`ANALYSIS_LMAX_PER_NSIDE` · nside comes back to the
-    relative tolerance ``epsilon``; above that the problem is ill conditioned (a warning is
-    logged), and a map with power above ``lmax`` keeps that power in the residual.
+    The inverse of :func:`synthesize`: the a_ℓm minimising the pixel residual |map − Y a|², spin 0
+    for T and spin 2 for (Q, U) → (E, B), by conjugate gradients on the normal equations (CGLS;
+    each iteration one ducc0 synthesis and its adjoint). It stops when an iteration changes the
+    a_ℓm by less than ``epsilon`` of their norm. The error is then about half that change: the
+    iterations converge geometrically, by a factor of about 3 each at 2.5 nside.
+
+    That rule, not the residual, decides, because a real map is not band-limited: its power above
+    ``lmax`` stays in the residual however long one iterates. (ducc0's LSMR, used before, stops on
+    the residual: on a sky with power to 3 nside it ran 18 iterations at Nside 512 where 11 reach
+    1e-10.) A map band-limited at ``lmax`` ≤ :data:`ANALYSIS_LMAX_PER_NSIDE` · nside comes back to
+    ``epsilon``; above that the problem is ill conditioned (a warning is logged).
 
     Parameters
     ----------
@@ -129,9 +136,9 @@ def analyse(maps: np.ndarray, lmax: int | None = None, *, epsilon: float = ANALY
     lmax : int, optional
         Band limit; default ``floor(ANALYSIS_LMAX_PER_NSIDE · nside)``.
     epsilon : float
-        Relative stopping tolerance of LSMR.
+        Relative change of the a_ℓm (their norm, summed over the transform's fields) at which to stop.
     maxiter : int
-        Iteration limit per transform (a band-limited map needs about 10).
+        Iteration limit per transform (about 11 reach 1e-10, 6 reach 1e-7).
 
     Returns
     -------
@@ -156,38 +163,80 @@ def analyse(maps: np.ndarray, lmax: int | None = None, *, epsilon: float = ANALY
     if isinstance(lmax, bool) or int(lmax) != lmax or not 0 <= lmax <= 3 * nside - 1:
         raise InputError(f"lmax must be an integer in 0..{3 * nside - 1} (3 nside - 1), got {lmax!r}")
     lmax = int(lmax)
+    if not (isinstance(epsilon, (int, float)) and 0 < epsilon < 1):
+        raise InputError(f"epsilon must be a relative accuracy between 0 and 1, got {epsilon!r}")
+    if isinstance(maxiter, bool) or int(maxiter) != maxiter or maxiter < 1:
+        raise InputError(f"maxiter must be a positive integer, got {maxiter!r}")
     if lmax > ANALYSIS_LMAX_PER_NSIDE * nside:
         log.warning("analysis to lmax %d > %.2g nside (%d): the coefficients near lmax are ill determined "
                     "(about 2%% errors at 3 nside - 1)", lmax, ANALYSIS_LMAX_PER_NSIDE, nside)
-    info = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
+    geometry = ducc0.healpix.Healpix_Base(nside, "RING").sht_info()
     nth = n_threads(nthreads)
     nalm = (lmax + 1) * (lmax + 2) // 2
     alm = np.zeros((maps.shape[0], nalm), np.complex128)
     iterations, converged = [], True
-    common = dict(lmax=lmax, maxiter=int(maxiter), epsilon=float(epsilon), nthreads=nth, **info)
     for rows, spin in (((0, 1), 0), ((1, 3), 2))[: 1 if maps.shape[0] == 1 else 2]:
         # a silent step otherwise: at Nside 2048 (lmax 5120, 2 threads) one iteration, a synthesis
-        # and its adjoint, takes 6.4 + 3.8 s for T and 13.0 + 8.8 s for Q, U; maps at Nside 512
-        # needed 14-29 iterations
+        # and its adjoint, takes 6.4 + 3.8 s for T and 13.0 + 8.8 s for Q, U
         log.info("least-squares a_lm of %s (spin %d) to lmax %d: up to %d iterations of a synthesis and its adjoint",
                  "T" if spin == 0 else "Q, U", spin, lmax, maxiter)
         start = time.perf_counter()
-        out, istop, itn, *_ = ducc0.sht.pseudo_analysis(map=np.ascontiguousarray(maps[rows[0]:rows[1]]),
-                                                        spin=spin, **common)
+        out, itn, done = _cgls(maps[rows[0]:rows[1]], spin, lmax, float(epsilon), int(maxiter),
+                               dict(nthreads=nth, **geometry))
         log.info("... %d iterations in %.1f s", itn, time.perf_counter() - start)
         alm[rows[0]:rows[1]] = out
-        iterations.append(int(itn))
-        converged &= itn < maxiter
+        iterations.append(itn)
+        converged &= done
     back = synthesize(alm, nside, nthreads=nthreads) if maps.shape[0] == 3 else synthesize(alm[0], nside)[None]
     norm = np.sqrt(np.mean(maps ** 2, axis=1))
     resid = np.sqrt(np.mean((maps - back) ** 2, axis=1)) / np.where(norm > 0, norm, 1.0)
     if not converged:
         log.warning("analysis did not reach epsilon %.1e in %d iterations (relative residual %s)",
                     epsilon, maxiter, ", ".join(f"{r:.2e}" for r in resid))
-    meta = {"method": "ducc0.sht.pseudo_analysis (LSMR)", "lmax": lmax, "epsilon": float(epsilon),
-            "iterations": iterations, "converged": bool(converged),
+    meta = {"method": "least squares, conjugate gradients (ducc0 transforms)", "lmax": lmax,
+            "epsilon": float(epsilon), "iterations": iterations, "converged": bool(converged),
             "residual": dict(zip("TQU", map(float, resid)))}
     return (alm[0] if single else alm), meta
+
+
+def _cgls(maps: np.ndarray, spin: int, lmax: int, epsilon: float, maxiter: int, kw: dict):
+    """Least-squares a_ℓm of one transform's maps, (1 or 2, npix): conjugate gradients on the
+    normal equations Yᵀ Y a = Yᵀ m (CGLS). Returns (alm, iterations, converged).
+
+    The inner product of coefficients for which ducc0's ``adjoint_synthesis`` is the adjoint of
+    ``synthesis`` counts m = 0 once and m > 0 twice (a real map holds a_ℓm and its conjugate
+    a_ℓ,−m); the m = 0 coefficients are the first lmax + 1 in healpy order.
+    """
+    import ducc0
+
+    kw = dict(kw, lmax=lmax, spin=spin)
+
+    def dot(a, b):
+        return 2.0 * np.vdot(a, b).real - np.vdot(a[:, :lmax + 1], b[:, :lmax + 1]).real
+
+    residual = maps.copy()
+    s = ducc0.sht.adjoint_synthesis(map=residual, **kw)
+    x = np.zeros_like(s)
+    gamma = dot(s, s)
+    if gamma == 0.0:  # the maps are zero, or have nothing below lmax
+        return x, 0, True
+    p = s.copy()
+    q = np.empty_like(residual)
+    for it in range(1, maxiter + 1):
+        ducc0.sht.synthesis(alm=p, map=q, **kw)
+        alpha = gamma / np.vdot(q, q).real
+        p *= alpha  # p is now the step
+        x += p
+        q *= alpha
+        residual -= q
+        if dot(p, p) <= epsilon ** 2 * dot(x, x):
+            return x, it, True
+        s = ducc0.sht.adjoint_synthesis(map=residual, alm=s, **kw)
+        gamma_next = dot(s, s)
+        p *= gamma_next / (gamma * alpha)  # the next direction: s + (gamma_next / gamma) times the old one
+        p += s
+        gamma = gamma_next
+    return x, maxiter, False
 
 
 def simulate_sky(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: int | None = None,
