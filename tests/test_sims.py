@@ -220,6 +220,9 @@ def test_analyse_recovers_band_limited_alm(scalar_spectra, caplog):
     t_alm, t_info = ss.sims.analyse(sky.maps[0], lmax)  # one spin-0 map
     np.testing.assert_allclose(t_alm, alm[0], rtol=0, atol=1e-8 * np.abs(alm[0]).max())
     assert set(t_info["residual"]) == {"T"}
+    eb_alm, eb_info = ss.sims.analyse(sky.maps[1:], lmax)  # Q, U alone: the spin-2 transform
+    np.testing.assert_allclose(eb_alm, alm[1:], rtol=0, atol=1e-8 * np.abs(alm[1:]).max())
+    assert set(eb_info["residual"]) == {"Q", "U"} and len(eb_info["iterations"]) == 1
     with caplog.at_level("WARNING", logger="saddlestack.sims"):
         ss.sims.analyse(sky.maps[0], 3 * nside - 1, maxiter=5)
     assert "ill determined" in caplog.text and "did not reach" in caplog.text
@@ -237,6 +240,11 @@ def test_analyse_stops_at_its_accuracy_on_a_map_that_is_not_band_limited(scalar_
     sky = ss.simulate_sky(scalar_spectra, nside, fwhm=np.radians(1.0), rng=3, lmax=3 * nside - 1)
     best, info = ss.sims.analyse(sky.maps, 80, epsilon=1e-13)
     assert info["converged"] and info["residual"]["T"] > 1e-4  # the power above 80 stays
+    # the residual the iterations keep is the one a synthesis gives (to rounding: 1e-9 relative
+    # is 1e7 times the float64 epsilon and 1e3 times below any error of the a_lm it would reveal)
+    back = ss.sims.synthesize(best, nside)
+    true = np.sqrt(np.mean((sky.maps - back) ** 2, axis=1) / np.mean(sky.maps ** 2, axis=1))
+    np.testing.assert_allclose([info["residual"][k] for k in "TQU"], true, rtol=1e-9)
     for eps in (1e-6, 1e-9):
         alm, loose = ss.sims.analyse(sky.maps, 80, epsilon=eps)
         err = np.linalg.norm(alm - best, axis=1) / np.linalg.norm(best, axis=1)

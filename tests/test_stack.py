@@ -978,11 +978,10 @@ def test_e_and_b_fields_match_brute_force_of_their_maps(sky, saddles, method):
 
 
 def test_e_without_alm_uses_map_analysis(sky, saddles):
-    """A sky without alm gets E, B by analysing Q, U (healpy map2alm, lmax 3 Nside − 1). The
-    HEALPix quadrature is poor near that band limit: for this sky the analysed E map is off
-    by 2.6% of its rms (up to 36% in single pixels, from ℓ > 2 Nside). The stack averages
-    that down (measured: max 1.6% of the E rms); 5% catches a wrong sign, B for E, or a
-    missing beam."""
+    """A sky without alm gets E, B by analysing Q, U (sims.analyse, to 2.5 Nside = 320). This sky
+    has power to ℓ = 383, which that analysis cannot hold: its E map is off by 8.7% of its rms
+    (up to 40% in single pixels). The stack averages that down (measured: max 3.0% of the E rms,
+    the same with ducc0's LSMR before); 5% catches a wrong sign, B for E, or a missing beam."""
     pts = saddles[:40]
     kw = dict(size=6 * DEG, npix=12, fields=("E",))
     with_alm = stack(sky, pts, **kw)

@@ -176,7 +176,7 @@ def _analyse(sky: Sky, field: str, lmax: int | None) -> np.ndarray:
     log.info("no alm stored with the sky: least-squares analysis of the %s map", field)
     if field == "T":
         return analyse(maps[0], lmax)[0]
-    return analyse(maps, lmax)[0][FIELDS.index(field)]
+    return analyse(maps[1:], lmax)[0][FIELDS.index(field) - 1]  # Q, U -> E, B
 
 
 def _truncate(alm: np.ndarray, have: int, lmax: int) -> np.ndarray:

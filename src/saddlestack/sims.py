@@ -130,8 +130,8 @@ def analyse(maps: np.ndarray, lmax: int | None = None, *, epsilon: float = ANALY
 
     Parameters
     ----------
-    maps : ndarray, shape (npix,) or (3, npix)
-        T, or T, Q, U in µK (RING, COSMO). Masked pixels are analysed as they are: zero them
+    maps : ndarray, shape (npix,), (2, npix) or (3, npix)
+        T; Q, U; or T, Q, U in µK (RING, COSMO). Masked pixels are analysed as they are: zero them
         first for the pseudo-a_ℓm of a cut sky.
     lmax : int, optional
         Band limit; default ``floor(ANALYSIS_LMAX_PER_NSIDE · nside)``.
@@ -142,19 +142,20 @@ def analyse(maps: np.ndarray, lmax: int | None = None, *, epsilon: float = ANALY
 
     Returns
     -------
-    alm : ndarray, shape (nalm,) or (3, nalm)
-        T (, E, B) coefficients, healpy ordering.
+    alm : ndarray, shape (nalm,), (2, nalm) or (3, nalm)
+        T; E, B; or T, E, B coefficients, healpy ordering.
     info : dict
         ``method``, ``lmax``, ``epsilon``, ``iterations`` (per transform), ``converged``, and
-        ``residual``: rms of map − synthesize(alm) over the rms of the map, per map (T, Q, U).
+        ``residual``: rms of map − synthesize(alm) over the rms of the map, per map (T, Q, U),
+        from the residual the iterations keep (tests/test_sims.py checks it against a synthesis).
     """
     import ducc0
 
     maps = np.asarray(maps, dtype=np.float64)
     single = maps.ndim == 1
     maps = np.atleast_2d(maps)
-    if maps.shape[0] not in (1, 3):
-        raise InputError(f"maps must be one (T) or three (T, Q, U) HEALPix maps, got shape {maps.shape}")
+    if maps.shape[0] not in (1, 2, 3):
+        raise InputError(f"maps must be T, (Q, U) or (T, Q, U) HEALPix maps, got shape {maps.shape}")
     nside = nside_from_npix(maps.shape[1], "maps")
     if not np.all(np.isfinite(maps)):
         raise InputError("maps hold NaN or infinite values; fill or mask them before the analysis")
@@ -175,33 +176,35 @@ def analyse(maps: np.ndarray, lmax: int | None = None, *, epsilon: float = ANALY
     nalm = (lmax + 1) * (lmax + 2) // 2
     alm = np.zeros((maps.shape[0], nalm), np.complex128)
     iterations, converged = [], True
-    for rows, spin in (((0, 1), 0), ((1, 3), 2))[: 1 if maps.shape[0] == 1 else 2]:
+    resid = np.zeros(maps.shape[0])
+    transforms = {1: [((0, 1), 0)], 2: [((0, 2), 2)], 3: [((0, 1), 0), ((1, 3), 2)]}[maps.shape[0]]
+    for rows, spin in transforms:
         # a silent step otherwise: at Nside 2048 (lmax 5120, 2 threads) one iteration, a synthesis
         # and its adjoint, takes 6.4 + 3.8 s for T and 13.0 + 8.8 s for Q, U
         log.info("least-squares a_lm of %s (spin %d) to lmax %d: up to %d iterations of a synthesis and its adjoint",
                  "T" if spin == 0 else "Q, U", spin, lmax, maxiter)
         start = time.perf_counter()
-        out, itn, done = _cgls(maps[rows[0]:rows[1]], spin, lmax, float(epsilon), int(maxiter),
-                               dict(nthreads=nth, **geometry))
+        out, left, itn, done = _cgls(maps[rows[0]:rows[1]], spin, lmax, float(epsilon), int(maxiter),
+                                     dict(nthreads=nth, **geometry))
         log.info("... %d iterations in %.1f s", itn, time.perf_counter() - start)
         alm[rows[0]:rows[1]] = out
+        resid[rows[0]:rows[1]] = [math.sqrt(np.dot(r, r) / np.dot(m, m)) if np.dot(m, m) > 0 else 0.0
+                                  for r, m in zip(left, maps[rows[0]:rows[1]])]
         iterations.append(itn)
         converged &= done
-    back = synthesize(alm, nside, nthreads=nthreads) if maps.shape[0] == 3 else synthesize(alm[0], nside)[None]
-    norm = np.sqrt(np.mean(maps ** 2, axis=1))
-    resid = np.sqrt(np.mean((maps - back) ** 2, axis=1)) / np.where(norm > 0, norm, 1.0)
     if not converged:
         log.warning("analysis did not reach epsilon %.1e in %d iterations (relative residual %s)",
                     epsilon, maxiter, ", ".join(f"{r:.2e}" for r in resid))
     meta = {"method": "least squares, conjugate gradients (ducc0 transforms)", "lmax": lmax,
             "epsilon": float(epsilon), "iterations": iterations, "converged": bool(converged),
-            "residual": dict(zip("TQU", map(float, resid)))}
+            "residual": dict(zip({1: "T", 2: "QU", 3: "TQU"}[maps.shape[0]], map(float, resid)))}
     return (alm[0] if single else alm), meta
 
 
 def _cgls(maps: np.ndarray, spin: int, lmax: int, epsilon: float, maxiter: int, kw: dict):
     """Least-squares a_ℓm of one transform's maps, (1 or 2, npix): conjugate gradients on the
-    normal equations Yᵀ Y a = Yᵀ m (CGLS). Returns (alm, iterations, converged).
+    normal equations Yᵀ Y a = Yᵀ m (CGLS). Returns (alm, residual maps m − Y a, iterations,
+    converged).
 
     The inner product of coefficients for which ducc0's ``adjoint_synthesis`` is the adjoint of
     ``synthesis`` counts m = 0 once and m > 0 twice (a real map holds a_ℓm and its conjugate
@@ -219,7 +222,7 @@ def _cgls(maps: np.ndarray, spin: int, lmax: int, epsilon: float, maxiter: int, 
     x = np.zeros_like(s)
     gamma = dot(s, s)
     if gamma == 0.0:  # the maps are zero, or have nothing below lmax
-        return x, 0, True
+        return x, residual, 0, True
     p = s.copy()
     q = np.empty_like(residual)
     for it in range(1, maxiter + 1):
@@ -230,13 +233,13 @@ def _cgls(maps: np.ndarray, spin: int, lmax: int, epsilon: float, maxiter: int, 
         q *= alpha
         residual -= q
         if dot(p, p) <= epsilon ** 2 * dot(x, x):
-            return x, it, True
+            return x, residual, it, True
         s = ducc0.sht.adjoint_synthesis(map=residual, alm=s, **kw)
         gamma_next = dot(s, s)
         p *= gamma_next / (gamma * alpha)  # the next direction: s + (gamma_next / gamma) times the old one
         p += s
         gamma = gamma_next
-    return x, maxiter, False
+    return x, residual, maxiter, False
 
 
 def simulate_sky(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: int | None = None,

@@ -551,7 +551,7 @@ def _eb_alm(sky: Sky) -> np.ndarray:
 
     maps = sky.maps if sky.mask is None else np.where(sky.mask, sky.maps, 0.0)
     log.info("no alm stored with the sky: least-squares analysis of Q, U for the E/B maps")
-    return analyse(maps)[0][1:3]
+    return analyse(maps[1:])[0]
 
 
 # -- pixel sampler -------------------------------------------------------------------------------
