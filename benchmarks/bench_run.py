@@ -16,8 +16,9 @@ second subprocess on the same sky and the same points, the baselines:
 
 Options: ``--nside 2048 --fwhm-arcmin 5 --lmax 6000`` for the Planck-resolution budget
 (<= 3 min, <= 12 GB); ``--map-only`` also runs the job on a copy of the sky without a_lm,
-so that the derivatives step includes the map2alm analysis. The machine's load average is
-printed, since on a shared machine every absolute time is only indicative: compare ratios.
+with its least-squares analysis of T timed against healpy's ``map2alm`` (iter=3) of the same
+map. The machine's load average is printed, since on a shared machine every absolute time is
+only indicative: compare ratios.
 
     python benchmarks/bench_run.py [--nside 1024] [--fwhm-arcmin 10] [--lmax L] [--threads 2]
                                    [--map-only] [--sample 100] [--out DIR]
@@ -44,7 +45,7 @@ sky = ss.read_sky(f"{out}/sky.fits")
 res = {}
 if map_only:  # the same maps without a_lm, for the map2alm route
     from dataclasses import replace
-    replace(sky, alm=None).write(f"{out}/sky-maps-only.fits")
+    ss.io.write_sky(replace(sky, alm=None), f"{out}/sky-maps-only.fits")
 alm = np.ascontiguousarray(sky.alm[0])
 lmax, nside = lmax_of_alm(alm.size), sky.nside
 npix = 12 * nside**2
@@ -88,6 +89,8 @@ def healpy_route():
     hp.alm2map_der1(hp.map2alm(gt, lmax=lmax), nside, lmax=lmax)
     hp.alm2map_der1(hp.map2alm(gp, lmax=lmax), nside, lmax=lmax)
 res["healpy_derivatives"] = clock(healpy_route)
+if map_only:  # the usual analysis of a map: healpy's map2alm with its 3 Jacobi iterations, T only
+    res["healpy_map2alm"] = clock(lambda: hp.map2alm(sky.maps[0], lmax=int(2.5 * nside), iter=3))
 
 pts = ss.CriticalPoints.load(f"{out}/points.fits").select("saddle")
 sel = pts[np.random.default_rng(0).choice(len(pts), min(sample, len(pts)), replace=False)]
@@ -116,6 +119,7 @@ BUDGET = [
     ("spectra (cached)", ("spectra",), 0.5),
     ("simulate", ("simulate",), 4.0),
     ("read the sky", ("read_sky",), None),
+    ("analysis of maps without a_lm", ("analysis",), None),
     ("writing the sky", ("write_sky",), 1.0),
     ("derivatives", ("derivatives",), None),
     ("critical points", ("critical_points",), 10.0),
@@ -169,6 +173,11 @@ def table(title, wall, summary, peak, args, base=None):
                     f"{der / own:.2f}x wall, {der_cpu / own_cpu:.2f}x CPU; the spin route's 4 syntheses {syn:.2f} s "
                     f"({syn / der:.1f}x); healpy successive alm2map_der1 {base['healpy_derivatives'][0]:.2f} s "
                     f"-> {base['healpy_derivatives'][0] / v:.1f}x slower")
+        if base and label == "analysis of maps without a_lm" and "healpy_map2alm" in base:
+            hp_wall = base["healpy_map2alm"][0]
+            note = (f"{summary['provenance']['analysis']['iterations']} iterations to "
+                    f"{summary['provenance']['analysis']['epsilon']:g}; healpy map2alm (iter=3) of T "
+                    f"{hp_wall:.2f} s -> {hp_wall / v:.1f}x")
         if label == "writing the points" and "write_points_background" in t:
             note = f"the wait for it; written in a background thread in {t['write_points_background']:.2f} s"
         if label == "writing the sky" and "write_sky_background" in t:
@@ -214,13 +223,15 @@ def main():
         wall, summary, peak = run_job(args, root / "run")
         res = subprocess.run([sys.executable, "-c", BASELINES, str(root / "run"), str(args.threads),
                               str(args.sample), "1" if args.map_only else "0"],
-                             check=True, capture_output=True, text=True, env=env(args))
+                             capture_output=True, text=True, env=env(args))
+        if res.returncode:
+            sys.exit(f"the baselines failed:\n{res.stderr}")
         base = json.loads(res.stdout.strip().splitlines()[-1])
         table(f"saddlestack run, Nside {args.nside}, {args.fwhm_arcmin:g}' beam, "
               f"lmax {summary['band_limit']['lmax']}", wall, summary, peak, args, base)
         if args.map_only:
             wall2, summary2, peak2 = run_job(args, root / "maps-only", sky=root / "run" / "sky-maps-only.fits")
-            table("the same sky as maps only (derivatives include map2alm)", wall2, summary2, peak2, args)
+            table("the same sky as maps only (the analysis comes first)", wall2, summary2, peak2, args, base)
         print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     finally:
         if not args.out:
