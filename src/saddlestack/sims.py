@@ -124,9 +124,10 @@ def analyse(maps: np.ndarray, lmax: int | None = None, *, epsilon: float = ANALY
 
     That rule, not the residual, decides, because a real map is not band-limited: its power above
     ``lmax`` stays in the residual however long one iterates. (ducc0's LSMR, used before, stops on
-    the residual: on a sky with power to 3 nside it ran 18 iterations at Nside 512 where 11 reach
-    1e-10.) A map band-limited at ``lmax`` ≤ :data:`ANALYSIS_LMAX_PER_NSIDE` · nside comes back to
-    ``epsilon``; above that the problem is ill conditioned (a warning is logged).
+    the residual: on a sky with power to 3 nside it ran 18 iterations at Nside 512, though its a_ℓm
+    were within 1e-10 of their final values after 11; this rule stops after 13, 1.2e-11 from a
+    1e-12 analysis.) A map band-limited at ``lmax`` ≤ :data:`ANALYSIS_LMAX_PER_NSIDE` · nside comes
+    back to ``epsilon``; above that the problem is ill conditioned (a warning is logged).
 
     Parameters
     ----------
@@ -138,7 +139,8 @@ def analyse(maps: np.ndarray, lmax: int | None = None, *, epsilon: float = ANALY
     epsilon : float
         Relative change of the a_ℓm (their norm, summed over the transform's fields) at which to stop.
     maxiter : int
-        Iteration limit per transform (about 11 reach 1e-10, 6 reach 1e-7).
+        Iteration limit per transform (T maps at Nside 512-2048 took 13-17 iterations to 1e-10 and
+        5-8 to 1e-7).
 
     Returns
     -------
@@ -164,7 +166,7 @@ def analyse(maps: np.ndarray, lmax: int | None = None, *, epsilon: float = ANALY
     if isinstance(lmax, bool) or int(lmax) != lmax or not 0 <= lmax <= 3 * nside - 1:
         raise InputError(f"lmax must be an integer in 0..{3 * nside - 1} (3 nside - 1), got {lmax!r}")
     lmax = int(lmax)
-    if not (isinstance(epsilon, (int, float)) and 0 < epsilon < 1):
+    if not (isinstance(epsilon, (int, float, np.integer, np.floating)) and 0 < epsilon < 1):
         raise InputError(f"epsilon must be a relative accuracy between 0 and 1, got {epsilon!r}")
     if isinstance(maxiter, bool) or int(maxiter) != maxiter or maxiter < 1:
         raise InputError(f"maxiter must be a positive integer, got {maxiter!r}")
