@@ -379,7 +379,8 @@ def _run(args) -> int:
     print(f"  lmax {band['lmax']}: {band['why']}")
     if "analysis" in prov:
         a = prov["analysis"]
-        print(f"  a_lm from the maps: {a['method']}, tolerance {a['epsilon']:g}, {a['iterations']} iterations; "
+        which = f", {a['fields']}" if "fields" in a else ""
+        print(f"  a_lm from the maps{which}: {a['method']}, tolerance {a['epsilon']:g}, {a['iterations']} iterations; "
               "residual |map - synthesis|/|map|: " + ", ".join(f"{k} {v:.1e}" for k, v in a["residual"].items()))
     print(f"  {config.field} critical points ({pts['method']}): {pts['saddle']} saddles, {pts['max']} maxima, "
           f"{pts['min']} minima (Euler {pts['euler']}); neighbour method: {pts['neighbour']['max']} hot, "

@@ -492,7 +492,7 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
             if t_only:
                 alm = np.vstack([alm, np.zeros((2, alm.shape[-1]), complex)])
         if t_only and sky.has_polarization:
-            info["fields"] = "T only: the search is in T and the stacks use the Q, U maps"
+            info["fields"] = "T only (the search is in T; the stacks use the Q, U maps)"
             search_alm = alm  # for the search alone: its E, B rows are not the sky's
         else:
             sky = dataclasses.replace(sky, alm=alm, meta=dict(sky.meta, analysis=info))
