@@ -165,10 +165,16 @@ def test_e_field_from_polarisation(scalar_spectra):
     direct = derivatives(sky.alm[1], 32)
     np.testing.assert_array_equal(e.hessian, direct.hessian)
     assert e.field == "E"
-    # Without stored alm, the E field is re-derived from the Q/U maps (map2alm, 1e-3 of rms).
+    # Without stored alm, E and B are re-derived from the Q, U maps alone (sims.analyse, to 1e-10;
+    # the sky is band-limited at 2 nside). Measured: rms 1.4e-13 (E), 1.8e-12 (B) of the field's,
+    # Hessians within 1.4e-12 and 1.3e-11 of their largest; 1e-9 leaves room for thread orders and
+    # is far below healpy's map2alm (iter=3) here: rms 3.8e-6 (E), 5.9e-5 (B).
     bare = ss.Sky(maps=sky.maps, fwhm=sky.fwhm)
-    e2 = derivatives(bare, field="E", lmax=64)
-    assert np.sqrt(np.mean((e2.value - e.value) ** 2)) < 1e-3 * e.value.std()
+    for field, row in (("E", 1), ("B", 2)):
+        exact = derivatives(sky.alm[row], 32)
+        again = derivatives(bare, field=field, lmax=64)
+        assert np.sqrt(np.mean((again.value - exact.value) ** 2)) < 1e-9 * exact.value.std(), field
+        assert np.abs(again.hessian - exact.hessian).max() < 1e-9 * np.abs(exact.hessian).max(), field
 
 
 def test_hessian_frame_orientation_rule():
