@@ -240,8 +240,9 @@ def test_analyse_stops_at_its_accuracy_on_a_map_that_is_not_band_limited(scalar_
     sky = ss.simulate_sky(scalar_spectra, nside, fwhm=np.radians(1.0), rng=3, lmax=3 * nside - 1)
     best, info = ss.sims.analyse(sky.maps, 80, epsilon=1e-13)
     assert info["converged"] and info["residual"]["T"] > 1e-4  # the power above 80 stays
-    # the residual the iterations keep is the one a synthesis gives (to rounding: 1e-9 relative
-    # is 1e7 times the float64 epsilon and 1e3 times below any error of the a_lm it would reveal)
+    # the residual the iterations keep is the one a synthesis gives (measured: equal to 1e-15 here;
+    # on a band-limited map, whose residual is 1e-11, within 3e-7 of it, rounding of the synthesis);
+    # 1e-9 allows for other thread orders
     back = ss.sims.synthesize(best, nside)
     true = np.sqrt(np.mean((sky.maps - back) ** 2, axis=1) / np.mean(sky.maps ** 2, axis=1))
     np.testing.assert_allclose([info["residual"][k] for k in "TQU"], true, rtol=1e-9)
