@@ -464,6 +464,13 @@ def test_read_planck_resmooth_matches_direct_synthesis(pr3):
     assert sky.meta["fwhm_arcmin"] == pytest.approx(30) and sky.meta["smoothed"] is True
     assert sky.meta["native_fwhm_arcmin"] == pytest.approx(5) and sky.meta["lmax"] == LMAX
     np.testing.assert_array_equal(sky.mask, ring_mask(pr3))
+    # to 1e-7, the precision of the float32 file: 5 iterations instead of 7 (measured), a_lm within
+    # 1.4e-9 of the 1e-10 analysis', and the same errors against the target (2.1e-9, 9.5e-10,
+    # 2.3e-9): the file's rounding, not the analysis, limits them, so the strict tolerance holds
+    loose = read_planck(pr3["path"], fwhm=fwhm, lmax=LMAX, epsilon=1e-7)
+    assert max(loose.meta["analysis"]["iterations"]) < min(analysis["iterations"])
+    assert np.all(np.linalg.norm(loose.alm - sky.alm, axis=1) < 1e-7 * np.linalg.norm(sky.alm, axis=1))
+    assert np.all(np.abs(loose.alm - target).max(axis=1) / np.abs(target).max(axis=1) < 1e-8)
 
 
 def test_read_planck_default_lmax(pr3):
@@ -599,6 +606,8 @@ def test_fwhm_smaller_than_native(pr3):
         read_planck(pr3["path"], fwhm=3 * ARCMIN)
     with pytest.raises(InputError, match="lmax only applies"):
         read_planck(pr3["path"], lmax=100)
+    with pytest.raises(InputError, match="epsilon only applies"):
+        read_planck(pr3["path"], epsilon=1e-7)
 
 
 def test_truncated_and_non_fits_files(pr3, tmp_path):

@@ -94,6 +94,31 @@ def test_run_on_a_planck_map_with_a_mask(planck_like, tmp_path, capsys):
     assert dist.max() < 1e-3 * hp.nside2resol(NSIDE), dist.max() / hp.nside2resol(NSIDE)
 
 
+def test_run_re_smooths_a_map_to_the_beam_asked(planck_like, tmp_path):
+    """--map with --fwhm-arcmin: the maps are analysed (all three, to RUN_ANALYSIS_EPSILON) and
+    re-beamed from 5' to 30'; the catalogue is the one of the true a_lm at 30' (the file holds them
+    to its float32 rounding). Measured: the same 9,172 points, moved by at most 4.9e-6 pixel; 1e-3
+    pixel is about what an analysis to 1e-4 moved them in the test above (1.4e-3)."""
+    from scipy.spatial import cKDTree
+
+    out = tmp_path / "job"
+    assert main(["-q", "run", "--map", str(planck_like["path"]), "--fwhm-arcmin", "30", "--size-deg", "4",
+                 "--npix", "16", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    analysis = summary["provenance"]["analysis"]
+    assert analysis["epsilon"] == ss.pipeline.RUN_ANALYSIS_EPSILON and len(analysis["iterations"]) == 2
+    assert summary["sky"]["fwhm_arcmin"] == pytest.approx(30)
+    target = beamed(gauss_alm(np.random.default_rng(11)), 30 * ARCMIN)  # the fixture's a_lm at 30'
+    truth = ss.Sky(maps=hp.alm2map(target, NSIDE, lmax=128, pol=True), fwhm=30 * ARCMIN,
+                   alm=hp.resize_alm(target, 128, 128, summary["band_limit"]["lmax"], summary["band_limit"]["lmax"]))
+    expected = ss.find_critical_points(truth, refine=True)
+    points = ss.CriticalPoints.load(out / "points.fits")
+    dist, j = cKDTree(hp.ang2vec(expected.theta, expected.phi)).query(hp.ang2vec(points.theta, points.phi))
+    assert len(points) == len(expected) and len(set(j)) == len(j), (len(points), len(expected))
+    np.testing.assert_array_equal(points.kind, expected.kind[j])
+    assert dist.max() < 1e-3 * hp.nside2resol(NSIDE), dist.max() / hp.nside2resol(NSIDE)
+
+
 def test_mask_rule_keeps_what_the_neighbour_rule_drops(planck_like):
     """The cost of find_critical_points' own rule (pixel and its 8 neighbours usable) on a mask of
     point-source holes, against the run's (pixel usable, no masked pixel within half the beam)."""

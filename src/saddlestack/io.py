@@ -260,7 +260,7 @@ def unit_warning(t_rms: float, unit_label: str = "uK_CMB") -> str | None:
 
 def read_planck(path, *, fwhm: float | None = None, field_mask: bool = True, nest: bool | None = None,
                 mask=None, lmax: int | None = None, native_fwhm: float = PLANCK_NATIVE_FWHM,
-                unit: str | None = None) -> Sky:
+                unit: str | None = None, epsilon: float | None = None) -> Sky:
     """Read a Planck PR3 IQU CMB map (or a plain healpy map file) as a µK RING :class:`Sky`.
 
     Parameters
@@ -293,6 +293,10 @@ def read_planck(path, *, fwhm: float | None = None, field_mask: bool = True, nes
     unit : str, optional
         Unit of the Stokes columns when their TUNIT is missing (K_CMB, mK_CMB, uK_CMB);
         without either, µK is assumed and a warning logged.
+    epsilon : float, optional
+        Relative accuracy of the re-smoothing's analysis (:func:`saddlestack.sims.analyse`;
+        default :data:`~saddlestack.sims.ANALYSIS_EPSILON`); only with ``fwhm``. 1e-7 is the
+        precision of a float32 map and takes about half the iterations of 1e-10.
 
     Returns
     -------
@@ -300,21 +304,22 @@ def read_planck(path, *, fwhm: float | None = None, field_mask: bool = True, nes
         Maps in µK, RING; ``fwhm`` is the target (or native) beam; bad (UNSEEN/NaN) pixels,
         which must all be masked, are set to 0.
     """
-    opts = _check_planck_options(fwhm, lmax, native_fwhm, nest, field_mask)
+    opts = _check_planck_options(fwhm, lmax, native_fwhm, nest, field_mask, epsilon)
     raw = _load_map_file(Path(path), nest=nest, field_mask=field_mask, unit=unit)
     return _finish(raw, mask=mask, **opts)
 
 
 def read_planck_halfdiff(hm1, hm2, *, fwhm: float | None = None, field_mask: bool = True,
                          nest: bool | None = None, mask=None, lmax: int | None = None,
-                         native_fwhm: float = PLANCK_NATIVE_FWHM, unit: str | None = None) -> Sky:
+                         native_fwhm: float = PLANCK_NATIVE_FWHM, unit: str | None = None,
+                         epsilon: float | None = None) -> Sky:
     """Half-mission half-difference (hm1 - hm2)/2 in µK: a signal-free noise estimate.
 
     ``hm1`` and ``hm2`` are Planck PR3 files of the same Nside (e.g. ``..._hm1.fits`` and
     ``..._hm2.fits``); ``fwhm`` and the other keywords are those of :func:`read_planck`
     and apply to both (the masks of the two files are combined by AND).
     """
-    opts = _check_planck_options(fwhm, lmax, native_fwhm, nest, field_mask)
+    opts = _check_planck_options(fwhm, lmax, native_fwhm, nest, field_mask, epsilon)
     a, b = (_load_map_file(Path(p), nest=nest, field_mask=field_mask, unit=unit) for p in (hm1, hm2))
     if a.meta["nside"] != b.meta["nside"]:
         raise InputError(f"half-mission files differ in Nside: {hm1} has {a.meta['nside']}, "
@@ -454,7 +459,7 @@ class _Raw:
     meta: dict
 
 
-def _check_planck_options(fwhm, lmax, native_fwhm, nest, field_mask) -> dict:
+def _check_planck_options(fwhm, lmax, native_fwhm, nest, field_mask, epsilon=None) -> dict:
     """Validate the keywords shared by the Planck readers; return those :func:`_finish` takes."""
     if nest is not None and not isinstance(nest, (bool, np.bool_)):
         raise InputError(f"nest must be True, False or None, got {nest!r}")
@@ -473,10 +478,12 @@ def _check_planck_options(fwhm, lmax, native_fwhm, nest, field_mask) -> dict:
         if isinstance(lmax, bool) or not isinstance(lmax, (int, np.integer)) or lmax < 1:
             raise InputError(f"lmax must be a positive integer, got {lmax!r}")
         lmax = int(lmax)
-    return {"fwhm": fwhm, "lmax": lmax, "native": native}
+    if epsilon is not None and fwhm is None:
+        raise InputError("epsilon only applies when re-smoothing; pass fwhm= too")
+    return {"fwhm": fwhm, "lmax": lmax, "native": native, "epsilon": epsilon}
 
 
-def _finish(raw: _Raw, *, mask, fwhm, lmax, native) -> Sky:
+def _finish(raw: _Raw, *, mask, fwhm, lmax, native, epsilon=None) -> Sky:
     """Apply masks, check bad pixels, re-smooth if asked, and build the Sky."""
     nside = raw.meta["nside"]
     meta = dict(raw.meta, native_fwhm_arcmin=native / _ARCMIN, masks=list(raw.meta["masks"]))
@@ -503,7 +510,7 @@ def _finish(raw: _Raw, *, mask, fwhm, lmax, native) -> Sky:
     alm = None
     if fwhm is not None:
         lmax = int(ANALYSIS_LMAX_PER_NSIDE * nside) if lmax is None else lmax
-        maps, alm, analysis = _resmooth(maps, fwhm, native, lmax)
+        maps, alm, analysis = _resmooth(maps, fwhm, native, lmax, epsilon)
         meta.update(lmax=lmax, analysis=analysis)
     meta.update(fwhm_arcmin=(native if fwhm is None else fwhm) / _ARCMIN, smoothed=fwhm is not None)
     return Sky(maps=maps, fwhm=native if fwhm is None else fwhm, mask=usable, alm=alm, meta=meta)
@@ -548,15 +555,16 @@ def _user_mask(mask, nside):
     return arr, "array"
 
 
-def _resmooth(maps, fwhm, native, lmax):
+def _resmooth(maps, fwhm, native, lmax, epsilon=None):
     """Re-beam µK T,Q,U maps from ``native`` to ``fwhm`` (radians) up to ``lmax``.
 
-    The a_ℓm come from :func:`saddlestack.sims.analyse` (iterative least squares to 1e-10);
-    returns the maps, the a_ℓm and the analysis record (method, iterations, residual).
+    The a_ℓm come from :func:`saddlestack.sims.analyse` (iterative least squares to ``epsilon``,
+    None: its default); returns the maps, the a_ℓm and the analysis record (method, iterations,
+    residual).
     """
     from .sims import analyse, synthesize
 
-    alm, info = analyse(maps, lmax)
+    alm, info = analyse(maps, lmax) if epsilon is None else analyse(maps, lmax, epsilon=epsilon)
     ratio = hp.gauss_beam(fwhm, lmax=lmax, pol=True) / hp.gauss_beam(native, lmax=lmax, pol=True)
     for i in range(3):  # columns of gauss_beam(pol=True): T, E, B, TE
         alm[i] = hp.almxfl(alm[i], ratio[:, i])

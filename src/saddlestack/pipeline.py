@@ -469,8 +469,10 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
     lmax, _ = config.band_limit()
     if config.map is not None:
         with timer("read_map"):
+            resmooth = config.map_fwhm is not None
             sky = read_planck(config.map, fwhm=config.map_fwhm, mask=config.mask, native_fwhm=config.native_fwhm,
-                              unit=config.unit, lmax=lmax if config.map_fwhm is not None else None)
+                              unit=config.unit, lmax=lmax if resmooth else None,
+                              epsilon=RUN_ANALYSIS_EPSILON if resmooth else None)
         if "unit_warning" in sky.meta:
             provenance["unit_warning"] = sky.meta["unit_warning"]
         if "analysis" in sky.meta:
