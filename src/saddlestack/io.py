@@ -46,7 +46,7 @@ from astropy.io import fits
 from ._atomic import atomic_path
 from .conventions import POLARIZATION_CONVENTION, POLARIZATION_CONVENTIONS
 from .errors import InputError, bad_pixels, check_finite_maps, check_fwhm, check_nside, nside_from_npix
-from .sims import ANALYSIS_LMAX_PER_NSIDE
+from .sims import ANALYSIS_EPSILON, ANALYSIS_LMAX_PER_NSIDE
 from .sky import Sky, package_version
 
 __all__ = ["write_sky", "read_sky", "read_planck", "read_planck_halfdiff", "read_mask", "write_points",
@@ -480,10 +480,10 @@ def _check_planck_options(fwhm, lmax, native_fwhm, nest, field_mask, epsilon=Non
         lmax = int(lmax)
     if epsilon is not None and fwhm is None:
         raise InputError("epsilon only applies when re-smoothing; pass fwhm= too")
-    return {"fwhm": fwhm, "lmax": lmax, "native": native, "epsilon": epsilon}
+    return {"fwhm": fwhm, "lmax": lmax, "native": native, "epsilon": ANALYSIS_EPSILON if epsilon is None else epsilon}
 
 
-def _finish(raw: _Raw, *, mask, fwhm, lmax, native, epsilon=None) -> Sky:
+def _finish(raw: _Raw, *, mask, fwhm, lmax, native, epsilon) -> Sky:
     """Apply masks, check bad pixels, re-smooth if asked, and build the Sky."""
     nside = raw.meta["nside"]
     meta = dict(raw.meta, native_fwhm_arcmin=native / _ARCMIN, masks=list(raw.meta["masks"]))
@@ -555,16 +555,15 @@ def _user_mask(mask, nside):
     return arr, "array"
 
 
-def _resmooth(maps, fwhm, native, lmax, epsilon=None):
+def _resmooth(maps, fwhm, native, lmax, epsilon):
     """Re-beam µK T,Q,U maps from ``native`` to ``fwhm`` (radians) up to ``lmax``.
 
-    The a_ℓm come from :func:`saddlestack.sims.analyse` (iterative least squares to ``epsilon``,
-    None: its default); returns the maps, the a_ℓm and the analysis record (method, iterations,
-    residual).
+    The a_ℓm come from :func:`saddlestack.sims.analyse` (iterative least squares to ``epsilon``);
+    returns the maps, the a_ℓm and the analysis record (method, iterations, residual).
     """
     from .sims import analyse, synthesize
 
-    alm, info = analyse(maps, lmax) if epsilon is None else analyse(maps, lmax, epsilon=epsilon)
+    alm, info = analyse(maps, lmax, epsilon=epsilon)
     ratio = hp.gauss_beam(fwhm, lmax=lmax, pol=True) / hp.gauss_beam(native, lmax=lmax, pol=True)
     for i in range(3):  # columns of gauss_beam(pol=True): T, E, B, TE
         alm[i] = hp.almxfl(alm[i], ratio[:, i])
