@@ -345,9 +345,11 @@ def _reproduce(cfg, out: Path, jobs, progress: bool) -> dict:
     # -- Figures 6, 7 on a map -------------------------------------------------------------------
     if planck is not None:
         from .io import read_planck
+        from .pipeline import RUN_ANALYSIS_EPSILON
 
         with timer("planck"):
-            psky = read_planck(planck, fwhm=cfg.fwhm)
+            # re-smoothed with the run's analysis accuracy, the precision of a float32 map
+            psky = read_planck(planck, fwhm=cfg.fwhm, epsilon=RUN_ANALYSIS_EPSILON)
             plmax = psky.lmax if psky.lmax is not None else 3 * psky.nside - 1
             pspec = camb_spectra("scalar", lmax=max(plmax, 2))
             ppts = find_critical_points(psky, refine=True)
