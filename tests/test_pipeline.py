@@ -60,6 +60,11 @@ def test_run_on_a_planck_map_with_a_mask(planck_like, tmp_path, capsys):
     # a search in T analyses T alone (one transform), to RUN_ANALYSIS_EPSILON
     assert analysis["fields"].startswith("T only") and len(analysis["iterations"]) == 1
     assert analysis["epsilon"] == ss.pipeline.RUN_ANALYSIS_EPSILON
+    # the report says where the sky came from and how its a_lm were made (it once called every
+    # sky without --sky "simulated scalar sky, seed 42")
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert f"map file {planck_like['path']}, mask {planck_like['mask']}" in page and "seed 42" not in page
+    assert "a_ℓm from the maps" in page and "T only (the search is in T" in page
     # the mask rule: every kept point sits in a usable pixel with no masked pixel centre within
     # the margin (half the 5' beam), checked by brute force with query_disc
     points = ss.CriticalPoints.load(out / "points.fits")

@@ -249,6 +249,24 @@ def _theory_rows(theory: dict) -> list:
     return rows
 
 
+def _sky_source(config: dict) -> str:
+    """Where the run's sky came from, in words: a map file (and its mask), a sky file, or a seed."""
+    if config.get("map"):
+        where = f"map file {config['map']}"
+        return where + (f", mask {config['mask']}" if isinstance(config.get("mask"), str) else "")
+    if config.get("sky"):
+        return f"sky file {config['sky']}"
+    return f"simulated {config.get('mode', 'scalar')} sky, seed {config.get('seed')}"
+
+
+def _analysis_text(a: dict) -> str:
+    """The analysis record of ``sims.analyse`` as the run summary keeps it, in one line."""
+    fields = f"{a['fields']}; " if a.get("fields") else ""
+    resid = ", ".join(f"{k} {v:.1e}" for k, v in a.get("residual", {}).items())
+    return (f"{fields}{a.get('method', '')}, tolerance {fmt(a.get('epsilon'))}, {a.get('iterations')} "
+            f"iterations; residual |map − synthesis|/|map| {resid}")
+
+
 def write_run_report(summary: dict, out_dir) -> Path:
     """Write ``out_dir/report.html`` for one ``saddlestack run`` from the summary dict that
     :func:`saddlestack.pipeline.run_pipeline` returns (config, band_limit, sky, points,
@@ -265,14 +283,16 @@ def write_run_report(summary: dict, out_dir) -> Path:
     band = summary.get("band_limit", {})
     pts = summary.get("points", {})
     field_name = config.get("field", "T")
-    where = f"sky file {config['sky']}" if config.get("sky") else (
-        f"simulated {config.get('mode', 'scalar')} sky, seed {config.get('seed')}")
+    source = _sky_source(config)
     rms = sky.get("rms_uK", {})
-    sky_rows = [["sky", where], ["Nside", fmt(sky.get("nside"))],
+    sky_rows = [["sky", source], ["Nside", fmt(sky.get("nside"))],
                 ["beam FWHM", f"{fmt(sky.get('fwhm_arcmin'), 3)} arcmin"],
                 ["band limit", f"ℓ ≤ {band.get('lmax')} ({band.get('why', '')})"],
                 ["usable fraction", fmt(sky.get("usable_fraction"), 3)],
                 ["rms T, Q, U", ", ".join(f"{k} {fmt(v, 3)} µK" for k, v in rms.items())]]
+    analysis = summary.get("provenance", {}).get("analysis")
+    if analysis:  # the maps came without a_lm
+        sky_rows.append(["a_ℓm from the maps", _analysis_text(analysis)])
     nb = pts.get("neighbour", {})
     point_rows = [[f"{field_name} critical points ({pts.get('method', '')})", fmt(pts.get("saddle")),
                    fmt(pts.get("max")), fmt(pts.get("min")), fmt(pts.get("euler"))],
@@ -310,7 +330,7 @@ def write_run_report(summary: dict, out_dir) -> Path:
     if timings:
         sections.append(Section("Timings", anchor="timings", tables=(
             Table(("step", "wall time [s]"), [[k, {"text": f"{v:.1f}", "class": "num"}] for k, v in timings.items()]),)))
-    meta = f"saddlestack run · {where} · Nside {sky.get('nside')} · {field_name} points"
+    meta = f"saddlestack run · {source} · Nside {sky.get('nside')} · {field_name} points"
     return write_page(out_dir / "report.html", "saddlestack run", sections, meta=meta, intro=(
         "One sky: its critical points, the stacks around them, and the theory over them. Figures follow the "
         "layout of the paper (Jow, Contreras, Scott & Bunn, 'Taller in the saddle'); `saddlestack reproduce` "
