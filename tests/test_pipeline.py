@@ -57,6 +57,7 @@ def test_run_on_a_planck_map_with_a_mask(planck_like, tmp_path, capsys):
     analysis = summary["provenance"]["analysis"]
     assert analysis["lmax"] == 160 and analysis["converged"] and max(analysis["residual"].values()) < 1e-6
     assert "a_lm from the maps, T only (the search is in T" in text and "unit" not in summary["provenance"]
+    assert f"sky: map file {planck_like['path']}, mask {planck_like['mask']}, nside 64" in text
     # a search in T analyses T alone (one transform), to RUN_ANALYSIS_EPSILON
     assert analysis["fields"].startswith("T only") and len(analysis["iterations"]) == 1
     assert analysis["epsilon"] == ss.pipeline.RUN_ANALYSIS_EPSILON
@@ -164,7 +165,8 @@ def test_unit_warning_says_which_unit(planck_like, tmp_path, capsys, monkeypatch
     from saddlestack import pipeline
 
     def stub(config):
-        return {"sky": pipeline.sky_summary(sky), "provenance": {"unit_warning": sky.meta["unit_warning"]},
+        return {"config": {"map": str(mk)}, "sky": pipeline.sky_summary(sky),
+                "provenance": {"unit_warning": sky.meta["unit_warning"]},
                 "points": {"method": "gradient", "saddle": 0, "max": 0, "min": 0, "euler": 0,
                            "neighbour": {"max": 0, "min": 0}, "mask": {}},
                 "band_limit": {"lmax": 1, "why": ""}, "stacks": {}, "theory": {}, "timings_s": {}, "outputs": []}

@@ -369,10 +369,12 @@ def _run(args) -> int:
                       nbins=args.nbins, covariance_sims=args.covariance_sims, workers=args.local_workers,
                       neighbour_stacks=args.neighbour_stacks)
     summary = run_pipeline(config)
+    from .report import sky_source
+
     sky, pts, band = summary["sky"], summary["points"], summary["band_limit"]
     print(f"saddlestack run -> {config.out}/")
-    print(f"  sky: nside {sky['nside']}, fwhm {sky['fwhm_arcmin']:.1f} arcmin, usable {sky['usable_fraction']:.1%}, "
-          f"rms T {sky['rms_uK']['T']:.1f} µK, Q {sky['rms_uK']['Q']:.2f} µK, U {sky['rms_uK']['U']:.2f} µK")
+    print(f"  sky: {sky_source(summary['config'])}, nside {sky['nside']}, fwhm {sky['fwhm_arcmin']:.1f} arcmin, "
+          f"usable {sky['usable_fraction']:.1%}, rms T {sky['rms_uK']['T']:.1f} µK, Q {sky['rms_uK']['Q']:.2f} µK, U {sky['rms_uK']['U']:.2f} µK")
     prov = summary["provenance"]
     if "unit_warning" in prov:
         print(f"  WARNING: {prov['unit_warning']}")

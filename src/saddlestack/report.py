@@ -20,7 +20,7 @@ from pathlib import Path
 from ._atomic import atomic_path
 from .errors import InputError
 
-__all__ = ["Figure", "Table", "Section", "render_page", "write_page", "write_run_report", "VERDICTS"]
+__all__ = ["Figure", "Table", "Section", "render_page", "write_page", "write_run_report", "sky_source", "VERDICTS"]
 
 #: Verdict classes of the numbers table: the CSS class of each verdict's first word.
 VERDICTS = {"reproduced": "ok", "not reproduced": "bad", "the paper is wrong": "wrong", "not tested": "na"}
@@ -249,7 +249,7 @@ def _theory_rows(theory: dict) -> list:
     return rows
 
 
-def _sky_source(config: dict) -> str:
+def sky_source(config: dict) -> str:
     """Where the run's sky came from, in words: a map file (and its mask), a sky file, or a seed."""
     if config.get("map"):
         where = f"map file {config['map']}"
@@ -283,7 +283,7 @@ def write_run_report(summary: dict, out_dir) -> Path:
     band = summary.get("band_limit", {})
     pts = summary.get("points", {})
     field_name = config.get("field", "T")
-    source = _sky_source(config)
+    source = sky_source(config)
     rms = sky.get("rms_uK", {})
     sky_rows = [["sky", source], ["Nside", fmt(sky.get("nside"))],
                 ["beam FWHM", f"{fmt(sky.get('fwhm_arcmin'), 3)} arcmin"],
