@@ -56,7 +56,7 @@ def test_run_on_a_planck_map_with_a_mask(planck_like, tmp_path, capsys):
     # 128 < 160, so only the float32 rounding of the file (2e-8 rms) is left
     analysis = summary["provenance"]["analysis"]
     assert analysis["lmax"] == 160 and analysis["converged"] and max(analysis["residual"].values()) < 1e-6
-    assert "a_lm from the maps, T only (the search is in T" in text and "unit" not in summary["provenance"]
+    assert "a_lm from the maps: T only (the search is in T" in text and "unit" not in summary["provenance"]
     assert f"sky: map file {planck_like['path']}, mask {planck_like['mask']}, nside 64" in text
     # a search in T analyses T alone (one transform), to RUN_ANALYSIS_EPSILON
     assert analysis["fields"].startswith("T only") and len(analysis["iterations"]) == 1

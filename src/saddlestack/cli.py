@@ -369,7 +369,7 @@ def _run(args) -> int:
                       nbins=args.nbins, covariance_sims=args.covariance_sims, workers=args.local_workers,
                       neighbour_stacks=args.neighbour_stacks)
     summary = run_pipeline(config)
-    from .report import sky_source
+    from .report import analysis_text, sky_source
 
     sky, pts, band = summary["sky"], summary["points"], summary["band_limit"]
     print(f"saddlestack run -> {config.out}/")
@@ -380,10 +380,7 @@ def _run(args) -> int:
         print(f"  WARNING: {prov['unit_warning']}")
     print(f"  lmax {band['lmax']}: {band['why']}")
     if "analysis" in prov:
-        a = prov["analysis"]
-        which = f", {a['fields']}" if "fields" in a else ""
-        print(f"  a_lm from the maps{which}: {a['method']}, tolerance {a['epsilon']:g}, {a['iterations']} iterations; "
-              "residual |map - synthesis|/|map|: " + ", ".join(f"{k} {v:.1e}" for k, v in a["residual"].items()))
+        print(f"  a_lm from the maps: {analysis_text(prov['analysis'])}")
     print(f"  {config.field} critical points ({pts['method']}): {pts['saddle']} saddles, {pts['max']} maxima, "
           f"{pts['min']} minima (Euler {pts['euler']}); neighbour method: {pts['neighbour']['max']} hot, "
           f"{pts['neighbour']['min']} cold spots")

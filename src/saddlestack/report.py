@@ -20,7 +20,8 @@ from pathlib import Path
 from ._atomic import atomic_path
 from .errors import InputError
 
-__all__ = ["Figure", "Table", "Section", "render_page", "write_page", "write_run_report", "sky_source", "VERDICTS"]
+__all__ = ["Figure", "Table", "Section", "render_page", "write_page", "write_run_report", "sky_source", "analysis_text",
+           "VERDICTS"]
 
 #: Verdict classes of the numbers table: the CSS class of each verdict's first word.
 VERDICTS = {"reproduced": "ok", "not reproduced": "bad", "the paper is wrong": "wrong", "not tested": "na"}
@@ -250,17 +251,19 @@ def _theory_rows(theory: dict) -> list:
 
 
 def sky_source(config: dict) -> str:
-    """Where the run's sky came from, in words: a map file (and its mask), a sky file, or a seed."""
+    """Where the run's sky came from, in words: a map file or a sky file (and the mask given with
+    it), or a seed."""
+    mask = f", mask {config['mask']}" if isinstance(config.get("mask"), str) else ""
     if config.get("map"):
-        where = f"map file {config['map']}"
-        return where + (f", mask {config['mask']}" if isinstance(config.get("mask"), str) else "")
+        return f"map file {config['map']}{mask}"
     if config.get("sky"):
-        return f"sky file {config['sky']}"
+        return f"sky file {config['sky']}{mask}"
     return f"simulated {config.get('mode', 'scalar')} sky, seed {config.get('seed')}"
 
 
-def _analysis_text(a: dict) -> str:
-    """The analysis record of ``sims.analyse`` as the run summary keeps it, in one line."""
+def analysis_text(a: dict) -> str:
+    """The analysis record of ``sims.analyse`` as the run summary keeps it, in one line (the
+    report's row and the run's printed summary)."""
     fields = f"{a['fields']}; " if a.get("fields") else ""
     resid = ", ".join(f"{k} {v:.1e}" for k, v in a.get("residual", {}).items())
     return (f"{fields}{a.get('method', '')}, tolerance {fmt(a.get('epsilon'))}, {a.get('iterations')} "
@@ -292,7 +295,7 @@ def write_run_report(summary: dict, out_dir) -> Path:
                 ["rms T, Q, U", ", ".join(f"{k} {fmt(v, 3)} µK" for k, v in rms.items())]]
     analysis = summary.get("provenance", {}).get("analysis")
     if analysis:  # the maps came without a_lm
-        sky_rows.append(["a_ℓm from the maps", _analysis_text(analysis)])
+        sky_rows.append(["a_ℓm from the maps", analysis_text(analysis)])
     nb = pts.get("neighbour", {})
     point_rows = [[f"{field_name} critical points ({pts.get('method', '')})", fmt(pts.get("saddle")),
                    fmt(pts.get("max")), fmt(pts.get("min")), fmt(pts.get("euler"))],
