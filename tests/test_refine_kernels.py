@@ -354,7 +354,7 @@ def test_poincare_hopf_cells_hold_the_known_critical_points(rotation):
 
 def test_dual_corners_are_built_once_per_nside_and_read_only():
     """The dual cells depend on the grid alone, so an ensemble's skies of one Nside share one
-    build (1.3 s at Nside 1024). Shared arrays must be read-only: a consumer writing into them
+    build (0.4 s at Nside 1024). Shared arrays must be read-only: a consumer writing into them
     would corrupt every later search. Another Nside replaces the cached one."""
     from saddlestack.refine import _dual_corners
 
@@ -368,6 +368,35 @@ def test_dual_corners_are_built_once_per_nside_and_read_only():
     assert other.shape == (12 * 8**2 + 4 * 8 + 1, 4)
     assert _dual_corners(16)[0] is not corners  # rebuilt (maxsize 1), with the same cells
     np.testing.assert_array_equal(_dual_corners(16)[0], corners)
+
+
+@pytest.mark.parametrize("nside", [1, 2, 4, 8, 32, 128])
+def test_north_vertex_cells_are_ducc0s_neighbours(nside):
+    """The ring-by-ring corners (HEALPix's ring2xyf and xyf2ring, re-implemented in numba) must
+    be ducc0's NW, N, NE neighbours of every pixel, exactly: the rows left to ducc0 (faces'
+    northern edges) and all the others. Nside 1 is all edges; 128 has every kind of ring."""
+    import ducc0
+
+    from saddlestack._refine_kernels import north_vertex_cells
+    from saddlestack.refine import _dual_corners
+
+    npix = 12 * nside**2
+    nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(np.arange(npix))
+    rows = np.empty((npix, 4), np.int64)
+    north_vertex_cells(nside, rows)
+    np.testing.assert_array_equal(rows[:, 0], np.arange(npix))
+    inside = rows[:, 1] >= 0
+    x, y, _ = hp.pix2xyf(nside, np.arange(npix))
+    np.testing.assert_array_equal(inside, (x < nside - 1) & (y < nside - 1))
+    np.testing.assert_array_equal(rows[inside, 1:], nb[inside, 2:5])
+    # the whole construction: ducc0's neighbours everywhere, then the seam rows dropped
+    expected = np.concatenate([np.arange(npix)[:, None], nb[:, 2:5]], axis=1)
+    corners, south = _dual_corners(nside)
+    seam = hp.xyf2pix(nside, np.repeat(np.arange(nside), 4), nside - 1, np.tile(np.arange(4), nside))
+    expected[seam[seam != 0]] = -1
+    np.testing.assert_array_equal(corners[:npix], expected)
+    nb_s = nb[south]
+    np.testing.assert_array_equal(corners[npix:], np.stack([south, nb_s[:, 6], nb_s[:, 7], nb_s[:, 0]], axis=1))
 
 
 @pytest.mark.parametrize("n, span", [(0, 10), (1, 10), (7, 3), (5000, 100), (200_000, 2**44)])

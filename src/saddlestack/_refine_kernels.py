@@ -191,20 +191,21 @@ def _turn(vec, gvec, i, j, approx=False):
     """Angle, in (−π, π], from the parallel transport of the tangent vector gvec[i] along the
     great circle from vec[i] to vec[j], to gvec[j] (positive anticlockwise about vec[j]);
     ``approx``: by :func:`_atan2_approx`."""
+    # Rodrigues rotation about A = vec[i] × vec[j] (|A| = sin, vec[i]·vec[j] = cos of the angle
+    # between the points): w = v cos + A × v + A (A·v) / (1 + cos), since (1 − cos)/sin² =
+    # 1/(1 + cos). Only w's direction matters, so w (1 + cos) (> 0) is taken: no division,
+    # where the unit axis took a square root and three (~20% off `cell_indices`).
     ax = vec[i, 1] * vec[j, 2] - vec[i, 2] * vec[j, 1]
     ay = vec[i, 2] * vec[j, 0] - vec[i, 0] * vec[j, 2]
     az = vec[i, 0] * vec[j, 1] - vec[i, 1] * vec[j, 0]
-    s = math.sqrt(ax * ax + ay * ay + az * az)
     c = vec[i, 0] * vec[j, 0] + vec[i, 1] * vec[j, 1] + vec[i, 2] * vec[j, 2]
+    c1 = 1.0 + c
     vx, vy, vz = gvec[i, 0], gvec[i, 1], gvec[i, 2]
-    if s > 0.0:
-        ax, ay, az = ax / s, ay / s, az / s
-        ad = ax * vx + ay * vy + az * vz
-        # Rodrigues rotation about a by the angle between the points (a ⊥ both).
-        wx = vx * c + (ay * vz - az * vy) * s + ax * ad * (1.0 - c)
-        wy = vy * c + (az * vx - ax * vz) * s + ay * ad * (1.0 - c)
-        wz = vz * c + (ax * vy - ay * vx) * s + az * ad * (1.0 - c)
-        vx, vy, vz = wx, wy, wz
+    ad = ax * vx + ay * vy + az * vz
+    wx = (vx * c + (ay * vz - az * vy)) * c1 + ax * ad
+    wy = (vy * c + (az * vx - ax * vz)) * c1 + ay * ad
+    wz = (vz * c + (ax * vy - ay * vx)) * c1 + az * ad
+    vx, vy, vz = wx, wy, wz
     ux, uy, uz = gvec[j, 0], gvec[j, 1], gvec[j, 2]
     cx = vy * uz - vz * uy
     cy = vz * ux - vx * uz
@@ -565,3 +566,74 @@ def polygon_areas(pts, out):
         for m in range(1, poly.shape[0] - 1):
             total += _triangle_area(poly, 0, m, m + 1)
         out[r] = total
+
+
+# -- the dual complex's cells ---------------------------------------------------------------------
+#: HEALPix base-face tables (healpix_base.cc): ring of each face's southern corner, in units of
+#: Nside, and longitude of its corner, in units of π/4.
+_JRLL = np.array([2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4], np.int64)
+_JPLL = np.array([1, 3, 5, 7, 0, 2, 4, 6, 1, 3, 5, 7], np.int64)
+
+
+@njit(cache=True, inline="always")
+def _xyf2ring(nside, ix, iy, face):
+    """RING index of the pixel (ix, iy) of base face ``face`` (HEALPix ``xyf2ring``)."""
+    jr = _JRLL[face] * nside - ix - iy - 1  # ring, 1 .. 4 nside − 1
+    if jr < nside:
+        nr, before, kshift = jr, 2 * jr * (jr - 1), 0
+    elif jr <= 3 * nside:
+        nr, before, kshift = nside, 2 * nside * (nside - 1) + (jr - nside) * 4 * nside, (jr - nside) & 1
+    else:
+        nr = 4 * nside - jr
+        nr, before, kshift = nr, 12 * nside * nside - 2 * nr * (nr + 1), 0
+    jp = (_JPLL[face] * nr + ix - iy + 1 + kshift) // 2
+    if jp < 1:
+        jp += 4 * nside
+    return before + jp - 1
+
+
+@njit(cache=True, parallel=True)
+def north_vertex_cells(nside, corners):
+    """Rows p of ``corners`` (npix, 4): p and its NW, N and NE neighbours (the order of
+    HEALPix's ``neighbours``, RING), which surround its north vertex; −1 in the rows of the
+    pixels on a face's northern edges (x or y = nside − 1), whose neighbours lie on other faces
+    (the caller takes those from ducc0). Ring by ring: each pixel's face and (x, y) follow
+    HEALPix's ``ring2xyf`` without its square root, the neighbours its ``xyf2ring``."""
+    nring = 4 * nside - 1
+    for i in prange(nring):
+        iring = i + 1
+        if iring < nside:
+            nr, start, kshift = iring, 2 * iring * (iring - 1), 0
+        elif iring <= 3 * nside:
+            nr, start, kshift = nside, 2 * nside * (nside - 1) + (iring - nside) * 4 * nside, (iring + nside) & 1
+        else:
+            nr = 4 * nside - iring
+            nr, start, kshift = nr, 12 * nside * nside - 2 * nr * (nr + 1), 0
+        npx = 4 * nr
+        for j in range(npx):
+            iphi = j + 1
+            if iring < nside:
+                face = (iphi - 1) // nr
+            elif iring <= 3 * nside:
+                tmp = iring - nside
+                ifm = (iphi - ((tmp + 1) >> 1) + nside - 1) // nside
+                ifp = (iphi - ((2 * nside + 1 - tmp) >> 1) + nside - 1) // nside
+                face = (ifp | 4) if ifp == ifm else (ifp if ifp < ifm else ifm + 8)
+            else:
+                face = (iphi - 1) // nr + 8
+            irt = iring - (2 + (face >> 2)) * nside + 1
+            ipt = 2 * iphi - _JPLL[face] * nr - kshift - 1
+            if ipt >= 2 * nside:
+                ipt -= 8 * nside
+            ix = (ipt - irt) >> 1
+            iy = (-ipt - irt) >> 1
+            p = start + j
+            corners[p, 0] = p
+            if ix + 1 < nside and iy + 1 < nside:
+                corners[p, 1] = _xyf2ring(nside, ix, iy + 1, face)
+                corners[p, 2] = _xyf2ring(nside, ix + 1, iy + 1, face)
+                corners[p, 3] = _xyf2ring(nside, ix + 1, iy, face)
+            else:
+                corners[p, 1] = -1
+                corners[p, 2] = -1
+                corners[p, 3] = -1

@@ -40,7 +40,8 @@ import healpy as hp
 import numpy as np
 
 from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_centroids, cell_indices, classify_seeds, first_occurrences,
-                              locate_in_cells, loop_turns, move_points, newton_update, pair_turns, polygon_areas,
+                              locate_in_cells, loop_turns, move_points, newton_update, north_vertex_cells, pair_turns,
+                              polygon_areas,
                               ring_tangent_gradients, tangent_vectors, vec_angles)
 from .hessian import Derivatives, PointEvaluator
 from .threads import n_threads, with_numba_threads
@@ -230,7 +231,7 @@ class Cells(NamedTuple):
 
 
 @functools.lru_cache(maxsize=1)
-def _dual_corners(nside: int, chunk: int = 1 << 20):
+def _dual_corners(nside: int):
     """Corner pixels (RING) of the cells of pixel centres about each vertex of the pixel grid.
 
     Kept for the last Nside (read-only arrays): the cells depend on the grid alone, and an
@@ -263,11 +264,15 @@ def _dual_corners(nside: int, chunk: int = 1 << 20):
                                        np.tile(np.arange(8, 12), nside - 1)),
                             hp.xyf2pix(nside, [0] * 5, 0, [8, 4, 5, 6, 7])]).astype(np.int64)
     corners = np.empty((npix + south.size, 4), np.int64)
-    for lo in range(0, npix, chunk):
-        pix = np.arange(lo, min(lo + chunk, npix))
-        nb = base.neighbors(pix, nthreads=n_threads())
-        corners[lo:lo + pix.size, 0] = pix
-        corners[lo:lo + pix.size, 1:] = nb[:, 2:5]
+    # Inside a face, ring by ring (0.15 s at Nside 1024, 2 threads, against 1.1 s for ducc0's
+    # neighbours of every pixel); on the faces' northern edges, whose neighbours lie on other
+    # faces, from ducc0.
+    north_vertex_cells(nside, corners[:npix])
+    edge = np.arange(2 * nside - 1)
+    ex = np.minimum(edge, nside - 1)  # (0..nside−1, nside−1), then (nside−1, nside−2..0)
+    ey = np.where(edge < nside, nside - 1, 2 * nside - 2 - edge)
+    edge_pix = hp.xyf2pix(nside, np.tile(ex, 12), np.tile(ey, 12), np.repeat(np.arange(12), edge.size))
+    corners[edge_pix, 1:] = base.neighbors(edge_pix.astype(np.int64), nthreads=n_threads())[:, 2:5]
     corners[seam[seam != 0]] = -1
     nb = base.neighbors(south, nthreads=n_threads())
     corners[npix:] = np.stack([south, nb[:, 6], nb[:, 7], nb[:, 0]], axis=1)
