@@ -69,9 +69,9 @@ def _stack(nbin=40, fields=("T", "Q", "U", "Qr", "Ur")):
 
 @pytest.mark.parametrize("which", ["stack", "comparison"])
 def test_fixed_panel_layout_keeps_every_label_on_the_canvas(tmp_path, which):
-    """The image-panel figures use fixed margins (plots.PANEL_MARGINS) instead of the constrained
-    layout: every axes' and colour bar's ticks, labels and titles must stay inside the figure,
-    and no two panels (each with its colour bar) may overlap. A margin too small fails here
+    """The image-panel figures use fixed margins (plots.PANEL_MARGINS, plots.COMPARISON_LAYOUT)
+    instead of the constrained layout: every axes' and colour bar's ticks, labels and titles must
+    stay inside the figure, and no two panels (each with its colour bar) may overlap. A margin too small fails here
     (a right margin of 0.3 in cuts the last colour bar's label; a 0.4 in column gap overlaps the panels)."""
     from saddlestack import plots
 
@@ -95,12 +95,20 @@ def test_fixed_panel_layout_keeps_every_label_on_the_canvas(tmp_path, which):
     for t in titles:
         box = t.get_window_extent(renderer)
         assert box.x0 >= canvas.x0 and box.x1 <= canvas.x1 and box.y1 <= canvas.y1
-    # panels with their colour bars: the image axes and the colour bars that follow them pairwise
+    # panels with their colour bars: each bar belongs to the nearest image on its left in its
+    # row (every panel of plot_stack has one; in the comparison the stack shares the model's)
     images = [ax for ax in fig.axes if ax.get_images()]
     cbars = [ax for ax in fig.axes if ax not in images]
-    assert len(cbars) == len(images)
-    groups = [a.get_tightbbox(renderer).union([a.get_tightbbox(renderer), c.get_tightbbox(renderer)])
-              for a, c in zip(images, cbars)]
+    assert len(cbars) == (len(images) if which == "stack" else 2 * len(images) // 3)
+    tight = {ax: ax.get_tightbbox(renderer) for ax in fig.axes}
+    groups = {a: tight[a] for a in images}
+    for c in cbars:
+        pc = c.get_position()
+        left = [a for a in images if a.get_position().x1 <= pc.x0 + 1e-9
+                and a.get_position().y0 < pc.y1 and pc.y0 < a.get_position().y1]
+        owner = max(left, key=lambda a: a.get_position().x1)
+        groups[owner] = groups[owner].union([groups[owner], tight[c]])
+    groups = list(groups.values())
     for i in range(len(groups)):
         for j in range(i + 1, len(groups)):
             a, b = groups[i], groups[j]
