@@ -353,8 +353,12 @@ def _refined(sky, field, lmax, derivs, grid_pix, sigma, meta, nthreads, *, exhau
     # Grid candidates with no exact root within one pixel were minima of |∇f|², not zeros.
     if roots.theta.size and grid_pix.size:
         tree = cKDTree(hp.ang2vec(roots.theta, roots.phi), balanced_tree=False)
-        dist, _ = tree.query(np.transpose(hp.pix2vec(nside, grid_pix)), k=1, workers=n_threads(nthreads))
-        not_zeros = int(np.count_nonzero(dist > hp.nside2resol(nside)))
+        # (the bound stops each search just beyond one pixel, where dist becomes inf: the same
+        # count; 0.22-0.31 s -> 0.12-0.21 s at Nside 1024)
+        reach = hp.nside2resol(nside)
+        dist, _ = tree.query(np.transpose(hp.pix2vec(nside, grid_pix)), k=1, workers=n_threads(nthreads),
+                             distance_upper_bound=reach * (1 + 1e-9))
+        not_zeros = int(np.count_nonzero(dist > reach))
     else:
         not_zeros = int(grid_pix.size)
     log.info("%d of %d grid candidates were not zeros of the gradient", not_zeros, grid_pix.size)
