@@ -235,7 +235,7 @@ def _dual_corners(nside: int):
     """Corner pixels (RING) of the cells of pixel centres about each vertex of the pixel grid.
 
     Kept for the last Nside (read-only arrays): the cells depend on the grid alone, and an
-    ensemble searches many skies of one Nside in a process (Nside 1024: 1.3 s a sky, for
+    ensemble searches many skies of one Nside in a process (Nside 1024: 0.3-0.6 s a sky, for
     400 MB that the search holds anyway at its peak).
 
     In a base face's own coordinates a pixel (x, y) has its north vertex at (x+1, y+1), so
