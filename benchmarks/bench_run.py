@@ -124,7 +124,7 @@ BUDGET = [
     ("derivatives", ("derivatives",), None),
     ("critical points", ("critical_points",), 10.0),
     ("writing the points", ("write_points",), None),
-    ("stacks", ("stacks", "stacks_neighbour"), 10.0),
+    ("stacks", ("eb_maps", "stacks", "stacks_neighbour"), 10.0),
     ("theory, FB, chi2, figures, summary", ("write_stacks_and_figures", "theory", "figures"), 2.0),
 ]
 

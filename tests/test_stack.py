@@ -977,6 +977,23 @@ def test_e_and_b_fields_match_brute_force_of_their_maps(sky, saddles, method):
     assert np.abs(got["E"] - got["T"]).max() > 0.05 * field_rms(sky)["T"]  # E is not T
 
 
+def test_e_maps_made_once_give_the_same_stacks(sky, saddles):
+    """The main job synthesises the E map once (stacking.eb_maps) and passes it to each of its
+    stacks as ``_eb``: every sum must be the one the stack makes for itself, bit for bit (same
+    synthesis, same kernel). A map of another sky's size is refused, not stacked."""
+    from saddlestack.stacking import eb_maps
+
+    pts = saddles[:40]
+    fields = ("E", "Q", "U", "Qr", "Ur")
+    own = stack(sky, pts, size=6 * DEG, npix=12, fields=fields)
+    given = stack(sky, pts, size=6 * DEG, npix=12, fields=fields, _eb=eb_maps(sky, fields))
+    for f in fields:
+        np.testing.assert_array_equal(given[f], own[f])
+    np.testing.assert_array_equal(given.hits, own.hits)
+    with pytest.raises(InputError, match="shape"):
+        stack(sky, pts, size=6 * DEG, npix=12, fields=fields, _eb=np.zeros((2, 12)))
+
+
 def test_e_without_alm_uses_map_analysis(sky, saddles):
     """A sky without alm gets E, B by analysing Q, U (sims.analyse, to 2.5 Nside = 320). This sky
     has power to ℓ = 383, which that analysis cannot hold: its E map is off by 8.7% of its rms

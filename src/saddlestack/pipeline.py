@@ -705,7 +705,7 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
     by ``jobs`` (:class:`saddlestack._figures.FigureJobs`)."""
     from .critical import find_critical_points
     from .hessian import derivatives
-    from .stacking import combine, stack, stack_groups
+    from .stacking import combine, eb_maps, stack, stack_groups
     from .theory import select_spots
     from .theory.compare import region_of
     from .threads import can_overlap
@@ -726,6 +726,9 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
     fields = (config.field,) + STACK_FIELDS[1:] if config.field != "T" else STACK_FIELDS
     common = dict(size=size, npix=config.npix, fields=fields, min_coverage=config.min_patch_usable,
                   progress=config.progress)
+    if "E" in fields:  # one synthesis of the E map for the run's three to five stacks
+        with timer("eb_maps"):
+            common["_eb"] = eb_maps(sky, fields)
     unoriented = dict(orientation="random", rng=config.seed)
     margin = config.mask_margin if config.mask_margin is not None else 0.5 * sky.fwhm
     sigma = float(np.std(derivs.value[usable])) if usable is not None else None

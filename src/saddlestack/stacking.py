@@ -211,7 +211,7 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
           method: str = "auto", oversample: int = 1, rng=None, radial_sign: int = RADIAL_SIGN,
           min_patch_usable: float | None = None, weights=None, progress: bool = False,
           nthreads: int | None = None, oriented: bool | None = None, min_coverage: float | None = None,
-          _pair: bool = False, _groups=None) -> Stack:
+          _pair: bool = False, _groups=None, _eb=None) -> Stack:
     """Stack sky patches (µK) around critical points, oriented or not (paper §3.1, App. A).
 
     Parameters
@@ -263,7 +263,8 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
     -------
     Stack
         (With the private ``_pair``, see :func:`stack_weighted_and_plain`; with the private
-        ``_groups``, a list of stacks, see :func:`stack_groups`.)
+        ``_groups``, a list of stacks, see :func:`stack_groups`. The private ``_eb`` is
+        :func:`eb_maps` of this sky and these fields, made once for several stacks.)
     """
     if not isinstance(sky, Sky):
         raise InputError(f"sky must be a saddlestack.Sky, got {type(sky).__name__}")
@@ -326,7 +327,7 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
     if method == "pixel":
         sums, hits, wsum, used, plain = _pixel_sums(sky, points, angle, fields, usable, size, npix, radial_sign,
                                                     min_patch_usable, progress, nth, weights, pair=_pair,
-                                                    groups=groups, ngroups=len(rngs))
+                                                    groups=groups, ngroups=len(rngs), eb=_eb)
     else:
         sums, hits, wsum, used = _exact_sums(sky, points, angle, fields, usable, size, npix,
                                              oversample, radial_sign, min_patch_usable, progress, nth, weights)
@@ -530,8 +531,12 @@ def _progress(total: int, enabled: bool):
     return tqdm(total=total, unit="pt", desc="stack", disable=not enabled)
 
 
-def _eb_maps(sky: Sky, fields, nthreads: int) -> np.ndarray:
-    """Scalar E, B maps (µK) at the sky's nside: spin-0 synthesis of the E/B coefficients."""
+def eb_maps(sky: Sky, fields, nthreads: int | None = None) -> np.ndarray:
+    """Scalar E, B maps (µK, (2, npix); the rows of the fields not in ``fields`` zero) at the
+    sky's nside, as the pixel sampler stacks them: spin-0 synthesis of the E/B coefficients
+    (analysed from Q, U when the sky has none). For several stacks of one sky in E or B, made
+    once and passed to each as ``_eb`` (the main job: each synthesis is ~1.4 s at Nside 1024)."""
+    nthreads = n_threads(nthreads)
     if "E" not in fields and "B" not in fields:
         return np.zeros((0, 0))
     from .sims import synthesize
@@ -589,13 +594,18 @@ def _batches(bounds: np.ndarray, batch: int, max_chunks: int):
 
 
 def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable, progress, nth, weights,
-                pair, groups, ngroups):
+                pair, groups, ngroups, eb=None):
     """Sums of the pixel sampler, per group of points (``groups``: 0..ngroups−1 per point):
     sums, hits, wsum, plain with a leading group axis; used per point."""
     from ._stack_kernels import asin_ratio_coefficients, pixel_stack, ring_layout
 
     rings = tuple(ring_layout(sky.nside))  # a plain tuple for the kernel (see RingLayout)
-    eb = _eb_maps(sky, fields, nth)
+    if eb is None:
+        eb = eb_maps(sky, fields, nth)
+    elif "E" not in fields and "B" not in fields:
+        eb = np.zeros((0, 0))
+    elif np.shape(eb) != (2, sky.npix):
+        raise InputError(f"_eb must be eb_maps() of this sky, shape (2, {sky.npix}); got {np.shape(eb)}")
     mask = np.zeros(0, bool) if usable is None else np.ascontiguousarray(usable)
     slots = _slots(fields)
     rcoef = asin_ratio_coefficients(math.sin(math.sqrt(0.5) * size) ** 2)
