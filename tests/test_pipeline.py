@@ -194,6 +194,14 @@ def test_sky_file_without_alm_gives_the_points_of_its_alm(tmp_path, scalar_spect
     np.testing.assert_allclose(np.c_[a.theta, a.phi], np.c_[b.theta, b.phi], atol=1e-6)
     summary = json.loads((tmp_path / "B" / "summary.json").read_text())
     assert summary["band_limit"]["lmax"] == 160 and summary["provenance"]["analysis"]["converged"]
+    # Q, U alone were analysed (a search in E needs no T a_lm), and the E stack is the stack of
+    # the E map of the true a_lm, to the analysis' stopping tolerance (pipeline
+    # RUN_ANALYSIS_EPSILON, 1e-7 of the a_lm's norm; measured 2.4e-10 of the stack's maximum)
+    assert summary["provenance"]["analysis"]["fields"].startswith("E, B only")
+    assert set(summary["provenance"]["analysis"]["residual"]) == {"Q", "U"}
+    got = ss.Stack.load(tmp_path / "B" / "stack-saddle.fits")
+    ref = ss.stack(sky, b.select("saddle"), size=np.radians(4), npix=16, fields=("E",))
+    np.testing.assert_allclose(got["E"], ref["E"], rtol=0, atol=1e-7 * np.abs(ref["E"]).max())
     prof = summary["theory"]["saddle"]["profiles"]["profiles"]
     assert {"E_m0", "E_m2c", "Qr_m2c"} <= set(prof)
     assert ss.Stack.load(tmp_path / "B" / "stack-saddle.fits").meta["catalogue_field"] == "E"

@@ -445,8 +445,9 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
     the theory (a file's: the fiducial spectra of its mode, rotated by its birefringence angle),
     a provenance dict (the analysis record, a unit warning), for a simulated sky searched
     in T its derivatives (their value row is its T map: :func:`simulate_with_derivatives`;
-    else None), and for maps with polarisation but no a_ℓm searched in T the a_ℓm of the search
-    (T analysed, E and B rows zero; else None: the sky's own)."""
+    else None), and for maps with polarisation but no a_ℓm the a_ℓm of the search (searched in
+    T: T analysed, E and B rows zero; in E: E and B analysed from Q, U, T's row zero; else None:
+    the sky's own)."""
     from .io import read_mask, read_planck, read_sky
     from .sims import analyse, simulate_sky
     from .spectra import camb_spectra
@@ -486,16 +487,20 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
     search_alm = None
     if sky.alm is None:
         # A search in T needs only T's a_lm: the stacks are of the pixel maps. Analysing Q, U too
-        # would cost twice as much again (a spin-2 iteration takes ~2x a spin-0 one).
+        # would cost twice as much again (a spin-2 iteration takes ~2x a spin-0 one). A search in
+        # E needs E and B (Q, U) alone: the T analysis would be a third of the work, unused.
         t_only = config.field == "T" or not sky.has_polarization
+        pol_only = config.field == "E" and sky.has_polarization
         with timer("analysis"):
-            alm, info = analyse(sky.maps[:1] if t_only else sky.maps, lmax, epsilon=RUN_ANALYSIS_EPSILON)
+            rows = sky.maps[:1] if t_only else sky.maps[1:] if pol_only else sky.maps
+            alm, info = analyse(rows, lmax, epsilon=RUN_ANALYSIS_EPSILON)
             alm = np.atleast_2d(alm)
-            if t_only:
-                alm = np.vstack([alm, np.zeros((2, alm.shape[-1]), complex)])
-        if t_only and sky.has_polarization:
-            info["fields"] = "T only (the search is in T; the stacks use the Q, U maps)"
-            search_alm = alm  # for the search alone: its E, B rows are not the sky's
+            blank = np.zeros((3 - alm.shape[0], alm.shape[-1]), complex)
+            alm = np.vstack([alm, blank] if t_only else [blank, alm])
+        if (t_only and sky.has_polarization) or pol_only:
+            info["fields"] = ("T only (the search is in T; the stacks use the Q, U maps)" if t_only else
+                              "E, B only, from Q, U (the search and the E stacks are in E)")
+            search_alm = alm  # for the search alone: its other rows are not the sky's
         else:
             sky = dataclasses.replace(sky, alm=alm, meta=dict(sky.meta, analysis=info))
         provenance["analysis"] = info
@@ -727,8 +732,8 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
     common = dict(size=size, npix=config.npix, fields=fields, min_coverage=config.min_patch_usable,
                   progress=config.progress)
     if "E" in fields:  # one synthesis of the E map for the run's three to five stacks
-        with timer("eb_maps"):
-            common["_eb"] = eb_maps(sky, fields)
+        with timer("eb_maps"):  # (maps without a_lm: from the search's analysed E, B)
+            common["_eb"] = eb_maps(sky if search_alm is None else search, fields)
     unoriented = dict(orientation="random", rng=config.seed)
     margin = config.mask_margin if config.mask_margin is not None else 0.5 * sky.fwhm
     sigma = float(np.std(derivs.value[usable])) if usable is not None else None
