@@ -199,6 +199,9 @@ def test_sky_file_without_alm_gives_the_points_of_its_alm(tmp_path, scalar_spect
     # RUN_ANALYSIS_EPSILON, 1e-7 of the a_lm's norm; measured 2.4e-10 of the stack's maximum)
     assert summary["provenance"]["analysis"]["fields"].startswith("E, B only")
     assert set(summary["provenance"]["analysis"]["residual"]) == {"Q", "U"}
+    n = summary["provenance"]["analysis"]["iterations"][0]
+    assert "E, B only, from Q, U" in capsys.readouterr().out  # the printed summary says so
+    assert f"{n} (Q, U) iterations" in (tmp_path / "B" / "report.html").read_text(encoding="utf-8")
     got = ss.Stack.load(tmp_path / "B" / "stack-saddle.fits")
     ref = ss.stack(sky, b.select("saddle"), size=np.radians(4), npix=16, fields=("E",))
     np.testing.assert_allclose(got["E"], ref["E"], rtol=0, atol=1e-7 * np.abs(ref["E"]).max())

@@ -265,8 +265,14 @@ def analysis_text(a: dict) -> str:
     """The analysis record of ``sims.analyse`` as the run summary keeps it, in one line (the
     report's row and the run's printed summary)."""
     fields = f"{a['fields']}; " if a.get("fields") else ""
-    resid = ", ".join(f"{k} {v:.1e}" for k, v in a.get("residual", {}).items())
-    return (f"{fields}{a.get('method', '')}, tolerance {fmt(a.get('epsilon'))}, {a.get('iterations')} "
+    residual = a.get("residual", {})
+    resid = ", ".join(f"{k} {v:.1e}" for k, v in residual.items())
+    # one count per transform: T's (spin 0), then Q and U's (spin 2)
+    its = a.get("iterations")
+    labels = (["T"] if "T" in residual else []) + (["Q, U"] if "Q" in residual else [])
+    if isinstance(its, list) and len(its) == len(labels):
+        its = ", ".join(f"{n} ({name})" for n, name in zip(its, labels))
+    return (f"{fields}{a.get('method', '')}, tolerance {fmt(a.get('epsilon'))}, {its} "
             f"iterations; residual |map − synthesis|/|map| {resid}")
 
 
