@@ -69,10 +69,11 @@ def _stack(nbin=40, fields=("T", "Q", "U", "Qr", "Ur")):
 
 @pytest.mark.parametrize("which", ["stack", "comparison"])
 def test_fixed_panel_layout_keeps_every_label_on_the_canvas(tmp_path, which):
-    """The image-panel figures use fixed margins (plots.PANEL_MARGINS, plots.COMPARISON_LAYOUT)
-    instead of the constrained layout: every axes' and colour bar's ticks, labels and titles must
-    stay inside the figure, and no two panels (each with its colour bar) may overlap. A margin too small fails here
-    (a right margin of 0.3 in cuts the last colour bar's label; a 0.4 in column gap overlaps the panels)."""
+    """The image-panel figures place their panels (plots.STACK_LAYOUT, plots.COMPARISON_LAYOUT)
+    instead of using the constrained layout: every axes' and colour bar's ticks, labels and titles
+    must stay inside the figure, and no two panels (each with its colour bar) may overlap. A layout
+    too tight fails here (checked: a 0.02 in gap between panels overlaps their tick labels, a right
+    margin of −0.3 in cuts the last colour bar's label)."""
     from saddlestack import plots
 
     st = _stack()
@@ -96,10 +97,11 @@ def test_fixed_panel_layout_keeps_every_label_on_the_canvas(tmp_path, which):
         box = t.get_window_extent(renderer)
         assert box.x0 >= canvas.x0 and box.x1 <= canvas.x1 and box.y1 <= canvas.y1
     # panels with their colour bars: each bar belongs to the nearest image on its left in its
-    # row (every panel of plot_stack has one; in the comparison the stack shares the model's)
+    # row (in plot_stack, T has one and Q, U, Qr, Ur share one; in the comparison the stack
+    # shares the model's)
     images = [ax for ax in fig.axes if ax.get_images()]
     cbars = [ax for ax in fig.axes if ax not in images]
-    assert len(cbars) == (len(images) if which == "stack" else 2 * len(images) // 3)
+    assert len(cbars) == (2 if which == "stack" else 2 * len(images) // 3)
     tight = {ax: ax.get_tightbbox(renderer) for ax in fig.axes}
     groups = {a: tight[a] for a in images}
     for c in cbars:

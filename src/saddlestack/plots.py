@@ -63,31 +63,16 @@ def save_figure(ax, path, *, dpi: int = 110) -> Path:
     return path
 
 
-#: Fixed margins of the image-panel figures, inches: left, right, bottom, top, and the gaps
-#: between columns and rows (each column's colour bar sits inside its panel's box). Half the
-#: cost of matplotlib's constrained layout, which measures every tick label twice.
-PANEL_MARGINS = (0.62, 0.62, 0.52, 0.72, 0.95, 0.78)
-
-
-def _axes(ax, shape=None, figsize=(5.5, 3.8), margins=None):
+def _axes(ax, shape=None, figsize=(5.5, 3.8)):
     """``ax`` as given, or a new figure's Axes (an array of ``shape`` when given), laid out
-    by matplotlib's constrained layout or, given ``margins`` (:data:`PANEL_MARGINS`), fixed."""
+    by matplotlib's constrained layout (the image-panel figures place theirs: :func:`_placed_axes`)."""
     if ax is not None:
         return ax if shape is None else np.asarray(ax, dtype=object).reshape(shape)
     plt = _pyplot()
     if shape is None:
         _, ax = plt.subplots(figsize=figsize, layout="constrained")
         return ax
-    if margins is None:
-        _, axes = plt.subplots(*shape, figsize=figsize, squeeze=False, layout="constrained")
-        return axes
-    fig, axes = plt.subplots(*shape, figsize=figsize, squeeze=False)
-    (rows, cols), (w, h) = shape, figsize
-    left, right, bottom, top, wgap, hgap = margins
-    panel_w = (w - left - right - (cols - 1) * wgap) / cols
-    panel_h = (h - bottom - top - (rows - 1) * hgap) / rows
-    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h,
-                        wspace=wgap / panel_w, hspace=hgap / panel_h)
+    _, axes = plt.subplots(*shape, figsize=figsize, squeeze=False, layout="constrained")
     return axes
 
 
@@ -175,12 +160,23 @@ def _row_scales(images: dict, x=None, y=None) -> dict:
     return {name: (vpol if name in POL_FIELDS else _vmax(im)) for name, im in images.items()}
 
 
-def _stack_row(axes, st, fields, *, row_label=None, rods=True, xlabel=True):
+def _bars_after(fields) -> list:
+    """Where a row of :func:`_row_scales` panels needs a colour bar: after each field with its
+    own scale, and after the last of each run of polarisation fields (they share one)."""
+    pol = [f in POL_FIELDS for f in fields]
+    return [not p or j == len(fields) - 1 or not pol[j + 1] for j, p in enumerate(pol)]
+
+
+def _stack_row(axes, st, fields, *, row_label=None, rods=True, xlabel=True, bars=None):
+    """One row of stack panels; ``bars`` (column -> colour-bar Axes, :func:`_placed_axes`) in
+    place of a bar on every panel."""
     images = {f: st.images[f] for f in fields}
     scales = _row_scales(images, st.x, st.y)
     for j, (a, name) in enumerate(zip(axes, fields)):
-        _panel(a, images[name], st.x, st.y, _LABELS.get(name, name), scales[name], xlabel=xlabel,
-               ylabel=j == 0)
+        im = _panel(a, images[name], st.x, st.y, _LABELS.get(name, name), scales[name], xlabel=xlabel,
+                    ylabel=j == 0, colorbar=bars is None)
+        if bars is not None and j in bars:
+            a.figure.colorbar(im, cax=bars[j]).set_label("µK")
         if rods and name not in POL_FIELDS and "Q" in st.images and "U" in st.images:
             polarization_rods(a, st.images["Q"], st.images["U"], st.x, st.y)
     if row_label:
@@ -201,8 +197,12 @@ def plot_stack(stack, path=None, *, fields=None, title=None, ax=None, rods: bool
     Returns ``path`` when given (the figure is written and closed), else the Axes (1-D array).
     """
     fields = list(fields or stack.images)
-    axes = _axes(ax, (1, len(fields)), figsize=(3.6 * len(fields), 3.4), margins=PANEL_MARGINS)
-    _stack_row(axes[0], stack, fields, rods=rods)
+    if ax is None:  # one bar for the polarisation panels, which share a scale (STACK_LAYOUT)
+        axes, placed = _placed_axes(1, _bars_after(fields), STACK_LAYOUT)
+        bars = {j: b for (_, j), b in placed.items()}
+    else:
+        axes, bars = _axes(ax, (1, len(fields))), None
+    _stack_row(axes[0], stack, fields, rods=rods, bars=bars)
     _figure_of(axes).suptitle(title or _describe(stack))
     return _finish(axes, path)
 
@@ -229,35 +229,41 @@ def plot_stack_grid(stacks: dict, path=None, *, fields=("T", "Q", "U", "Qr", "Ur
     return _finish(axes, path)
 
 
-#: Layout of :func:`plot_stack_comparison`, inches: left margin, image side, gap between the
-#: stack and the model, bar pad, bar width, room for a bar's tick labels and unit, gap before
-#: the residual, right margin beyond the last bar's room; top, row gap, bottom.
-COMPARISON_LAYOUT = dict(left=0.62, side=1.8, gap=0.3, pad=0.08, bar=0.11, bar_room=0.74, gap_residual=0.32,
-                         right=0.06, top=0.72, row_gap=0.42, bottom=0.52)
+#: Placed layouts (:func:`_placed_axes`), inches: left margin, image side, gap between panels,
+#: bar pad, bar width, room for a bar's tick labels and unit, gap after that room, right margin
+#: beyond the last bar's room; top, row gap, bottom. ``STACK_LAYOUT`` for :func:`plot_stack`,
+#: ``COMPARISON_LAYOUT`` for :func:`plot_stack_comparison`.
+STACK_LAYOUT = dict(left=0.62, side=2.16, gap=0.3, pad=0.08, bar=0.11, bar_room=0.74, gap_after_bar=0.32,
+                    right=0.06, top=0.72, row_gap=0.42, bottom=0.52)
+COMPARISON_LAYOUT = dict(STACK_LAYOUT, side=1.8)
 
 
-def _comparison_axes(nrows: int):
-    """A new figure's (nrows, 3) image Axes and (nrows, 2) colour-bar Axes of
-    :func:`plot_stack_comparison`, placed directly (:data:`COMPARISON_LAYOUT`): the stack and the
-    model side by side with one bar for both, the residual with its own."""
+def _placed_axes(nrows: int, bar_after, layout: dict):
+    """A new figure's (nrows, ncols) image Axes and its colour-bar Axes, placed directly (no
+    layout engine): ``bar_after[j]`` True puts a bar right of column j. Returns the Axes array
+    and a dict (row, column) -> bar Axes."""
     plt = _pyplot()
-    L = COMPARISON_LAYOUT
-    xs = [L["left"]]
-    xs.append(xs[0] + L["side"] + L["gap"])                                   # model
-    xbar = [xs[1] + L["side"] + L["pad"]]
-    xs.append(xbar[0] + L["bar"] + L["bar_room"] + L["gap_residual"])        # residual
-    xbar.append(xs[2] + L["side"] + L["pad"])
-    width = xbar[1] + L["bar"] + L["bar_room"] + L["right"]
+    L = layout
+    xs, xbar, x = [], {}, L["left"]
+    for j, bar in enumerate(bar_after):
+        xs.append(x)
+        x += L["side"]
+        if bar:
+            xbar[j] = x + L["pad"]
+            x += L["pad"] + L["bar"] + L["bar_room"] + (L["gap_after_bar"] if j < len(bar_after) - 1 else 0.0)
+        elif j < len(bar_after) - 1:
+            x += L["gap"]
+    width = x + L["right"]
     height = L["top"] + nrows * L["side"] + (nrows - 1) * L["row_gap"] + L["bottom"]
     fig = plt.figure(figsize=(width, height))
-    axes = np.empty((nrows, 3), dtype=object)
-    bars = np.empty((nrows, 2), dtype=object)
+    axes = np.empty((nrows, len(xs)), dtype=object)
+    bars = {}
     for i in range(nrows):
         y = (height - L["top"] - (i + 1) * L["side"] - i * L["row_gap"]) / height
         for j, x in enumerate(xs):
             axes[i, j] = fig.add_axes([x / width, y, L["side"] / width, L["side"] / height])
-        for j, x in enumerate(xbar):
-            bars[i, j] = fig.add_axes([x / width, y, L["bar"] / width, L["side"] / height])
+            if j in xbar:
+                bars[i, j] = fig.add_axes([xbar[j] / width, y, L["bar"] / width, L["side"] / height])
     return axes, bars
 
 
@@ -273,7 +279,7 @@ def plot_stack_comparison(stack, model, path=None, *, fields=("T", "Qr", "Ur"), 
     fields = list(fields)
     bars = None
     if ax is None:
-        axes, bars = _comparison_axes(len(fields))
+        axes, bars = _placed_axes(len(fields), [False, True, True], COMPARISON_LAYOUT)
     else:
         axes = _axes(ax, (len(fields), 3))
     for k, (row, name) in enumerate(zip(axes, fields)):
@@ -288,7 +294,7 @@ def plot_stack_comparison(stack, model, path=None, *, fields=("T", "Qr", "Ur"), 
                      colorbar=own)
         if own:
             continue
-        for image, cax in zip((im, res), bars[k]):
+        for image, cax in zip((im, res), (bars[k, 1], bars[k, 2])):
             axes[k, 0].figure.colorbar(image, cax=cax).set_label("µK")
     _figure_of(axes).suptitle(title or f"{_describe(stack)}: stack, model, residual")
     return _finish(axes, path)
