@@ -41,8 +41,7 @@ import numpy as np
 
 from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_centroids, cell_indices, classify_seeds, first_occurrences,
                               locate_in_cells, loop_turns, move_points, newton_update, north_vertex_cells, pair_turns,
-                              polygon_areas,
-                              ring_tangent_gradients, tangent_vectors, vec_angles)
+                              polygon_areas, ring_tangent_gradients, tangent_vectors, vec_angles)
 from .hessian import Derivatives, PointEvaluator
 from .threads import n_threads, with_numba_threads
 
