@@ -162,6 +162,12 @@ def test_winding_counts_match_the_exhaustive_catalogue(sky, exact):
     # ... and the sub-pixel counts used to localise a disagreement are the same counts
     some = np.arange(0, 192, 17)
     np.testing.assert_array_equal(refine.region_indices(ev, 4, per_side=64, pixels=some), wind[some])
+    # the whole-sky windings evaluate each shared side once, on the polygons healpy.boundaries
+    # gives (the same vertices, bit for bit) and with the same ∇f there as the explicit route
+    np.testing.assert_array_equal(refine.region_indices(ev, 4, per_side=64, pixels=np.arange(192)), wind)
+    pts, grad = refine._shared_boundaries(ev, 4, 64)
+    np.testing.assert_array_equal(pts, np.transpose(hp.boundaries(4, np.arange(192), step=64), (0, 2, 1)))
+    np.testing.assert_array_equal(grad, refine._tangent(ev, pts.reshape(-1, 3), ordered=True))
 
 
 def test_default_refinement_carries_its_certificate(sky, derivs):

@@ -472,6 +472,55 @@ def _tangent(ev, vec, *, ordered: bool = False):
     return out
 
 
+#: HEALPix base-face tables: ring of each face's southern corner and longitude of its corner, in
+#: units of Nside and π/4 (as :mod:`saddlestack._refine_kernels` has them for integer pixels).
+_FACE_JRLL = np.array([2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4])
+_FACE_JPLL = np.array([1, 3, 5, 7, 0, 2, 4, 6, 1, 3, 5, 7])
+
+
+def _face_vec(x, y, face):
+    """Unit vectors at face coordinates x, y ∈ [0, 1] of base faces ``face`` (HEALPix's
+    ``xyf2loc`` and ``locToVec``, as ``healpy.boundaries`` places its points)."""
+    jr = _FACE_JRLL[face] - x - y
+    nr = np.where(jr < 1, jr, np.where(jr > 3, 4 - jr, 1.0))
+    tmp = nr * nr / 3.0
+    z = np.where(jr < 1, 1 - tmp, np.where(jr > 3, tmp - 1, (2 - jr) * 2.0 / 3.0))
+    polar = np.abs(z) > 0.99  # sin θ from tmp there, without the cancellation in 1 − z²
+    sth = np.where(polar, np.sqrt(np.maximum(tmp * (2.0 - tmp), 0.0)), np.sqrt(np.maximum((1 - z) * (1 + z), 0.0)))
+    t = _FACE_JPLL[face] * nr + x - y
+    t = np.where(t < 0, t + 8, np.where(t >= 8, t - 8, t))
+    phi = np.where(nr < 1e-15, 0.0, 0.25 * np.pi * t / np.where(nr < 1e-15, 1.0, nr))
+    return np.stack([sth * np.cos(phi), sth * np.sin(phi), z], axis=-1)
+
+
+def _shared_boundaries(ev, nside_low: int, per_side: int):
+    """The boundary polygons of every pixel of Nside ``nside_low`` (RING; the vertices of
+    ``healpy.boundaries(step=per_side)``, in its order) and ∇f at their vertices as tangent
+    vectors, each grid line evaluated once: in each base face the lines x = X/n and y = Y/n,
+    sampled ``per_side`` times per pixel side, hold both pixels' sides along them (about half
+    the evaluations of one polygon per pixel). Returns (npix, 4 per_side, 3) and (npix·4 per_side, 3)."""
+    n, s = nside_low, per_side
+    m = n * s + 1  # samples along one line
+    line = np.arange(m) / (n * s)
+    level = np.arange(n + 1) / n
+    face = np.arange(12)[:, None, None]
+    # lattice[d, f, L, j]: d = 0 the lines y = L/n (x = j/(n s)), d = 1 the lines x = L/n
+    hx, hy = np.broadcast_to(line, (12, n + 1, m)), np.broadcast_to(level[:, None], (12, n + 1, m))
+    lattice = np.stack([_face_vec(hx, hy, face), _face_vec(hy, hx, face)]).reshape(-1, 3)
+    g_lattice = _tangent(ev, lattice, ordered=True)
+    x, y, f = (a.astype(np.int64)[:, None] for a in hp.pix2xyf(n, np.arange(12 * n * n)))
+    i = np.arange(s)[None, :]
+
+    def at(d, level_index, j):
+        return ((d * 12 + f) * (n + 1) + level_index) * m + j
+
+    # healpy.boundaries' order: the sides y = Y+1 (x falling), x = X (y falling), y = Y (x
+    # rising), x = X+1 (y rising), from the corner (X+1, Y+1)
+    rows = np.concatenate([at(0, y + 1, (x + 1) * s - i), at(1, x, (y + 1) * s - i),
+                           at(0, y, x * s + i), at(1, x + 1, y * s + i)], axis=1)
+    return np.ascontiguousarray(lattice[rows]), np.ascontiguousarray(g_lattice[rows.ravel()])
+
+
 def region_indices(ev, nside_low: int, *, per_side: int, pixels=None, max_turn: float = math.pi / 4,
                    max_depth: int = 12) -> np.ndarray:
     """Index sum of the critical points inside every pixel of a coarse HEALPix grid (RING),
@@ -482,14 +531,18 @@ def region_indices(ev, nside_low: int, *, per_side: int, pixels=None, max_turn: 
     stays right when a critical point lies close to the boundary (it is wrong only for one
     within ~2⁻¹² of a segment of it). The enclosed area is the polygon's own. ``pixels``: only
     these coarse pixels (RING), in that order."""
-    pixels = np.arange(12 * nside_low * nside_low) if pixels is None else np.atleast_1d(np.asarray(pixels, np.int64))
+    if pixels is None:  # the whole sky: each side shared by two pixels is evaluated once
+        pixels = np.arange(12 * nside_low * nside_low)
+        pts, ga = _shared_boundaries(ev, nside_low, per_side)
+    else:
+        pixels = np.atleast_1d(np.asarray(pixels, np.int64))
+        pts = np.ascontiguousarray(np.transpose(hp.boundaries(nside_low, pixels, step=per_side).reshape(
+            pixels.size, 3, -1), (0, 2, 1)))  # (npix_low, 4 per_side, 3)
+        # the vertices of each polygon in order, the polygons in RING order: close neighbours
+        ga = _tangent(ev, pts.reshape(-1, 3), ordered=True)
     npix_low = pixels.size
-    pts = np.ascontiguousarray(np.transpose(hp.boundaries(nside_low, pixels, step=per_side).reshape(npix_low, 3, -1),
-                                            (0, 2, 1)))  # (npix_low, 4 per_side, 3)
     k = pts.shape[1]
     a = pts.reshape(-1, 3)
-    # the vertices of each polygon in order, the polygons in RING order: close neighbours
-    ga = _tangent(ev, a, ordered=True)
     t = np.empty(a.shape[0])
     loop_turns(a, ga, k, t)
     split = (np.abs(t) > max_turn) & (max_depth > 0)
