@@ -39,9 +39,10 @@ from typing import NamedTuple
 import healpy as hp
 import numpy as np
 
-from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_centroids, cell_indices, classify_seeds, first_occurrences,
-                              locate_in_cells, loop_turns, move_points, newton_update, north_vertex_cells, pair_turns,
-                              polygon_areas, ring_tangent_gradients, tangent_vectors, vec_angles)
+from ._refine_kernels import (_JPLL, _JRLL, ACTIVE, CONVERGED, LOST, cell_centroids, cell_indices, classify_seeds,
+                              first_occurrences, locate_in_cells, loop_turns, move_points, newton_update,
+                              north_vertex_cells, pair_turns, polygon_areas, ring_tangent_gradients, tangent_vectors,
+                              vec_angles)
 from .hessian import Derivatives, PointEvaluator
 from .threads import n_threads, with_numba_threads
 
@@ -472,22 +473,16 @@ def _tangent(ev, vec, *, ordered: bool = False):
     return out
 
 
-#: HEALPix base-face tables: ring of each face's southern corner and longitude of its corner, in
-#: units of Nside and π/4 (as :mod:`saddlestack._refine_kernels` has them for integer pixels).
-_FACE_JRLL = np.array([2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4])
-_FACE_JPLL = np.array([1, 3, 5, 7, 0, 2, 4, 6, 1, 3, 5, 7])
-
-
 def _face_vec(x, y, face):
     """Unit vectors at face coordinates x, y ∈ [0, 1] of base faces ``face`` (HEALPix's
     ``xyf2loc`` and ``locToVec``, as ``healpy.boundaries`` places its points)."""
-    jr = _FACE_JRLL[face] - x - y
+    jr = _JRLL[face] - x - y
     nr = np.where(jr < 1, jr, np.where(jr > 3, 4 - jr, 1.0))
     tmp = nr * nr / 3.0
     z = np.where(jr < 1, 1 - tmp, np.where(jr > 3, tmp - 1, (2 - jr) * 2.0 / 3.0))
     polar = np.abs(z) > 0.99  # sin θ from tmp there, without the cancellation in 1 − z²
     sth = np.where(polar, np.sqrt(np.maximum(tmp * (2.0 - tmp), 0.0)), np.sqrt(np.maximum((1 - z) * (1 + z), 0.0)))
-    t = _FACE_JPLL[face] * nr + x - y
+    t = _JPLL[face] * nr + x - y
     t = np.where(t < 0, t + 8, np.where(t >= 8, t - 8, t))
     phi = np.where(nr < 1e-15, 0.0, 0.25 * np.pi * t / np.where(nr < 1e-15, 1.0, nr))
     return np.stack([sth * np.cos(phi), sth * np.sin(phi), z], axis=-1)
