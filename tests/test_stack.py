@@ -990,6 +990,11 @@ def test_e_maps_made_once_give_the_same_stacks(sky, saddles):
     for f in fields:
         np.testing.assert_array_equal(given[f], own[f])
     np.testing.assert_array_equal(given.hits, own.hits)
+    # the given map is the one stacked (not recomputed): twice the map, twice the E stack
+    # (a power of 2: exact in floating point)
+    doubled = stack(sky, pts, size=6 * DEG, npix=12, fields=fields, _eb=2 * eb_maps(sky, fields))
+    np.testing.assert_array_equal(doubled["E"], 2 * own["E"])
+    np.testing.assert_array_equal(doubled["Q"], own["Q"])
     with pytest.raises(InputError, match="shape"):
         stack(sky, pts, size=6 * DEG, npix=12, fields=fields, _eb=np.zeros((2, 12)))
 

@@ -504,8 +504,9 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
         else:
             sky = dataclasses.replace(sky, alm=alm, meta=dict(sky.meta, analysis=info))
         provenance["analysis"] = info
-        log.info("analysed the maps to lmax %d: residual %s, %s iterations", info["lmax"],
-                 ", ".join(f"{k} {v:.2e}" for k, v in info["residual"].items()), info["iterations"])
+        from .report import analysis_text
+
+        log.info("analysed the maps to lmax %d: %s", info["lmax"], analysis_text(info))
     mode = sky.meta.get("mode") if sky.meta.get("mode") in MODES else "scalar"
     with timer("spectra"):
         spec = camb_spectra(mode, lmax=max(lmax if sky.lmax is None else sky.lmax, 2))
