@@ -374,7 +374,8 @@ def test_dual_corners_are_built_once_per_nside_and_read_only():
 def test_north_vertex_cells_are_ducc0s_neighbours(nside):
     """The ring-by-ring corners (HEALPix's ring2xyf and xyf2ring, re-implemented in numba) must
     be ducc0's NW, N, NE neighbours of every pixel, exactly: the rows left to ducc0 (faces'
-    northern edges) and all the others. Nside 1 is all edges; 128 has every kind of ring."""
+    northern edges) and all the others. Nside 1 is all edges; 128 has every kind of ring. The
+    pipeline's int32 rows must hold the same indices as int64 ones."""
     import ducc0
 
     from saddlestack._refine_kernels import north_vertex_cells
@@ -389,9 +390,13 @@ def test_north_vertex_cells_are_ducc0s_neighbours(nside):
     x, y, _ = hp.pix2xyf(nside, np.arange(npix))
     np.testing.assert_array_equal(inside, (x < nside - 1) & (y < nside - 1))
     np.testing.assert_array_equal(rows[inside, 1:], nb[inside, 2:5])
+    rows32 = np.empty((npix, 4), np.int32)  # the pipeline's dtype (12 Nside² < 2³¹)
+    north_vertex_cells(nside, rows32)
+    np.testing.assert_array_equal(rows32, rows)
     # the whole construction: ducc0's neighbours everywhere, then the seam rows dropped
     expected = np.concatenate([np.arange(npix)[:, None], nb[:, 2:5]], axis=1)
     corners, south = _dual_corners(nside)
+    assert corners.dtype == np.int32
     seam = hp.xyf2pix(nside, np.repeat(np.arange(nside), 4), nside - 1, np.tile(np.arange(4), nside))
     expected[seam[seam != 0]] = -1
     np.testing.assert_array_equal(corners[:npix], expected)

@@ -220,8 +220,9 @@ class Cells(NamedTuple):
 
     corners: np.ndarray
     """(npix + 4 nside + 1, 4) RING pixels of each cell in cyclic order, −1 for a missing
-    corner (all −1: no cell). Row p < npix is the cell about the north vertex of pixel p,
-    row npix + k the cell about the south vertex of pixel ``south[k]``."""
+    corner (all −1: no cell); int32 up to Nside 13377, int64 beyond. Row p < npix is the cell
+    about the north vertex of pixel p, row npix + k the cell about the south vertex of pixel
+    ``south[k]``."""
     index: np.ndarray
     """(ncells,) int8: +1 (extremum), −1 (saddle), 0, or another integer."""
     vec: np.ndarray
@@ -263,7 +264,9 @@ def _dual_corners(nside: int):
     south = np.concatenate([hp.xyf2pix(nside, np.repeat(np.arange(1, nside), 4), 0,
                                        np.tile(np.arange(8, 12), nside - 1)),
                             hp.xyf2pix(nside, [0] * 5, 0, [8, 4, 5, 6, 7])]).astype(np.int64)
-    corners = np.empty((npix + south.size, 4), np.int64)
+    # int32 while the pixel indices fit (12 Nside² < 2³¹: Nside <= 13377): half the memory
+    # (Nside 2048: 0.8 GB, not 1.6 GB, held for the run's last Nside) and of the kernels' reads
+    corners = np.empty((npix + south.size, 4), np.int32 if npix + south.size < 2**31 else np.int64)
     # Inside a face, ring by ring (0.15 s at Nside 1024, 2 threads, against 1.1 s for ducc0's
     # neighbours of every pixel); on the faces' northern edges, whose neighbours lie on other
     # faces, from ducc0.
