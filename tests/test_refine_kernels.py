@@ -164,6 +164,36 @@ def test_newton_update_statuses_and_trust_region():
     assert np.array_equal(t[:120], theta[:120]) and np.array_equal(p[:120], phi[:120])
 
 
+
+def test_newton_record_is_numpys_masked_assignments():
+    """The fused bookkeeping of a Newton iteration must leave exactly the arrays numpy's masked
+    assignments (the loop's former code, the reference here) leave: det H's sign of every
+    point, converged/lost/inactive flags by status, and the derivatives of converged points
+    only; on a random subset of points with every status, some Hessians singular."""
+    from saddlestack._refine_kernels import newton_record
+
+    rng = np.random.default_rng(7)
+    big, n = 50_000, 20_000
+    idx = np.sort(rng.choice(big, n, replace=False)).astype(np.int64)
+    status = rng.choice(np.array([ACTIVE, CONVERGED, LOST, DROPPED], np.int8), n)
+    g, h = rng.normal(size=(2, n)), rng.normal(size=(3, n))
+    h[:, :100] = 0.0  # det H = 0: not positive
+    ref = dict(positive=np.zeros(big, bool), converged=np.zeros(big, bool), lost=np.zeros(big, bool),
+               active=np.ones(big, bool), grad=np.full((2, big), -7.0), hess=np.full((3, big), -7.0))
+    out = {k: v.copy() for k, v in ref.items()}
+    ref["positive"][idx] = h[0] * h[1] - h[2] ** 2 > 0
+    done = status == CONVERGED
+    ref["converged"][idx[done]] = True
+    ref["grad"][:, idx[done]] = g[:, done]
+    ref["hess"][:, idx[done]] = h[:, done]
+    ref["lost"][idx[status == LOST]] = True
+    ref["active"][idx[status != ACTIVE]] = False
+    count = newton_record(idx, status, g, h, out["positive"], out["converged"], out["lost"], out["active"],
+                          out["grad"], out["hess"])
+    assert count == int(done.sum())
+    for k in ref:
+        assert np.array_equal(out[k], ref[k]), k
+
 def test_classify_seeds_against_lapack():
     rng = np.random.default_rng(2)
     n = 200_000

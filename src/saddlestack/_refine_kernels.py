@@ -108,6 +108,33 @@ def newton_update(theta, phi, idx, g, h, start, tol, max_step, max_travel, statu
             status[k] = LOST if gone else ACTIVE
 
 
+
+@njit(cache=True, parallel=True)
+def newton_record(idx, status, g, h, positive, converged, lost, active, grad, hess):
+    """The bookkeeping of one Newton iteration (after :func:`newton_update`), in one pass: for
+    each point i = idx[k], ``positive[i]`` = det H > 0 (h, (3, n)); by ``status[k]``: CONVERGED
+    sets ``converged[i]`` and keeps its derivatives g, h in ``grad``, ``hess`` (2, N), (3, N),
+    LOST sets ``lost[i]``, and every status but ACTIVE clears ``active[i]``. Returns the number
+    converged. (The same as numpy's masked assignments, ~12 passes over the points, bit for bit.)"""
+    n_conv = 0
+    for k in prange(idx.size):
+        i = idx[k]
+        positive[i] = h[0, k] * h[1, k] - h[2, k] * h[2, k] > 0
+        s = status[k]
+        if s == CONVERGED:
+            converged[i] = True
+            grad[0, i] = g[0, k]
+            grad[1, i] = g[1, k]
+            hess[0, i] = h[0, k]
+            hess[1, i] = h[1, k]
+            hess[2, i] = h[2, k]
+            n_conv += 1
+        elif s == LOST:
+            lost[i] = True
+        if s != ACTIVE:
+            active[i] = False
+    return n_conv
+
 @njit(cache=True, parallel=True)
 def classify_seeds(g, h, claim, soft_ratio, soft_reach, kind, a, b, c, d):
     """Seed kind of every pixel, from its exact gradient g (2, n) and Hessian h (3, n).

@@ -40,7 +40,7 @@ import healpy as hp
 import numpy as np
 
 from ._refine_kernels import (_JPLL, _JRLL, ACTIVE, CONVERGED, LOST, cell_centroids, cell_indices, classify_seeds,
-                              first_occurrences, locate_in_cells, loop_turns, move_points, newton_update,
+                              first_occurrences, locate_in_cells, loop_turns, move_points, newton_record, newton_update,
                               north_vertex_cells, pair_turns, polygon_areas, ring_tangent_gradients, tangent_vectors,
                               vec_angles)
 from .hessian import Derivatives, PointEvaluator
@@ -175,7 +175,6 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
         else:
             g = ev.gradient(theta[idx], phi[idx], **fast)
             h = np.ascontiguousarray(hess[:, idx])
-        positive[idx] = h[0] * h[1] - h[2] ** 2 > 0
         status = np.empty(idx.size, np.int8)
         newton_update(theta, phi, idx, g, h, start, tol, max_step, max_travel, status)
         if patience is not None:
@@ -186,14 +185,11 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
             stall = (status == ACTIVE) & (iterations - improved_at[idx] >= patience)
             status[stall] = LOST
             stalled += int(stall.sum())
-        done = status == CONVERGED
-        converged[idx[done]] = True
-        # the derivatives of a point are kept when it converges (those of its last evaluation)
-        grad[:, idx[done]] = g[:, done]
-        hess[:, idx[done]] = h[:, done]
-        lost[idx[status == LOST]] = True
-        active[idx[status != ACTIVE]] = False
-        per_iter.append(int(np.count_nonzero(status == CONVERGED)))
+        # det H's sign, and by status: converged (keeping the derivatives of its last
+        # evaluation), lost, inactive; one pass (numpy's masked assignments took 0.40 s over
+        # the six iterations of the default Nside-1024 sky's first pass, this 0.08 s)
+        per_iter.append(int(newton_record(idx, status, g, np.ascontiguousarray(h), positive, converged, lost, active,
+                                          grad, hess)))
         if dedupe_nside is not None:
             # one point per fine pixel and Hessian sign: a saddle and an extremum closer
             # than a fine pixel are both kept
