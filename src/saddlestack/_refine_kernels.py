@@ -108,7 +108,6 @@ def newton_update(theta, phi, idx, g, h, start, tol, max_step, max_travel, statu
             status[k] = LOST if gone else ACTIVE
 
 
-
 @njit(cache=True, parallel=True)
 def newton_record(idx, status, g, h, positive, converged, lost, active, grad, hess):
     """The bookkeeping of one Newton iteration (after :func:`newton_update`), in one pass: for
@@ -134,6 +133,7 @@ def newton_record(idx, status, g, h, positive, converged, lost, active, grad, he
         if s != ACTIVE:
             active[i] = False
     return n_conv
+
 
 @njit(cache=True, parallel=True)
 def classify_seeds(g, h, claim, soft_ratio, soft_reach, kind, a, b, c, d):
