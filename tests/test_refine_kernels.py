@@ -164,7 +164,6 @@ def test_newton_update_statuses_and_trust_region():
     assert np.array_equal(t[:120], theta[:120]) and np.array_equal(p[:120], phi[:120])
 
 
-
 def test_newton_record_is_numpys_masked_assignments():
     """The fused bookkeeping of a Newton iteration must leave exactly the arrays numpy's masked
     assignments (the loop's former code, the reference here) leave: det H's sign of every
@@ -193,6 +192,7 @@ def test_newton_record_is_numpys_masked_assignments():
     assert count == int(done.sum())
     for k in ref:
         assert np.array_equal(out[k], ref[k]), k
+
 
 def test_classify_seeds_against_lapack():
     rng = np.random.default_rng(2)
