@@ -233,7 +233,7 @@ def _dual_corners(nside: int):
 
     Kept for the last Nside (read-only arrays): the cells depend on the grid alone, and an
     ensemble searches many skies of one Nside in a process (Nside 1024: 0.3-0.6 s a sky, for
-    400 MB that the search holds anyway at its peak).
+    200 MB of int32 corners that the search holds anyway at its peak).
 
     In a base face's own coordinates a pixel (x, y) has its north vertex at (x+1, y+1), so
     the north vertices of its pixels are all the face's vertices but those on its two
