@@ -388,6 +388,43 @@ def test_points_round_trip(tmp_path, converged):
     assert len(ss.CriticalPoints.load(tmp_path / "e.fits")) == 0
 
 
+@pytest.mark.parametrize("converged, n", [(True, 7), (False, 7), (True, 0)])
+def test_points_file_is_the_bytes_astropy_writes(tmp_path, converged, n):
+    """write_points streams its rows itself (astropy encoded the KIND text column element by
+    element: 1.6 s for 480k points, 0.14 s now). The file must be, byte for byte, the one
+    astropy's from_columns writes from the same columns: text, logical and vector columns,
+    with and without CONVERGED, and an empty catalogue."""
+    from saddlestack.io import _POINT_COLUMNS, _meta_to_header
+
+    pts = small_points(AWKWARD_META, converged=converged)[np.arange(7) < n]
+    write_points(pts, tmp_path / "ours.fits")
+    hdr = fits.Header()
+    _meta_to_header(hdr, pts.meta, "points")
+    hdr["NPOINTS"] = (len(pts), "critical points in the catalogue")
+    cols = [fits.Column(name, fmt, unit=unit or None, array=getattr(pts, name.lower()))
+            for name, fmt, unit in _POINT_COLUMNS]
+    if converged:
+        cols.append(fits.Column("CONVERGED", "L", array=pts.converged))
+    hdu = fits.BinTableHDU.from_columns(cols, header=hdr, name="POINTS")
+    fits.HDUList([fits.PrimaryHDU(), hdu]).writeto(tmp_path / "astropy.fits")
+    assert (tmp_path / "ours.fits").read_bytes() == (tmp_path / "astropy.fits").read_bytes()
+
+
+def test_table_writer_rejects_what_fits_cannot_hold(tmp_path):
+    """Text must be ASCII and fit its width, logical columns must be booleans: each a clear
+    error, and no file left behind."""
+    from saddlestack.io import _write_numeric_tables
+
+    bad = tmp_path / "bad.fits"
+    with pytest.raises(InputError, match="column KIND: FITS text must be ASCII"):
+        _write_numeric_tables(bad, [(fits.Header(), [("KIND", "6A", None, np.array(["saddle", "máx"]))])])
+    with pytest.raises(ValueError, match="does not fit format 3A"):
+        _write_numeric_tables(bad, [(fits.Header(), [("KIND", "3A", None, np.array(["saddle"]))])])
+    with pytest.raises(TypeError, match="format L needs booleans"):
+        _write_numeric_tables(bad, [(fits.Header(), [("OK", "L", None, np.array([1, 0]))])])
+    assert not bad.exists()
+
+
 def test_stack_round_trip(tmp_path):
     st = small_stack(AWKWARD_META)
     write_stack(st, tmp_path / "s.fits")

@@ -357,12 +357,11 @@ def write_points(points, path, *, overwrite: bool = True) -> None:
     hdr = fits.Header()
     _meta_to_header(hdr, points.meta, "points")
     hdr["NPOINTS"] = (len(points), "critical points in the catalogue")
-    cols = [fits.Column(name, fmt, unit=unit or None, array=getattr(points, name.lower()))
-            for name, fmt, unit in _POINT_COLUMNS]
+    hdr["EXTNAME"] = ("POINTS", "extension name")  # as from_columns(name=...) writes it
+    cols = [(name, fmt, unit or None, getattr(points, name.lower())) for name, fmt, unit in _POINT_COLUMNS]
     if points.converged is not None:
-        cols.append(fits.Column("CONVERGED", "L", array=points.converged))
-    hdu = fits.BinTableHDU.from_columns(cols, header=hdr, name="POINTS")
-    _write_hdus([fits.PrimaryHDU(), hdu], path)
+        cols.append(("CONVERGED", "L", None, points.converged))
+    _write_numeric_tables(path, [(hdr, cols)])
 
 
 def read_points(path) -> dict:
@@ -848,26 +847,30 @@ TABLE_BLOCK_ROWS = 1 << 20
 
 
 def _write_numeric_tables(path: Path, tables, *, block: int = TABLE_BLOCK_ROWS) -> None:
-    """Write, atomically, an empty primary HDU and binary tables of scalar numeric columns:
-    ``tables`` = [(header, [(name, FITS format, unit or None, 1-d array), ...]), ...].
+    """Write, atomically, an empty primary HDU and binary tables: ``tables`` = [(header,
+    [(name, FITS format, unit or None, array), ...]), ...], each array 1-d (a scalar column:
+    numbers, bools for format ``L``, or strings for ``nA``) or 2-d (``kD``: k numbers a row).
 
     The bytes are those of ``fits.HDUList([PrimaryHDU(), BinTableHDU.from_columns(...)])
     .writeto`` (tests/test_io.py compares them): astropy builds each table's header from an
     empty table of the same columns, and the rows go out as big-endian blocks of ``block``
     rows. ``from_columns`` copies every column twice and byte-swaps it again, chunk by chunk,
     as it writes: the sky file of Nside 1024 (555 MB) took 2.8-3.4 s of CPU, beside the
-    critical points, which have no core to spare.
+    critical points, which have no core to spare. A catalogue's text column (KIND) went
+    through its ASCII encoder and decoder element by element: 1.6 s for the 480k points of
+    that sky, beside the stacks; 0.2 s this way.
     """
     with atomic_path(path) as tmp, open(tmp, "wb") as out:
         out.write(fits.PrimaryHDU().header.tostring().encode("ascii"))
         for header, columns in tables:
-            dtype = np.dtype([(name, np.asarray(a).dtype.newbyteorder(">")) for name, _, _, a in columns])
+            columns = [(name, fmt, unit, _fits_column_array(name, fmt, a)) for name, fmt, unit, a in columns]
+            dtype = np.dtype([(name, a.dtype.newbyteorder(">"), a.shape[1:]) for name, _, _, a in columns])
             nrows = len(columns[0][3])
             if any(len(a) != nrows for *_, a in columns):
                 raise ValueError(f"columns of different lengths: {[len(a) for *_, a in columns]}")
             hdu = fits.BinTableHDU.from_columns(
-                [fits.Column(name=name, format=fmt, unit=unit, array=np.empty(0, dtype[name]))
-                 for name, fmt, unit, _ in columns], header=header)
+                [fits.Column(name=name, format=fmt, unit=unit, array=np.empty((0,) + a.shape[1:], a.dtype))
+                 for name, fmt, unit, a in columns], header=header)
             fits_types = [hdu.data.dtype[k].newbyteorder(">") for k in range(len(hdu.data.dtype))]
             if fits_types != [dtype[k] for k in range(len(dtype))]:  # each format must be its array's type
                 raise TypeError(f"FITS formats {[c[1] for c in columns]} do not hold the dtypes {dtype}")
@@ -880,6 +883,30 @@ def _write_numeric_tables(path: Path, tables, *, block: int = TABLE_BLOCK_ROWS) 
                     rows[name] = a[start:start + rows.size]
                 rows.tofile(out)
             out.write(bytes(-nrows * dtype.itemsize % 2880))  # FITS blocks of 2880 bytes
+
+
+def _fits_column_array(name: str, fmt: str, a) -> np.ndarray:
+    """The array of one column as a FITS table stores it: logical (``L``) as the bytes 'T'/'F',
+    text as ASCII bytes (NUL-padded, as astropy pads them; non-ASCII raises), others as given."""
+    a = np.asarray(a)
+    if fmt == "L":
+        if a.dtype != bool:
+            raise TypeError(f"column {name}: format L needs booleans, got {a.dtype}")
+        return np.where(a, np.int8(ord("T")), np.int8(ord("F")))
+    if fmt.endswith("A"):
+        if a.dtype.kind not in "US":
+            raise TypeError(f"column {name}: format {fmt} needs strings, got {a.dtype}")
+        width = int(fmt[:-1] or 1)
+        if a.dtype.kind == "U":  # code points to bytes in one pass (np.char.encode goes element by element)
+            n = a.dtype.itemsize // 4
+            codes = np.ascontiguousarray(a).view(np.uint32).reshape(a.size, n)
+            if codes.size and codes.max() > 127:
+                raise InputError(f"column {name}: FITS text must be ASCII")
+            a = codes.astype(np.uint8).view(f"S{max(n, 1)}").reshape(a.shape)
+        if a.dtype.itemsize > width:
+            raise ValueError(f"column {name}: text of {a.dtype.itemsize} characters does not fit format {fmt}")
+        return a.astype(f"S{width}")
+    return a
 
 
 def _json_default(obj):
