@@ -57,6 +57,38 @@ def test_figures_whose_workers_died_are_drawn_here(tmp_path, caplog):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_prestarted_workers_are_taken_by_the_run_or_stopped():
+    """The command line starts the figure workers before it imports the pipeline
+    (:func:`prestart`): the run takes those (:func:`figure_jobs`), one of another size gets
+    its own, and workers no run took stop without waiting for their imports. The workers sit
+    below this process's priority (they should take only the CPU the run leaves)."""
+    import os
+    import signal
+
+    from saddlestack import _figures
+
+    _figures.prestart(2)
+    first = _figures._prestarted
+    try:
+        assert _figures.figure_jobs(2) is first and _figures._prestarted is None
+        r = np.linspace(0, 0.03, 10)
+        first.submit("plot_profiles", r, {"stack": np.sin(r)}, os.devnull)
+        first.names()  # a worker ran it, so both have started
+        own = os.getpriority(os.PRIO_PROCESS, 0)
+        assert [os.getpriority(os.PRIO_PROCESS, pid) for pid in first.pool._processes] == [own + _figures._NICE] * 2
+    finally:
+        first.close()
+    _figures.prestart(2)
+    other = _figures._prestarted
+    one = _figures.figure_jobs(1)  # another size: a new FigureJobs, and the prestarted ones closed
+    assert one is not other and one.pool is None and other.pool is None
+    _figures.prestart(2)
+    procs = list(_figures._prestarted.pool._processes.values())
+    _figures.discard_prestarted()
+    # stopped, not left to finish their imports first (a bad option's error would wait for them)
+    assert _figures._prestarted is None and [p.exitcode for p in procs] == [-signal.SIGTERM] * 2
+
+
 def _stack(nbin=40, fields=("T", "Q", "U", "Qr", "Ur")):
     import saddlestack as ss
 

@@ -14,12 +14,26 @@ import logging
 import os
 from pathlib import Path
 
-__all__ = ["FigureJobs"]
+__all__ = ["FigureJobs", "prestart", "figure_jobs", "discard_prestarted"]
 
 log = logging.getLogger(__name__)
 
+#: Niceness the figure workers add to their own (:func:`_init`).
+_NICE = 10
+_niced = False
+
 
 def _init() -> None:
+    # below the main process: the workers start before its imports (:func:`prestart`) and
+    # draw while it computes; they should take only the CPU it leaves (their figures are
+    # needed at the end of the run, when it waits for them)
+    global _niced
+    if not _niced:  # once: the pool's initializer and the start-up task both call this
+        _niced = True
+        try:
+            os.nice(_NICE)
+        except (AttributeError, OSError):  # no os.nice (Windows), or not allowed
+            pass
     os.environ.setdefault("MPLBACKEND", "Agg")
     # matplotlib, and the modules of the figures' arguments (a Stack, a model stack), whose
     # classes unpickling imports; each worker otherwise paid them at its first figure, at the
@@ -49,6 +63,7 @@ class FigureJobs:
     def __init__(self, workers: int):
         self.pool = None
         self.jobs: list = []
+        self.workers = workers
         if workers > 1:
             import multiprocessing
 
@@ -100,3 +115,43 @@ class FigureJobs:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
             self.pool = None
+
+
+# -- workers started before the main job's imports ----------------------------------------------
+_prestarted: FigureJobs | None = None
+
+
+def prestart(workers: int) -> None:
+    """Start the workers of the next :func:`figure_jobs` now (the command line calls this
+    before it imports the pipeline): they import matplotlib on the core that the main
+    process's own imports leave idle (its ~2 s of healpy, astropy, scipy and numba run on
+    one core), instead of taking ~1.7 s of CPU from the simulation and the derivatives."""
+    global _prestarted
+    if _prestarted is None and workers > 1:
+        _prestarted = FigureJobs(workers)
+
+
+def figure_jobs(workers: int) -> FigureJobs:
+    """The :func:`prestart` workers if there are ``workers`` of them, else a new :class:`FigureJobs`."""
+    global _prestarted
+    jobs, _prestarted = _prestarted, None
+    if jobs is not None and jobs.pool is not None and jobs.workers == workers:
+        return jobs
+    if jobs is not None:
+        jobs.close()
+    return FigureJobs(workers)
+
+
+def discard_prestarted() -> None:
+    """Stop :func:`prestart` workers that no run took (the command failed before it ran)."""
+    global _prestarted
+    jobs, _prestarted = _prestarted, None
+    if jobs is not None and jobs.pool is not None:
+        # they only import: stop them, rather than let the error wait for their imports (~2 s)
+        pool, jobs.pool = jobs.pool, None
+        if hasattr(pool, "terminate_workers"):  # Python >= 3.14
+            pool.terminate_workers()
+            return
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):
+            proc.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)

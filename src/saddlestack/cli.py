@@ -338,6 +338,17 @@ def _progress(args) -> bool:
 
 
 def _run(args) -> int:
+    from . import _figures
+    from .threads import n_threads
+
+    _figures.prestart(2 if n_threads() >= 2 else 1)  # their imports beside this process's
+    try:
+        return _run_prestarted(args)
+    finally:
+        _figures.discard_prestarted()  # if the run did not take them (bad options)
+
+
+def _run_prestarted(args) -> int:
     from .pipeline import PLANCK_NATIVE_FWHM, RunConfig, run_pipeline
 
     source = "--sky" if args.sky is not None else "--map" if args.map is not None else None

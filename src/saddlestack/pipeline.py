@@ -675,15 +675,16 @@ def run_pipeline(config: RunConfig) -> dict:
     names the step and the error, and the exception propagates (its ``step`` attribute
     names the step).
     """
-    from ._figures import FigureJobs
+    from ._figures import figure_jobs
     from .threads import n_threads
 
     folder = _RunFolder(config.out)
     out = folder.open()
     timer = _Timer()
     background = _Background(timer)
-    # figures in worker processes, started now: they import matplotlib while the steps run
-    jobs = FigureJobs(2 if n_threads() >= 2 else 1)
+    # figures in worker processes, started now (or by the command line, before its imports):
+    # they import matplotlib while the steps run
+    jobs = figure_jobs(2 if n_threads() >= 2 else 1)
     try:
         summary = _run_steps(config, out, timer, background, jobs)
         with timer("report"):
