@@ -172,6 +172,25 @@ def test_subprocess_run_nside_128(tmp_path):
     assert "stack on saddle" in proc.stdout and "profiles/theory on max" in proc.stdout
 
 
+def test_command_exit_keeps_threads_atexit_and_output(tmp_path):
+    """The command exits without Python's finalisation (cli._exit_now: 0.7-0.9 s of freeing
+    numba's kernels after a run), but only once its non-daemon threads have finished and its
+    atexit handlers have run, with the status it was given and its buffered output written."""
+    code = ("import atexit, pathlib, sys, threading, time\n"
+            "from saddlestack import cli\n"
+            f"d = pathlib.Path({str(tmp_path)!r})\n"
+            "atexit.register(lambda: (d / 'atexit').write_text('ran'))\n"
+            "threading.Thread(target=lambda: (time.sleep(0.5), (d / 'thread').write_text('done'))).start()\n"
+            "sys.stdout.write('no newline, still buffered')\n"
+            "cli._exit_now(3)\n"
+            "(d / 'after').write_text('must not run')\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 3, proc.stderr
+    assert proc.stdout == "no newline, still buffered"
+    assert (tmp_path / "atexit").read_text() == "ran" and (tmp_path / "thread").read_text() == "done"
+    assert not (tmp_path / "after").exists()
+
+
 def test_import_and_help_load_no_heavy_dependency():
     """``import saddlestack`` and ``saddlestack --help`` import healpy, scipy, astropy,
     matplotlib, numba and camb only when a name needs them (PEP 562 attributes): the help

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import signal
 import sys
 
@@ -812,6 +813,41 @@ def main(argv=None) -> int:
             signal.signal(signal.SIGTERM, previous)
 
 
+def console() -> None:
+    """The ``saddlestack`` command (and ``python -m saddlestack``): :func:`main`, then exit
+    without tearing the interpreter down (:func:`_exit_now`)."""
+    _exit_now(main())
+
+
+def _exit_now(status: int) -> None:
+    """Exit with ``status`` once every thread has finished and the ``atexit`` handlers have
+    run (logging's flush, the process pools' joins), without the rest of Python's finalisation.
+
+    That finalisation tears every module down object by object (numba's loaded kernels, the
+    OpenMP pool, scipy, astropy, matplotlib): it took 0.66-1.06 s from the end of :func:`main`
+    to the exit, against 0.16-0.22 s this way (four runs each at Nside 64; about 1 s after a
+    default run), with nothing left to write: every output is written atomically and its
+    thread joined before :func:`main` returns. (Which part of the teardown costs most was not
+    isolated.)
+    """
+    import atexit
+    import threading
+
+    run_exitfuncs = getattr(atexit, "_run_exitfuncs", None)
+    if run_exitfuncs is None:  # another Python: its own finalisation
+        sys.exit(status)
+    for thread in threading.enumerate():
+        if thread is not threading.current_thread() and not thread.daemon:
+            thread.join()
+    run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError, AttributeError):  # closed, or a broken pipe
+            pass
+    os._exit(status)
+
+
 def _main_thread() -> bool:
     import threading
 
@@ -819,4 +855,4 @@ def _main_thread() -> bool:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    console()

@@ -337,12 +337,17 @@ def stack(sky: Sky, points: CriticalPoints, *, size: float = math.radians(4.0), 
         members = groups == k
         out.append(_finish(sums[k], hits[k], wsum[k], used[members], None if plain is None else plain[k],
                            dict(meta, n_input=int(members.sum())), centres, fields,
-                           None if weights is None else weights[members], _pair))
+                           None if weights is None else weights[members], _pair, logged=_groups is None))
+    if _groups is not None and out:
+        first = out[0][0] if _pair else out[0]
+        log.info("%d stacks by group (%s points in all): %r, ...", len(out),
+                 f"{sum((o[0] if _pair else o).n_points for o in out):,}", first)
     return out if _groups is not None else out[0]
 
 
-def _finish(sums, hits, wsum, used, plain, meta, centres, fields, weights, pair):
-    """The :class:`Stack` (or pair) of one group of points from its sums (see :func:`stack`)."""
+def _finish(sums, hits, wsum, used, plain, meta, centres, fields, weights, pair, logged=True):
+    """The :class:`Stack` (or pair) of one group of points from its sums (see :func:`stack`);
+    logged at INFO (``logged``) or, one of a group's (:func:`stack_groups` logs them once), at DEBUG."""
     n_input = len(used)
     n_used = int(used.sum())
     meta["n_dropped"] = n_input - n_used
@@ -355,7 +360,7 @@ def _finish(sums, hits, wsum, used, plain, meta, centres, fields, weights, pair)
         return _empty_pair(fields, centres, meta) if pair else _empty(fields, centres, meta)
     out = Stack(images=_means(sums, wsum, fields), x=centres, y=centres.copy(), hits=hits, n_points=n_used,
                 meta=meta)
-    log.info("%r", out)
+    log.log(logging.INFO if logged else logging.DEBUG, "%r", out)
     if pair:
         meta = {k: v for k, v in meta.items() if k not in ("weighted", "n_eff")}
         return out, Stack(images=_means(plain, hits, fields), x=centres.copy(), y=centres.copy(), hits=hits.copy(),
