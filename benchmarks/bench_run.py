@@ -117,7 +117,7 @@ print(json.dumps(res))
 #: (label, pipeline steps summed, target in s at Nside 1024) in the issue's order.
 BUDGET = [
     ("spectra (cached)", ("spectra",), 0.5),
-    ("simulate", ("simulate",), 4.0),
+    ("simulate", ("simulate", "polarization"), 4.0),
     ("read the sky", ("read_sky",), None),
     ("analysis of maps without a_lm", ("analysis",), None),
     ("writing the sky", ("write_sky",), 1.0),
@@ -180,6 +180,9 @@ def table(title, wall, summary, peak, args, base=None):
                     f"{hp_wall:.2f} s -> {hp_wall / v:.1f}x")
         if label == "writing the points" and "write_points_background" in t:
             note = f"the wait for it; written in a background thread in {t['write_points_background']:.2f} s"
+        if label == "simulate" and "polarization_background" in t:
+            note = (f"the a_lm, and the wait for Q, U after the critical points: synthesised in a background "
+                    f"thread at idle priority in {t['polarization_background']:.2f} s beside them")
         if label == "writing the sky" and "write_sky_background" in t:
             note = (f"the wait for it; written in a background thread in {t['write_sky_background']:.2f} s while "
                     "the next steps ran")
@@ -193,7 +196,8 @@ def table(title, wall, summary, peak, args, base=None):
                          f"{t['stacks_neighbour_background']:.2f} s")
         print(f"{label:38s} {v:8.2f} {tgt:>8s}  {note}")
     other = sorted(set(t) - {s for _, steps, _ in BUDGET for s in steps}
-                   - {"write_sky_background", "stacks_neighbour_background", "write_points_background"})
+                   - {"write_sky_background", "stacks_neighbour_background", "write_points_background",
+                      "polarization_background"})
     for s in other:
         print(f"{s:38s} {t[s]:8.2f}")
     total_target = {1024: "<= 30", 2048: "<= 180"}.get(args.nside, "")

@@ -316,6 +316,41 @@ def test_hartlap_corrected_chi2_has_mean_dof():
     assert abs(np.mean(chi2) - p) < 0.4
 
 
+def test_run_synthesises_q_u_beside_the_search(tmp_path, monkeypatch):
+    """A simulated run searches T while Q, U are synthesised in a background thread. Its sky
+    file must be the direct simulation of its seed bit for bit, its catalogues must name that
+    sky (their fingerprint was first taken while Q, U were still zero: the synthesis is held
+    back here until the search is surely done), and its stacks must be those of its catalogue
+    on that sky (same hits exactly; images to rounding: the run sums its 48 regions' chunks in
+    another order)."""
+    import time
+
+    from saddlestack import pipeline
+    from saddlestack.pipeline import RunConfig, run_pipeline
+    from saddlestack.sky import sky_fingerprint
+    from saddlestack.spectra import camb_spectra
+
+    real = pipeline._idle_priority
+    monkeypatch.setattr(pipeline, "_idle_priority", lambda fn: (time.sleep(3.0), real(fn)))
+
+    config = RunConfig(out=str(tmp_path / "run"), nside=64, fwhm=np.radians(1.5), lmax=128, size=np.radians(6),
+                       npix=16, seed=3)
+    summary = run_pipeline(config)
+    assert "polarization_background" in summary["timings_s"]
+    sky = ss.read_sky(tmp_path / "run" / "sky.fits")
+    direct = ss.simulate_sky(camb_spectra("scalar", lmax=128), 64, fwhm=np.radians(1.5), rng=3, lmax=128)
+    np.testing.assert_array_equal(sky.maps, direct.maps)
+    assert sky.maps[1:].any()
+    for name in ("points.fits", "points-neighbour.fits"):
+        assert ss.CriticalPoints.load(tmp_path / "run" / name).meta["sky"] == sky_fingerprint(direct)
+    points = ss.CriticalPoints.load(tmp_path / "run" / "points.fits")
+    on_disk = ss.Stack.load(tmp_path / "run" / "stack-saddle.fits")
+    ref = ss.stack(sky, points.select("saddle"), size=np.radians(6), npix=16)
+    np.testing.assert_array_equal(on_disk.hits, ref.hits)
+    for f in ref.images:
+        np.testing.assert_allclose(on_disk.images[f], ref.images[f], rtol=0, atol=1e-12 * np.abs(ref.images[f]).max())
+
+
 @pytest.mark.parametrize("overlap", [True, False])
 def test_neighbour_stacks_beside_the_refinement_are_the_direct_ones(tmp_path, monkeypatch, overlap):
     """The run stacks the neighbour-method hot and cold spots in a second thread while the

@@ -76,6 +76,27 @@ def test_t_map_is_the_derivatives_value_bit_for_bit(scalar_spectra):
     assert sky_fingerprint(both) == sky_fingerprint(sky)
 
 
+def test_polarization_later_fills_the_same_maps(scalar_spectra):
+    """The main job synthesises Q, U beside the search in T (simulate_with_derivatives with
+    defer_polarization): the sky it returns has Q, U zero until fill() has run, and then every
+    map, coefficient and derivative of the direct route, bit for bit."""
+    from saddlestack.pipeline import simulate_with_derivatives
+
+    kw = dict(fwhm=FWHM, rng=8, lmax=150, alpha=0.01, pol_noise=2.0)
+    sky, d = simulate_with_derivatives(scalar_spectra, 64, **kw)
+    later, d2, fill = simulate_with_derivatives(scalar_spectra, 64, defer_polarization=True, **kw)
+    assert not later.maps[1:].any()
+    np.testing.assert_array_equal(later.maps[0], sky.maps[0])
+    fill()
+    np.testing.assert_array_equal(later.maps, sky.maps)
+    np.testing.assert_array_equal(later.alm, sky.alm)
+    for name in ("value", "grad", "hessian"):
+        np.testing.assert_array_equal(getattr(d2, name), getattr(d, name))
+    assert np.shares_memory(d2.value, later.maps)
+    with pytest.raises(ss.InputError, match=r"t_map has shape \(3072,\), not \(49152,\)"):
+        ss.sims.polarization_later(sky.alm, 64, fwhm=FWHM, meta={}, t_map=np.zeros(3072))
+
+
 def test_t_map_with_uneven_ring_blocks(scalar_spectra, monkeypatch):
     """The same with blocks of 37 rings (one ends next to the equator ring)."""
     monkeypatch.setattr("saddlestack._legendre.RING_BLOCK", 37)

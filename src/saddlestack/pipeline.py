@@ -374,8 +374,31 @@ class _Background:
         thread.start()
         self.jobs.append((name, thread, box))
 
+    def has(self, name: str) -> bool:
+        return any(n == name for n, _, _ in self.jobs)
+
+    def future(self, name: str):
+        """A function that waits for the job ``name`` (from any thread) and raises its error."""
+        (thread, box), = [(t, b) for n, t, b in self.jobs if n == name]
+
+        def result() -> None:
+            thread.join()
+            if "error" in box:
+                raise box["error"]
+
+        return result
+
+    def wait_for(self, name: str) -> None:
+        """Wait for the job ``name`` alone (booked as the step ``name``), raising its error."""
+        mine = [job for job in self.jobs if job[0] == name]
+        self.jobs = [job for job in self.jobs if job[0] != name]
+        self._join(mine)
+
     def wait(self) -> None:
         jobs, self.jobs = self.jobs, []
+        self._join(jobs)
+
+    def _join(self, jobs) -> None:
         error = None
         for name, thread, box in jobs:
             with self.timer(name):  # the time the run waits for it
@@ -384,6 +407,27 @@ class _Background:
             error = error or box.get("error")
         if error is not None:
             raise error
+
+
+def _idle_priority(fn, *args) -> None:
+    """``fn(*args)`` in this thread at the lowest priority (Linux: a thread's own niceness): work
+    beside a step of parallel kernels should take only the CPU they leave. At equal priority
+    it slows them by all it takes, since each parallel loop waits for its slowest thread: the
+    Q, U synthesis on two threads beside the search at Nside 1024 took 4.6 s and made the
+    search 4.7 s longer (three runs); at this priority the search took as long as without it."""
+    import threading
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    except (AttributeError, OSError):
+        pass
+    fn(*args)
+
+
+def _after(wait, fn, *args) -> None:
+    """``fn(*args)`` once ``wait()`` has returned (a background job that needs another's result)."""
+    wait()
+    fn(*args)
 
 
 class _RunFolder:
@@ -420,21 +464,30 @@ class _RunFolder:
 
 def simulate_with_derivatives(spectra, nside: int, *, fwhm: float, rng=None, lmax: int | None = None,
                               alpha: float = 0.0, pol_noise: float = 0.0, nthreads: int | None = None,
-                              timer: "_Timer | None" = None):
+                              timer: "_Timer | None" = None, defer_polarization: bool = False):
     """``simulate_sky(...)`` and ``derivatives(sky)`` (field T) at one spin-0 synthesis fewer: the
     T map is the value row of the derivative transforms, which is the same map bit for bit
     (:mod:`saddlestack._legendre`). Returns (Sky, Derivatives); their T maps share memory.
-    ``timer``: a run's :class:`_Timer`, to book the steps "simulate" and "derivatives"."""
+    ``timer``: a run's :class:`_Timer`, to book the steps "simulate" and "derivatives".
+
+    ``defer_polarization``: return (Sky, Derivatives, fill) with the sky's Q, U rows still zero;
+    ``fill()`` synthesises them in place (the same maps bit for bit: the same ducc0 call), for a
+    caller that runs it beside the work that needs T alone (:func:`_get_sky`)."""
     from contextlib import nullcontext
 
     from .hessian import derivatives
-    from .sims import simulate_alm, sky_from_alm
+    from .sims import sky_from_alm, simulate_alm
 
     step = timer if timer is not None else (lambda name: nullcontext())
     with step("simulate"):
         alm, meta = simulate_alm(spectra, nside, fwhm=fwhm, rng=rng, lmax=lmax, alpha=alpha, pol_noise=pol_noise)
     with step("derivatives"):
         derivs = derivatives(alm[0], nside, nthreads=nthreads)
+    if defer_polarization:
+        from .sims import polarization_later
+
+        sky, fill = polarization_later(alm, nside, fwhm=fwhm, meta=meta, t_map=derivs.value, nthreads=1)
+        return sky, dataclasses.replace(derivs, value=sky.maps[0], field="T"), fill
     with step("simulate"):
         sky = sky_from_alm(alm, nside, fwhm=fwhm, meta=meta, t_map=derivs.value, nthreads=nthreads)
     return sky, dataclasses.replace(derivs, value=sky.maps[0], field="T")
@@ -459,13 +512,22 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
             spec = camb_spectra(config.mode, lmax=max(lmax, 2))
         kw = dict(fwhm=config.fwhm, rng=config.seed, lmax=lmax, alpha=config.alpha, pol_noise=config.pol_noise)
         derivs = None
-        if config.field == "T":  # the derivative transforms give the T map too
+        if config.field == "T" and not config.neighbour_stacks:  # the derivative transforms give the T map too
+            # and the search in T needs no Q, U: they are synthesised beside it, on the CPU its
+            # serial parts leave idle, and the run waits for them after it (_run_steps)
+            sky, derivs, fill = simulate_with_derivatives(spec, config.nside, timer=timer, defer_polarization=True,
+                                                          **kw)
+            background.submit("polarization", _idle_priority, fill)
+            background.submit("write_sky", _after, background.future("polarization"), write_sky, sky,
+                              out / "sky.fits")
+        elif config.field == "T":  # (the neighbour-method stacks run beside the search: they need Q, U)
             sky, derivs = simulate_with_derivatives(spec, config.nside, timer=timer, **kw)
+            background.submit("write_sky", write_sky, sky, out / "sky.fits")
         else:
             with timer("simulate"):
                 sky = simulate_sky(spec, config.nside, **kw)
-        # the seed reproduces the sky: the later steps need not wait for its file
-        background.submit("write_sky", write_sky, sky, out / "sky.fits")
+            # the seed reproduces the sky: the later steps need not wait for its file
+            background.submit("write_sky", write_sky, sky, out / "sky.fits")
         return sky, (spec.rotated(config.alpha) if config.alpha else spec), provenance, derivs, None
     lmax, _ = config.band_limit()
     if config.map is not None:
@@ -712,6 +774,7 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
     by ``jobs`` (:class:`saddlestack._figures.FigureJobs`)."""
     from .critical import find_critical_points
     from .hessian import derivatives
+    from .sky import sky_fingerprint
     from .stacking import combine, eb_maps, stack, stack_groups
     from .theory import select_spots
     from .theory.compare import region_of
@@ -761,6 +824,13 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
         if usable is not None:
             points, mask_stats["points"] = _mask_rule(points, usable, margin, sigma, sky.nside)
             mask_stats["margin_arcmin"] = math.degrees(margin) * 60
+    if background.has("polarization"):  # the Q, U maps, synthesised beside the search
+        background.wait_for("polarization")
+        # the catalogues name their sky by a hash of its maps, taken while Q, U were still
+        # being written: now that of the whole sky, as a search on the finished sky records
+        # (in place: subsets of a catalogue share its meta, and they are all of this sky)
+        for cat in (hot_cold, points):
+            cat.meta["sky"] = sky_fingerprint(search)
 
     def write_points():
         points.save(out / "points.fits")

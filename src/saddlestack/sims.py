@@ -306,6 +306,30 @@ def sky_from_alm(alm: np.ndarray, nside: int, *, fwhm: float, meta: dict, t_map:
     return Sky(maps=maps, fwhm=fwhm, alm=alm, meta=meta)
 
 
+def polarization_later(alm: np.ndarray, nside: int, *, fwhm: float, meta: dict, t_map: np.ndarray,
+                       nthreads: int | None = None):
+    """:func:`sky_from_alm` with ``t_map`` in two parts: the :class:`Sky` now, its Q, U rows zero,
+    and ``fill()``, which synthesises them into it (the ducc0 call of :func:`sky_from_alm`, so
+    the same maps bit for bit). Until ``fill()`` has returned, the sky serves only work on T:
+    the main job searches T meanwhile (:func:`saddlestack.pipeline.run_pipeline`)."""
+    nside = check_nside(nside)
+    fwhm = check_fwhm(fwhm)
+    alm = np.ascontiguousarray(alm, dtype=np.complex128)
+    if alm.ndim != 2 or alm.shape[0] != 3:
+        raise InputError(f"alm must be (3, nalm) T, E, B coefficients, got shape {alm.shape}")
+    t_map = np.asarray(t_map, np.float64)
+    if t_map.shape != (12 * nside * nside,):
+        raise InputError(f"t_map has shape {t_map.shape}, not ({12 * nside * nside},) (a RING map of nside {nside})")
+    maps = np.zeros((3, t_map.size))  # zero pages: the synthesis writes Q, U in place later
+    maps[0] = t_map
+    nth = n_threads(nthreads)
+
+    def fill() -> None:
+        _synthesize_into(alm, nside, maps, nth, temperature=False)
+
+    return Sky(maps=maps, fwhm=fwhm, alm=alm, meta=meta), fill
+
+
 def simulate_alm(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: int | None = None,
                  alpha: float = 0.0, pol_noise: float = 0.0, pixwin: bool = False) -> tuple[np.ndarray, dict]:
     """The T, E, B coefficients (3, nalm) of a :func:`simulate_sky` sky, and its ``meta``,
