@@ -331,7 +331,7 @@ def test_run_synthesises_q_u_beside_the_search(tmp_path, monkeypatch):
     from saddlestack.spectra import camb_spectra
 
     real = pipeline._idle_priority
-    monkeypatch.setattr(pipeline, "_idle_priority", lambda fn: (time.sleep(3.0), real(fn)))
+    monkeypatch.setattr(pipeline, "_idle_priority", lambda fn, *args: (time.sleep(3.0), real(fn, *args)))
 
     config = RunConfig(out=str(tmp_path / "run"), nside=64, fwhm=np.radians(1.5), lmax=128, size=np.radians(6),
                        npix=16, seed=3)

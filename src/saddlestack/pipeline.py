@@ -518,7 +518,9 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
             sky, derivs, fill = simulate_with_derivatives(spec, config.nside, timer=timer, defer_polarization=True,
                                                           **kw)
             background.submit("polarization", _idle_priority, fill)
-            background.submit("write_sky", _after, background.future("polarization"), write_sky, sky,
+            # the sky's file after them, at idle priority too: at normal priority its write ran
+            # beside the stacks and cost them 0.5-1 s (stacks 35.0-36.4 s against 34.3-34.7 s)
+            background.submit("write_sky", _idle_priority, _after, background.future("polarization"), write_sky, sky,
                               out / "sky.fits")
         elif config.field == "T":  # (the neighbour-method stacks run beside the search: they need Q, U)
             sky, derivs = simulate_with_derivatives(spec, config.nside, timer=timer, **kw)
