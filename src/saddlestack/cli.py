@@ -823,12 +823,11 @@ def _exit_now(status: int) -> None:
     """Exit with ``status`` once every thread has finished and the ``atexit`` handlers have
     run (logging's flush, the process pools' joins), without the rest of Python's finalisation.
 
-    That finalisation tears every module down object by object (numba's loaded kernels, the
-    OpenMP pool, scipy, astropy, matplotlib): it took 0.66-1.06 s from the end of :func:`main`
-    to the exit, against 0.16-0.22 s this way (four runs each at Nside 64; about 1 s after a
-    default run), with nothing left to write: every output is written atomically and its
-    thread joined before :func:`main` returns. (Which part of the teardown costs most was not
-    isolated.)
+    That finalisation tears every module down object by object: it took 0.66-1.06 s from the
+    end of :func:`main` to the exit, against 0.16-0.22 s this way (four runs each at Nside 64;
+    1.2 s against 0.3 s after one default run), with nothing left to write: every output is
+    written atomically and its thread joined before :func:`main` returns. (Which part of the
+    teardown costs most was not isolated.)
     """
     import atexit
     import threading
