@@ -476,7 +476,7 @@ def simulate_with_derivatives(spectra, nside: int, *, fwhm: float, rng=None, lma
     from contextlib import nullcontext
 
     from .hessian import derivatives
-    from .sims import sky_from_alm, simulate_alm
+    from .sims import simulate_alm, sky_from_alm
 
     step = timer if timer is not None else (lambda name: nullcontext())
     with step("simulate"):
@@ -519,7 +519,8 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
                                                           **kw)
             background.submit("polarization", _idle_priority, fill)
             # the sky's file after them, at idle priority too: at normal priority its write ran
-            # beside the stacks and cost them 0.5-1 s (stacks 35.0-36.4 s against 34.3-34.7 s)
+            # beside the stacks, which seemed to cost them 0.5-1 s (35.0-36.4 s in three runs,
+            # 34.3-34.7 s in two at idle priority: within the machine's noise, but no worse)
             background.submit("write_sky", _idle_priority, _after, background.future("polarization"), write_sky, sky,
                               out / "sky.fits")
         elif config.field == "T":  # (the neighbour-method stacks run beside the search: they need Q, U)

@@ -291,19 +291,21 @@ def sky_from_alm(alm: np.ndarray, nside: int, *, fwhm: float, meta: dict, t_map:
     (:func:`synthesize`). ``t_map``: the T map already synthesised, e.g. the ``value`` of
     :func:`saddlestack.hessian.derivatives` of ``alm[0]``, which is the same map bit for bit;
     then only Q, U are synthesised."""
-    nside = check_nside(nside)
-    fwhm = check_fwhm(fwhm)
+    if t_map is not None:
+        sky, fill = polarization_later(alm, nside, fwhm=fwhm, meta=meta, t_map=t_map, nthreads=nthreads)
+        fill()
+        return sky
+    nside, fwhm, alm = check_nside(nside), check_fwhm(fwhm), _sky_alm(alm)
+    maps = np.empty((3, 12 * nside * nside))
+    _synthesize_into(alm, nside, maps, n_threads(nthreads))
+    return Sky(maps=maps, fwhm=fwhm, alm=alm, meta=meta)
+
+
+def _sky_alm(alm) -> np.ndarray:
     alm = np.ascontiguousarray(alm, dtype=np.complex128)
     if alm.ndim != 2 or alm.shape[0] != 3:
         raise InputError(f"alm must be (3, nalm) T, E, B coefficients, got shape {alm.shape}")
-    maps = np.empty((3, 12 * nside * nside))
-    if t_map is not None:
-        t_map = np.asarray(t_map, np.float64)
-        if t_map.shape != (maps.shape[1],):
-            raise InputError(f"t_map has shape {t_map.shape}, not ({maps.shape[1]},) (a RING map of nside {nside})")
-        maps[0] = t_map
-    _synthesize_into(alm, nside, maps, n_threads(nthreads), temperature=t_map is None)
-    return Sky(maps=maps, fwhm=fwhm, alm=alm, meta=meta)
+    return alm
 
 
 def polarization_later(alm: np.ndarray, nside: int, *, fwhm: float, meta: dict, t_map: np.ndarray,
@@ -312,11 +314,7 @@ def polarization_later(alm: np.ndarray, nside: int, *, fwhm: float, meta: dict, 
     and ``fill()``, which synthesises them into it (the ducc0 call of :func:`sky_from_alm`, so
     the same maps bit for bit). Until ``fill()`` has returned, the sky serves only work on T:
     the main job searches T meanwhile (:func:`saddlestack.pipeline.run_pipeline`)."""
-    nside = check_nside(nside)
-    fwhm = check_fwhm(fwhm)
-    alm = np.ascontiguousarray(alm, dtype=np.complex128)
-    if alm.ndim != 2 or alm.shape[0] != 3:
-        raise InputError(f"alm must be (3, nalm) T, E, B coefficients, got shape {alm.shape}")
+    nside, fwhm, alm = check_nside(nside), check_fwhm(fwhm), _sky_alm(alm)
     t_map = np.asarray(t_map, np.float64)
     if t_map.shape != (12 * nside * nside,):
         raise InputError(f"t_map has shape {t_map.shape}, not ({12 * nside * nside},) (a RING map of nside {nside})")
