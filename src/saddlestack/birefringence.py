@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from . import _healpix as hpx
 from .errors import InputError
 from .spectra import Spectra, beam_window
 
@@ -495,9 +496,7 @@ def _diagonal_terms(stack, spectra, noise, bin_average):
     nside = stack.meta.get("nside")
     if nside is None:
         raise InputError("the stack's meta has no nside: the diagonal covariance needs the map pixel area")
-    import healpy as hp
-
-    pix_arcmin2 = hp.nside2pixarea(int(nside)) / ARCMIN**2
+    pix_arcmin2 = hpx.nside2pixarea(int(nside)) / ARCMIN**2
     sigma2 = noise**2 / pix_arcmin2  # µK² per map pixel
     hits = np.asarray(stack.hits, dtype=np.float64)
     n_eff = float(stack.meta.get("n_eff", stack.n_points))

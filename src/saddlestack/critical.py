@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from . import _healpix as hpx
 from .errors import InputError, PerformanceWarning, check_choice
 from .hessian import KINDS, Derivatives, classify_hessian, derivatives, field_alm, hessian_frame
 from .sky import Sky, sky_fingerprint
@@ -245,8 +246,6 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
     CriticalPoints
         Possibly empty, never None.
     """
-    import healpy as hp
-
     if not isinstance(sky, Sky):
         raise InputError(f"sky must be a saddlestack.Sky, got {type(sky).__name__}")
     check_choice(field, ("T", "E", "B"), "field")
@@ -265,7 +264,7 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
                                             else (min_disc_usable, value))
     if deprecated:
         raise InputError(f"find_critical_points() got unexpected keyword(s) {', '.join(sorted(deprecated))}")
-    pixel = hp.nside2resol(sky.nside)
+    pixel = hpx.nside2resol(sky.nside)
     if refine is True and sky.nside >= FINE_BEAM_MIN_NSIDE and 0 < sky.fwhm < FINE_BEAM_PIXELS * pixel:
         warnings.warn(
             f"the {math.degrees(sky.fwhm) * 60:.3g}′ beam spans {sky.fwhm / pixel:.2g} pixels of Nside {sky.nside}: "
@@ -306,7 +305,7 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
     if refine:
         points = _refined(sky, field, lmax, derivs, pix, sigma, meta, nthreads, exhaustive=refine == "exhaustive")
     else:
-        theta, phi = hp.pix2ang(nside, pix)
+        theta, phi = hpx.pix2ang(nside, pix)
         hess = derivs.hessian[:, pix].T
         if method == "gradient":
             kind = classify_hessian(hess)
@@ -342,21 +341,20 @@ def _catalogue(theta, phi, kind, pix, value, grad2, hess, sigma, meta, converged
 def _refined(sky, field, lmax, derivs, grid_pix, sigma, meta, nthreads, *, exhaustive) -> CriticalPoints:
     """Catalogue of the exact roots of ∇f (:func:`saddlestack.refine.refine_points`), in RING pixel
     order; ``meta`` gains the refinement's statistics and how many grid candidates were not zeros."""
-    import healpy as hp
     from scipy.spatial import cKDTree
 
     from .refine import refine_points
 
     roots = refine_points(field_alm(sky, field=field, lmax=lmax), derivs, nthreads=nthreads, exhaustive=exhaustive)
     nside = derivs.nside
-    pix = hp.ang2pix(nside, roots.theta, roots.phi)
+    pix = hpx.ang2pix(nside, roots.theta, roots.phi)
     # Grid candidates with no exact root within one pixel were minima of |∇f|², not zeros.
     if roots.theta.size and grid_pix.size:
-        tree = cKDTree(hp.ang2vec(roots.theta, roots.phi), balanced_tree=False)
+        tree = cKDTree(hpx.ang2vec(roots.theta, roots.phi), balanced_tree=False)
         # (the bound stops each search just beyond one pixel, where dist becomes inf: the same
         # count; 0.22-0.31 s -> 0.12-0.21 s at Nside 1024)
-        reach = hp.nside2resol(nside)
-        dist, _ = tree.query(np.transpose(hp.pix2vec(nside, grid_pix)), k=1, workers=n_threads(nthreads),
+        reach = hpx.nside2resol(nside)
+        dist, _ = tree.query(np.transpose(hpx.pix2vec(nside, grid_pix)), k=1, workers=n_threads(nthreads),
                              distance_upper_bound=reach * (1 + 1e-9))
         not_zeros = int(np.count_nonzero(dist > reach))
     else:

@@ -9,6 +9,8 @@ import math
 
 import numpy as np
 
+from . import _healpix as hpx
+
 __all__ = ["InputError", "PerformanceWarning", "check_nside", "check_fwhm", "check_nonnegative", "check_choice", "bad_pixels",
            "check_finite_maps", "lmax_of_alm", "nside_from_npix"]
 
@@ -37,9 +39,7 @@ def check_nside(nside, name: str = "nside") -> int:
 
 def nside_from_npix(npix: int, what: str = "map") -> int:
     """Nside of a HEALPix map with ``npix`` pixels; raise if ``npix`` is not 12 nside^2."""
-    import healpy as hp
-
-    nside = int(hp.npix2nside(int(npix))) if hp.isnpixok(int(npix)) else 0
+    nside = int(hpx.npix2nside(int(npix))) if hpx.isnpixok(int(npix)) else 0
     if nside < 1 or nside & (nside - 1):
         raise InputError(
             f"{what} has {npix} pixels, which is not 12*nside^2 for a power-of-two nside"
@@ -49,9 +49,7 @@ def nside_from_npix(npix: int, what: str = "map") -> int:
 
 def lmax_of_alm(nalm: int, what: str = "alm") -> int:
     """Band limit of a healpy alm array of length ``nalm`` (mmax = lmax); raise if it is not one."""
-    import healpy as hp
-
-    lmax = int(hp.Alm.getlmax(int(nalm)))
+    lmax = int(hpx.alm_getlmax(int(nalm)))
     if lmax < 0:
         raise InputError(f"{what} length {nalm} is not (lmax+1)(lmax+2)/2")
     return lmax
@@ -98,11 +96,9 @@ def bad_pixels(maps) -> np.ndarray:
     comparisons instead of its subtraction and absolute value (0.6 s -> 0.1 s on 3 maps at
     Nside 1024).
     """
-    import healpy as hp
-
     maps = np.asarray(maps)
-    tol = abs(hp.UNSEEN) * 1e-5
-    return ((maps >= hp.UNSEEN - tol) & (maps <= hp.UNSEEN + tol)) | ~np.isfinite(maps)
+    tol = abs(hpx.UNSEEN) * 1e-5
+    return ((maps >= hpx.UNSEEN - tol) & (maps <= hpx.UNSEEN + tol)) | ~np.isfinite(maps)
 
 
 def check_finite_maps(maps: np.ndarray, mask=None, what: str = "map") -> None:

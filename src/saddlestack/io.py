@@ -39,10 +39,10 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-import healpy as hp
 import numpy as np
 from astropy.io import fits
 
+from . import _healpix as hpx
 from ._atomic import atomic_path
 from .conventions import POLARIZATION_CONVENTION, POLARIZATION_CONVENTIONS
 from .errors import InputError, bad_pixels, check_finite_maps, check_fwhm, check_nside, nside_from_npix
@@ -123,8 +123,8 @@ def read_sky(path) -> Sky:
     convention = _polcconv(hdr, path)
     maps = _to_cosmo(maps, convention)
     if nest:
-        maps = hp.reorder(maps, n2r=True)
-        mask = None if mask is None else hp.reorder(mask, n2r=True)
+        maps = hpx.reorder_n2r(maps)
+        mask = None if mask is None else hpx.reorder_n2r(mask)
     if "SS_FWHMR" in hdr:
         fwhm = float(hdr["SS_FWHMR"])
     else:
@@ -540,11 +540,11 @@ def _user_mask(mask, nside):
             raise InputError(f"mask file {path} has Nside {mnside} but the maps have Nside {nside}; "
                              "regrade the mask first")
         good = ~bad_pixels(values) & (values > 0.5)  # UNSEEN and NaN count as masked
-        return (hp.reorder(good, n2r=True) if mnest else good), f"file:{path}"
+        return (hpx.reorder_n2r(good) if mnest else good), f"file:{path}"
     arr = np.asarray(mask)
     npix = 12 * nside * nside
     if arr.shape != (npix,):
-        other = f" (Nside {hp.npix2nside(arr.size)})" if arr.ndim == 1 and hp.isnpixok(arr.size) else ""
+        other = f" (Nside {hpx.npix2nside(arr.size)})" if arr.ndim == 1 and hpx.isnpixok(arr.size) else ""
         raise InputError(f"mask array has shape {arr.shape}{other} but the maps have Nside {nside} "
                          f"({npix} pixels); pass a RING mask of the same Nside")
     if arr.dtype != bool:
@@ -563,10 +563,12 @@ def _resmooth(maps, fwhm, native, lmax, epsilon):
     from .sims import analyse, synthesize
 
     alm, info = analyse(maps, lmax, epsilon=epsilon)
-    ratio = hp.gauss_beam(fwhm, lmax=lmax, pol=True) / hp.gauss_beam(native, lmax=lmax, pol=True)
+    import healpy as hp
+
+    ratio = hpx.gauss_beam(fwhm, lmax=lmax, pol=True) / hpx.gauss_beam(native, lmax=lmax, pol=True)
     for i in range(3):  # columns of gauss_beam(pol=True): T, E, B, TE
         alm[i] = hp.almxfl(alm[i], ratio[:, i])
-    nside = hp.npix2nside(maps.shape[1])
+    nside = hpx.npix2nside(maps.shape[1])
     return synthesize(alm, nside), alm, info
 
 
@@ -756,8 +758,8 @@ def _load_map_file(path: Path, *, nest, field_mask, unit) -> _Raw:
     convention = _polcconv(hdr, path)
     maps = _to_cosmo(maps, convention)
     if file_nest:
-        maps = hp.reorder(maps, n2r=True)
-        fmask = None if fmask is None else hp.reorder(fmask, n2r=True)
+        maps = hpx.reorder_n2r(maps)
+        fmask = None if fmask is None else hpx.reorder_n2r(fmask)
     stem = path.name.split(".fits")[0]
     product = _PRODUCT.match(stem)
     meta = {"source": str(path.resolve()), "product": stem, "nside": nside,
@@ -789,7 +791,7 @@ def _sky_table(sky: Sky) -> tuple:
     hdr["OBJECT"] = ("FULLSKY", "Sky coverage")
     hdr["POLCCONV"] = (POLARIZATION_CONVENTION, "Polarisation convention")
     hdr["POLAR"] = (True, "Polarisation included")
-    hdr["BAD_DATA"] = (hp.UNSEEN, "Sentinel value given to bad pixels")
+    hdr["BAD_DATA"] = (hpx.UNSEEN, "Sentinel value given to bad pixels")
     hdr["FWHM"] = (math.degrees(sky.fwhm), "[deg] total Gaussian beam FWHM")
     hdr["SS_FWHMR"] = (repr(float(sky.fwhm)), "[rad] beam FWHM, exact")
     if isinstance(sky.meta.get("coordsys"), str):
@@ -922,8 +924,8 @@ def _json_default(obj):
 def _alm_table(alm: np.ndarray) -> tuple:
     """HDU2 of a Sky file (:func:`_write_numeric_tables`): INDEX = l*l + l + m + 1 and the
     real/imaginary parts of T, E, B."""
-    lmax = hp.Alm.getlmax(alm.shape[1])
-    ell, m = hp.Alm.getlm(lmax)
+    lmax = hpx.alm_getlmax(alm.shape[1])
+    ell, m = hpx.alm_getlm(lmax)
     cols = [("INDEX", "K", None, ell.astype(np.int64) ** 2 + ell + m + 1)]
     for i, part in enumerate(_ALM_PARTS):
         comp = alm[i // 2]
@@ -952,7 +954,7 @@ def _read_alm(hdul, path) -> np.ndarray:
     m = index - ell * ell - ell
     lmax = int(ell.max()) if ell.size else 0
     nalm = (lmax + 1) * (lmax + 2) // 2
-    where = hp.Alm.getidx(lmax, ell, m) if ell.size == nalm and (m >= 0).all() else None
+    where = hpx.alm_getidx(lmax, ell, m) if ell.size == nalm and (m >= 0).all() else None
     if where is not None:  # nalm indices of nalm slots: complete iff every slot is hit (np.unique: 4 s at lmax 3000)
         seen = np.zeros(nalm, bool)
         seen[where] = True

@@ -28,9 +28,9 @@ import dataclasses
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import healpy as hp
 import numpy as np
 
+from . import _healpix as hpx
 from ._atomic import atomic_path
 from .errors import InputError, check_choice
 from .io import PLANCK_NATIVE_FWHM, MapFileInfo, SkyFileInfo, inspect_map_file, inspect_sky_file, write_sky
@@ -151,7 +151,7 @@ def check_simulation(*, nside, fwhm, alpha=0.0, pol_noise=0.0, seed=None, lmax=N
 def check_patch(size, npix, nside) -> None:
     """Check a patch side (radians) and its bins against :data:`LIMITS` and the sky's pixel."""
     _in_range("npix", npix, *LIMITS["npix"], integer=True)
-    pixel = hp.nside2resol(nside)
+    pixel = hpx.nside2resol(nside)
     lo = max(LIMITS["size"][0], MIN_PATCH_PIXELS * pixel)
     why = (f" (at least {MIN_PATCH_PIXELS} pixels of {math.degrees(pixel) * 60:.3g}′ at nside {nside})"
            if lo > LIMITS["size"][0] and size < lo else "")
@@ -596,7 +596,7 @@ def _mask_rule(points, usable, margin: float, sigma: float, nside: int):
 
         nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(masked, nthreads=n_threads())
         edge = masked[np.any(np.where(nb >= 0, usable[np.maximum(nb, 0)], False), axis=1)]
-        chord, _ = cKDTree(np.transpose(hp.pix2vec(nside, edge))).query(hp.ang2vec(points.theta, points.phi),
+        chord, _ = cKDTree(np.transpose(hpx.pix2vec(nside, edge))).query(hpx.ang2vec(points.theta, points.phi),
                                                                         workers=n_threads())
         keep &= 2 * np.arcsin(np.minimum(chord / 2, 1.0)) >= margin
     meta = dict(points.meta, sigma=sigma, masked=True, mask_rule=f"pixel usable, no masked pixel within "

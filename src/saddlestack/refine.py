@@ -36,9 +36,9 @@ import logging
 import math
 from typing import NamedTuple
 
-import healpy as hp
 import numpy as np
 
+from . import _healpix as hpx
 from ._refine_kernels import (_JPLL, _JRLL, ACTIVE, CONVERGED, LOST, cell_centroids, cell_indices, classify_seeds,
                               first_occurrences, locate_in_cells, loop_turns, move_points, newton_record, newton_update,
                               north_vertex_cells, pair_turns, polygon_areas, ring_tangent_gradients, tangent_vectors,
@@ -70,7 +70,7 @@ class Roots(NamedTuple):
 
 def _vec(theta, phi) -> np.ndarray:
     """Unit vectors (N, 3), C-contiguous for the kernels."""
-    return np.ascontiguousarray(hp.ang2vec(theta, phi))
+    return np.ascontiguousarray(hpx.ang2vec(theta, phi))
 
 
 def _ang2pix(nside: int, theta, phi) -> np.ndarray:
@@ -171,7 +171,7 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
             _, g, h = ev(theta[idx], phi[idx], value=False, **fast)
             if full_iters is not None:  # (the chord steps reuse every point's last H)
                 hess[:, idx] = h
-                hess_at[idx] = hp.ang2vec(theta[idx], phi[idx])
+                hess_at[idx] = hpx.ang2vec(theta[idx], phi[idx])
         else:
             g = ev.gradient(theta[idx], phi[idx], **fast)
             h = np.ascontiguousarray(hess[:, idx])
@@ -200,7 +200,7 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
             first = np.empty(still.size, bool)
             first_occurrences(fine, first)
             active[still[~first]] = False
-    lag = (np.linalg.norm(hp.ang2vec(theta[converged], phi[converged]) - hess_at[converged], axis=1)
+    lag = (np.linalg.norm(hpx.ang2vec(theta[converged], phi[converged]) - hess_at[converged], axis=1)
            if full_iters is not None else np.zeros(0))
     stats = {"iterations": iterations, "seeds": n, "lost": int(lost.sum()),
              "unconverged": int((~converged & ~lost).sum()), "converged_per_iteration": per_iter,
@@ -256,10 +256,10 @@ def _dual_corners(nside: int):
     # pixels are p (south of it), NW, N (missing where three pixels meet), NE; about its
     # south vertex: p, SE, S, SW. Both run the same way round.
     north = np.arange(nside)
-    seam = hp.xyf2pix(nside, np.repeat(north, 4), nside - 1, np.tile(np.arange(4), nside))
-    south = np.concatenate([hp.xyf2pix(nside, np.repeat(np.arange(1, nside), 4), 0,
+    seam = hpx.xyf2pix(nside, np.repeat(north, 4), nside - 1, np.tile(np.arange(4), nside))
+    south = np.concatenate([hpx.xyf2pix(nside, np.repeat(np.arange(1, nside), 4), 0,
                                        np.tile(np.arange(8, 12), nside - 1)),
-                            hp.xyf2pix(nside, [0] * 5, 0, [8, 4, 5, 6, 7])]).astype(np.int64)
+                            hpx.xyf2pix(nside, [0] * 5, 0, [8, 4, 5, 6, 7])]).astype(np.int64)
     # int32 while the pixel indices fit (12 Nside² < 2³¹: Nside <= 13377): half the memory
     # (Nside 2048: 0.8 GB, not 1.6 GB, held for the run's last Nside) and of the kernels' reads
     corners = np.empty((npix + south.size, 4), np.int32 if npix + south.size < 2**31 else np.int64)
@@ -270,7 +270,7 @@ def _dual_corners(nside: int):
     edge = np.arange(2 * nside - 1)
     ex = np.minimum(edge, nside - 1)  # (0..nside−1, nside−1), then (nside−1, nside−2..0)
     ey = np.where(edge < nside, nside - 1, 2 * nside - 2 - edge)
-    edge_pix = hp.xyf2pix(nside, np.tile(ex, 12), np.tile(ey, 12), np.repeat(np.arange(12), edge.size))
+    edge_pix = hpx.xyf2pix(nside, np.tile(ex, 12), np.tile(ey, 12), np.repeat(np.arange(12), edge.size))
     corners[edge_pix, 1:] = base.neighbors(edge_pix.astype(np.int64), nthreads=n_threads())[:, 2:5]
     corners[seam[seam != 0]] = -1
     nb = base.neighbors(south, nthreads=n_threads())
@@ -314,9 +314,9 @@ def locate(cells: Cells, theta, phi) -> np.ndarray:
     import ducc0
 
     npix = cells.vec.shape[0]
-    nside = hp.npix2nside(npix)
+    nside = hpx.npix2nside(npix)
     theta = np.asarray(theta, np.float64)
-    pix = hp.ang2pix(nside, theta, phi)
+    pix = hpx.ang2pix(nside, theta, phi)
     nb = ducc0.healpix.Healpix_Base(nside, "RING").neighbors(pix, nthreads=n_threads())
     near = np.concatenate([pix[:, None], nb], axis=1)
     order = np.argsort(cells.south)
@@ -342,7 +342,7 @@ def _merge(theta, phi, radius, hessian=None):
     sign = np.zeros(n, np.int64) if hessian is None else \
         np.sign(hessian[0] * hessian[1] - hessian[2] ** 2).astype(np.int64)
     first = np.empty(n, bool)
-    cluster_firsts(hp.ang2vec(theta, phi), sign, float(radius), first)
+    cluster_firsts(hpx.ang2vec(theta, phi), sign, float(radius), first)
     return np.flatnonzero(first)
 
 
@@ -357,7 +357,7 @@ def _sorted_unique(x: np.ndarray) -> np.ndarray:
 
 def _all_pixel_seeds(nside: int, pixsize: float):
     """Every pixel centre, and four points 0.35 pixel from it on the diagonals."""
-    theta, phi = hp.pix2ang(nside, np.arange(12 * nside * nside))
+    theta, phi = hpx.pix2ang(nside, np.arange(12 * nside * nside))
     out_t, out_p = [theta], [phi]
     for k in range(4):
         a = 0.25 * np.pi + 0.5 * np.pi * k
@@ -381,13 +381,13 @@ def _seeds(derivs: Derivatives, pixsize: float, *, claim: float, soft_ratio: flo
                        soft_reach * pixsize, kind[:n], a[:n], b[:n], c[:n], d[:n])
         # Taylor seeds: one Newton step from the pixel centre.
         pix = np.flatnonzero(kind[:n] == 1)
-        theta, phi = hp.pix2ang(nside, pix + lo)
+        theta, phi = hpx.pix2ang(nside, pix + lo)
         move_points(theta, phi, a[pix], b[pix], theta, phi)
         out_t.append(theta)
         out_p.append(phi)
         # Pair seeds: to the valley floor, then ±0.4 pixel along the soft direction.
         pix = np.flatnonzero(kind[:n] == 2)
-        theta0, phi0 = hp.pix2ang(nside, pix + lo)
+        theta0, phi0 = hpx.pix2ang(nside, pix + lo)
         for sign in (1.0, -1.0):
             off = sign * 0.4 * pixsize
             theta, phi = np.empty_like(theta0), np.empty_like(phi0)
@@ -396,7 +396,7 @@ def _seeds(derivs: Derivatives, pixsize: float, *, claim: float, soft_ratio: flo
             out_p.append(phi)
     theta, phi = np.concatenate(out_t), np.concatenate(out_p)
     # Seeds in the same 1/8-pixel cell head for the same root: keep one.
-    _, first = np.unique(hp.ang2pix(8 * nside, theta, phi), return_index=True)
+    _, first = np.unique(hpx.ang2pix(8 * nside, theta, phi), return_index=True)
     return theta[first], phi[first]
 
 
@@ -408,7 +408,7 @@ def _cell_seeds(cells: Cells, derivs: Derivatives, pixsize: float, rows=None):
     have = corners >= 0
     centre = np.empty((rows.size, 3))
     cell_centroids(cells.corners, rows, cells.vec, centre)
-    theta, phi = hp.vec2ang(centre)
+    theta, phi = hpx.vec2ang(centre)
     out_t, out_p = [theta], [phi]
     nside = derivs.nside
     pix = _sorted_unique(corners[have])
@@ -419,7 +419,7 @@ def _cell_seeds(cells: Cells, derivs: Derivatives, pixsize: float, rows=None):
     d_t = -(h[1] * g[0] - h[2] * g[1]) / det
     d_p = -(-h[2] * g[0] + h[0] * g[1]) / det
     ok &= np.hypot(d_t, d_p) < 1.5 * pixsize
-    theta, phi = hp.pix2ang(nside, pix[ok])
+    theta, phi = hpx.pix2ang(nside, pix[ok])
     theta, phi = move(theta, phi, d_t[ok], d_p[ok])
     out_t.append(theta)
     out_p.append(phi)
@@ -428,7 +428,7 @@ def _cell_seeds(cells: Cells, derivs: Derivatives, pixsize: float, rows=None):
 
 def _dedupe_seeds(theta, phi, nside):
     """Seeds in the same 1/8-pixel cell head for the same root: keep one."""
-    _, first = np.unique(hp.ang2pix(8 * nside, theta, phi), return_index=True)
+    _, first = np.unique(hpx.ang2pix(8 * nside, theta, phi), return_index=True)
     return theta[first], phi[first]
 
 
@@ -502,7 +502,7 @@ def _shared_boundaries(ev, nside_low: int, per_side: int):
     hx, hy = np.broadcast_to(line, (12, n + 1, m)), np.broadcast_to(level[:, None], (12, n + 1, m))
     lattice = np.stack([_face_vec(hx, hy, face), _face_vec(hy, hx, face)]).reshape(-1, 3)
     g_lattice = _tangent(ev, lattice, ordered=True)
-    x, y, f = (a.astype(np.int64)[:, None] for a in hp.pix2xyf(n, np.arange(12 * n * n)))
+    x, y, f = (a.astype(np.int64)[:, None] for a in hpx.pix2xyf(n, np.arange(12 * n * n)))
     i = np.arange(s)[None, :]
 
     def at(d, level_index, j):
@@ -530,7 +530,7 @@ def region_indices(ev, nside_low: int, *, per_side: int, pixels=None, max_turn: 
         pts, ga = _shared_boundaries(ev, nside_low, per_side)
     else:
         pixels = np.atleast_1d(np.asarray(pixels, np.int64))
-        pts = np.ascontiguousarray(np.transpose(hp.boundaries(nside_low, pixels, step=per_side).reshape(
+        pts = np.ascontiguousarray(np.transpose(hpx.boundaries(nside_low, pixels, step=per_side).reshape(
             pixels.size, 3, -1), (0, 2, 1)))  # (npix_low, 4 per_side, 3)
         # the vertices of each polygon in order, the polygons in RING order: close neighbours
         ga = _tangent(ev, pts.reshape(-1, 3), ordered=True)
@@ -567,7 +567,7 @@ def region_indices(ev, nside_low: int, *, per_side: int, pixels=None, max_turn: 
 
 def _region_counts(nside_low, pixels, theta, phi, sign):
     """Index sum of the roots in each of the coarse pixels ``pixels`` (RING)."""
-    where = hp.ang2pix(nside_low, theta, phi)
+    where = hpx.ang2pix(nside_low, theta, phi)
     order = np.argsort(pixels)
     k = np.clip(np.searchsorted(pixels, where, sorter=order), 0, pixels.size - 1)
     hit = pixels[order[k]] == where
@@ -587,7 +587,7 @@ def _net_groups(nside_low, diff):
     bad = np.flatnonzero(diff)
     if not bad.size:
         return bad
-    nb = hp.get_all_neighbours(nside_low, bad).T  # (n, 8)
+    nb = hpx.get_all_neighbours(nside_low, bad).T  # (n, 8)
     pos = {int(p): i for i, p in enumerate(bad)}
     rows, cols = [], []
     for i, row in enumerate(nb):
@@ -611,7 +611,7 @@ def _localise(ev, nside, nside_low, bad, theta, phi, sign, *, samples_per_pixel:
     cur, level = np.asarray(bad, np.int64), nside_low
     while cur.size and level * 4 < nside:
         child_level = 2 * level
-        kids = hp.nest2ring(child_level, (hp.ring2nest(level, cur)[:, None] * 4 + np.arange(4)).ravel())
+        kids = hpx.nest2ring(child_level, (hpx.ring2nest(level, cur)[:, None] * 4 + np.arange(4)).ravel())
         wind = region_indices(ev, child_level, per_side=max(8, samples_per_pixel * nside // child_level),
                               pixels=kids)
         wrong = (wind != _region_counts(child_level, kids, theta, phi, sign)).reshape(-1, 4)
@@ -627,14 +627,14 @@ def _pairs_midpoints(theta, phi, sign, radius):
     between two maxima on a ridge lies a saddle, between two saddles an extremum."""
     from scipy.spatial import cKDTree
 
-    vec = hp.ang2vec(theta, phi)
+    vec = hpx.ang2vec(theta, phi)
     pairs = cKDTree(vec).query_pairs(radius, output_type="ndarray")
     if len(pairs):
         pairs = pairs[sign[pairs[:, 0]] == sign[pairs[:, 1]]]
     if not len(pairs):
         return np.zeros(0), np.zeros(0)
     m = np.concatenate([f * vec[pairs[:, 0]] + (1 - f) * vec[pairs[:, 1]] for f in (0.5, 1 / 3, 2 / 3)])
-    return hp.vec2ang(m / np.linalg.norm(m, axis=1)[:, None])
+    return hpx.vec2ang(m / np.linalg.norm(m, axis=1)[:, None])
 
 
 def cell_mismatch(cells: Cells, theta, phi, hessian, rows=None, nonzero=None):
@@ -679,7 +679,7 @@ def mismatched_regions(cells: Cells, bad: np.ndarray, mismatch: np.ndarray):
 
 def _pixel_seeds(nside, pix, pixsize, offsets):
     """Seeds at the given (δθ, δφ) offsets (in pixels) about each pixel centre."""
-    theta, phi = hp.pix2ang(nside, pix)
+    theta, phi = hpx.pix2ang(nside, pix)
     out_t, out_p = [], []
     for a, b in offsets:
         t, p = move(theta, phi, a * pixsize, b * pixsize)
@@ -690,7 +690,7 @@ def _pixel_seeds(nside, pix, pixsize, offsets):
 
 def _with_neighbours(nside, pix):
     """``pix`` and every pixel next to one of them (RING, sorted, unique)."""
-    nb = hp.get_all_neighbours(nside, pix).ravel()
+    nb = hpx.get_all_neighbours(nside, pix).ravel()
     return _sorted_unique(np.concatenate([pix, nb[nb >= 0]]))
 
 
@@ -770,7 +770,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
     root).
     """
     nside = derivs.nside
-    pixsize = hp.nside2resol(nside)
+    pixsize = hpx.nside2resol(nside)
     fine = min(1 << 20, nside << 10)
     clock = _Clock()
     if evaluator == "torus":
@@ -881,7 +881,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
             pix = []
             for level, p in leaves:
                 f = (nside // level) ** 2
-                pix.append(hp.nest2ring(nside, hp.ring2nest(level, p) * f + np.arange(f)))
+                pix.append(hpx.nest2ring(nside, hpx.ring2nest(level, p) * f + np.arange(f)))
             pix = _with_neighbours(nside, _sorted_unique(np.concatenate(pix)))
             fine_lattice = (np.arange(8) - 3.5) / 8
             # A leaf that an earlier round searched (the localisation kept the same parent, when
@@ -892,7 +892,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
             fresh = pix[~np.isin(pix, searched)]
             searched = _sorted_unique(np.concatenate([searched, fresh]))
             st, sp = _pixel_seeds(nside, fresh, pixsize, [(a, b) for a in fine_lattice for b in fine_lattice])
-            inside = np.isin(hp.ang2pix(nside, theta, phi), pix)
+            inside = np.isin(hpx.ang2pix(nside, theta, phi), pix)
             mt, mp = _pairs_midpoints(theta[inside], phi[inside], sign[inside], pixsize)
             st, sp = np.concatenate([st, mt]), np.concatenate([sp, mp])
             found = newton(ev, st, sp, max_step=0.05 * pixsize, max_travel=3 * pixsize, tol=tol, max_iter=100,

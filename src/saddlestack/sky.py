@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from . import _healpix as hpx
 from .conventions import POLARIZATION_CONVENTION
 from .errors import InputError, nside_from_npix
 
@@ -43,8 +44,6 @@ class Sky:
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
-        import healpy as hp
-
         maps = np.asarray(self.maps, dtype=np.float64)
         if maps.ndim != 2 or maps.shape[0] != 3:
             raise InputError(f"Sky maps must have shape (3, npix) for T, Q, U; got {maps.shape}")
@@ -53,7 +52,7 @@ class Sky:
         if self.mask is not None:
             mask = np.asarray(self.mask)
             if mask.shape != (maps.shape[1],):
-                other = f" (nside {hp.npix2nside(mask.size)})" if hp.isnpixok(mask.size) else ""
+                other = f" (nside {hpx.npix2nside(mask.size)})" if hpx.isnpixok(mask.size) else ""
                 raise InputError(
                     f"mask has {mask.size} pixels{other} but the maps have {maps.shape[1]} "
                     f"(nside {self.nside}); regrade the mask first"
@@ -67,7 +66,7 @@ class Sky:
             alm = np.asarray(self.alm, dtype=np.complex128)
             if alm.ndim != 2 or alm.shape[0] != 3:
                 raise InputError(f"Sky alm must have shape (3, nalm) for T, E, B; got {alm.shape}")
-            lmax = hp.Alm.getlmax(alm.shape[1])
+            lmax = hpx.alm_getlmax(alm.shape[1])
             if lmax < 0:
                 raise InputError(f"Sky alm length {alm.shape[1]} is not a valid healpy alm size")
             object.__setattr__(self, "alm", alm)
@@ -86,9 +85,7 @@ class Sky:
     @property
     def lmax(self) -> int | None:
         """Band limit of ``alm`` (None when the harmonic coefficients are not known)."""
-        import healpy as hp
-
-        return None if self.alm is None else hp.Alm.getlmax(self.alm.shape[1])
+        return None if self.alm is None else hpx.alm_getlmax(self.alm.shape[1])
 
     @functools.cached_property
     def has_polarization(self) -> bool:
@@ -123,15 +120,13 @@ class Sky:
 
         Raises InputError for a mask of another size, or UNSEEN/NaN in a usable pixel.
         """
-        import healpy as hp
-
         from .errors import check_finite_maps
 
         usable = self.mask
         if mask is not None:
             mask = np.asarray(mask)
             if mask.shape != (self.npix,):
-                other = f" (nside {hp.npix2nside(mask.size)})" if hp.isnpixok(mask.size) else ""
+                other = f" (nside {hpx.npix2nside(mask.size)})" if hpx.isnpixok(mask.size) else ""
                 raise InputError(f"mask has {mask.size} pixels{other}, the sky {self.npix} (nside {self.nside})")
             mask = mask if mask.dtype == bool else mask > 0.5
             usable = mask if usable is None else usable & mask

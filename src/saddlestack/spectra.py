@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from . import _healpix as hpx
 from ._atomic import atomic_path
 from .errors import InputError, check_choice, check_fwhm
 
@@ -203,10 +204,8 @@ def beam_window(fwhm: float, lmax: int, *, pixwin_nside: int | None = None):
 
     Returns ``(b_T, b_P)``, each of shape (lmax+1,).
     """
-    import healpy as hp
-
     fwhm = check_fwhm(fwhm)
-    beams = hp.gauss_beam(fwhm, lmax=lmax, pol=True)
+    beams = hpx.gauss_beam(fwhm, lmax=lmax, pol=True)
     bt, bp = beams[:, 0].copy(), beams[:, 1].copy()
     if pixwin_nside is not None:
         pwt, pwp = pixel_window(int(pixwin_nside), lmax)
@@ -230,13 +229,11 @@ def default_lmax(fwhm: float, nside: int, *, floor: float = BEAM_POWER_FLOOR) ->
     The smallest ℓ at which b_ℓ² (``healpy.gauss_beam``) falls below ``floor``, bounded by
     the pixel: 3·nside − 1. Returns ``(lmax, reason)``, the reason in words for summaries.
     """
-    import healpy as hp
-
     fwhm = check_fwhm(fwhm)
     cap = min(3 * int(nside) - 1, MAX_LMAX)
     if not 0 < floor < 1:
         raise InputError(f"floor must be in (0, 1), got {floor!r}")
-    b2 = hp.gauss_beam(fwhm, lmax=cap) ** 2 if fwhm > 0 else np.ones(cap + 1)
+    b2 = hpx.gauss_beam(fwhm, lmax=cap) ** 2 if fwhm > 0 else np.ones(cap + 1)
     below = np.flatnonzero(b2 < floor)
     arcmin = math.degrees(fwhm) * 60
     if below.size == 0:

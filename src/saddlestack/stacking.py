@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from . import _healpix as hpx
 from .conventions import CENTRE_EPS, RADIAL_SIGN, check_radial_sign, radial_rotation, radial_stokes
 from .critical import CriticalPoints
 from .errors import InputError, check_choice
@@ -616,9 +617,7 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
     rcoef = asin_ratio_coefficients(math.sin(math.sqrt(0.5) * size) ** 2)
     # Points in NESTED (z-order) sequence (within each group): consecutive patches overlap, so
     # the map pixels a thread reads stay in its cache (faster than the catalogue's ring order).
-    import healpy as hp
-
-    nest = hp.ang2pix(sky.nside, points.theta, points.phi, nest=True)
+    nest = hpx.ang2pix(sky.nside, points.theta, points.phi, nest=True)
     order = np.lexsort((nest, groups)) if ngroups > 1 else np.argsort(nest, kind="stable")
     theta0 = np.ascontiguousarray(points.theta[order], np.float64)
     phi0 = np.ascontiguousarray(points.phi[order], np.float64)

@@ -124,13 +124,13 @@ class TorusEvaluator:
     def __init__(self, alm: np.ndarray, *, w: int = 16, sigma: float = 1.5, degree: int = 13,
                  nthreads: int | None = None):
         import ducc0
-        import healpy as hp
+        from ._healpix import alm_getlmax
         from scipy import fft
 
         if w % 2 or w < 4:
             raise ValueError(f"w must be an even number >= 4, got {w}")
         self.alm = np.ascontiguousarray(alm, dtype=np.complex128)
-        self.lmax = lmax = hp.Alm.getlmax(self.alm.size)
+        self.lmax = lmax = alm_getlmax(self.alm.size)
         self.nthreads = nt = n_threads(nthreads)
         self.w = w
         self._exact = None

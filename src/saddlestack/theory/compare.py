@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 from scipy import special
 
+from .. import _healpix as hpx
 from ..conventions import RADIAL_SIGN
 from ..errors import InputError
 from ..sky import sky_fingerprint
@@ -494,9 +495,7 @@ class ProfileComparison:
 
 def region_of(points, nside: int = JACKKNIFE_NSIDE) -> np.ndarray:
     """Jackknife region (HEALPix RING pixel at ``nside``) of each point of a catalogue."""
-    import healpy as hp
-
-    return hp.ang2pix(nside, points.theta, points.phi)
+    return hpx.ang2pix(nside, points.theta, points.phi)
 
 
 def compare_profiles(stack, model, region_stacks, *, nbins: int = 8,
