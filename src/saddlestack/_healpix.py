@@ -7,8 +7,8 @@ compares them on every pixel of several Nside and on random angles):
 
 * integer pixel maps (``ang2pix``, ``ring2nest``, ``nest2ring``, ``xyf2pix``, ``pix2xyf``,
   ``get_all_neighbours``, and ``reorder_n2r``: healpy's ``reorder(n2r=True)``) are ducc0's ``Healpix_Base``, which agrees with healpy exactly;
-* the floating-point ones (``pix2ang``, ``pix2vec``, ``boundaries``) follow healpix_cxx's
-  ``pix2loc``/``xyf2loc`` and ``locToVec`` operation by operation (ducc0's own ``pix2ang`` rounds
+* the floating-point ones (``pix2ang``, ``pix2vec``: :mod:`saddlestack._healpix_kernels`;
+  ``boundaries``) follow healpix_cxx's ``pix2loc``/``xyf2loc`` and ``locToVec`` operation by operation (ducc0's own ``pix2ang`` rounds
   φ differently, by up to one ulp), and ``ang2vec``, ``vec2ang``, ``gauss_beam`` are healpy's numpy
   code.
 
@@ -123,58 +123,26 @@ def get_all_neighbours(nside, pix):
     return np.moveaxis(_base(nside).neighbors(np.asarray(pix, np.int64), nthreads=_threads()), -1, 0)
 
 
-def _pix2loc(nside: int, pix):
-    """z, φ, sin θ (NaN where healpix_cxx does not compute it) of RING pixels: ``pix2loc``."""
-    pix = np.asarray(pix, np.int64)
-    npix = 12 * nside * nside
-    ncap = 2 * nside * (nside - 1)
-    fact2 = 4.0 / npix
-    fact1 = (nside << 1) * fact2
-    z = np.empty(pix.shape)
-    phi = np.empty(pix.shape)
-    sth = np.full(pix.shape, np.nan)
-    north = pix < ncap
-    south = pix >= npix - ncap
-    equator = ~north & ~south
-    for cap, ip in ((north, 1 + 2 * pix[north]), (south, 2 * (npix - pix[south]) - 1)):
-        iring = (1 + _isqrt(ip)) >> 1
-        if cap is north:
-            iphi = (pix[cap] + 1) - 2 * iring * (iring - 1)
-        else:
-            iphi = 4 * iring + 1 - ((npix - pix[cap]) - 2 * iring * (iring - 1))
-        tmp = (iring * iring) * fact2
-        zc = 1.0 - tmp if cap is north else tmp - 1.0
-        polar = zc > 0.99 if cap is north else zc < -0.99
-        s = np.full(zc.shape, np.nan)
-        s[polar] = np.sqrt(tmp[polar] * (2.0 - tmp[polar]))
-        z[cap], sth[cap] = zc, s
-        phi[cap] = (iphi - 0.5) * (0.5 * math.pi) / iring
-    ip = pix[equator] - ncap
-    nl4 = 4 * nside
-    tmp = ip // nl4
-    iring = tmp + nside
-    iphi = ip - nl4 * tmp + 1
-    fodd = np.where((iring + nside) & 1, 1.0, 0.5)
-    z[equator] = (2 * nside - iring) * fact1
-    phi[equator] = (iphi - fodd) * math.pi * 0.75 * fact1
-    return z, phi, sth
-
-
-def _isqrt(n):
-    """⌊√n⌋ of int64 arrays, exactly."""
-    r = np.sqrt(n.astype(np.float64) + 0.5).astype(np.int64)
-    r -= (r * r > n)
-    r += ((r + 1) * (r + 1) <= n)
-    return r
-
-
 def pix2ang(nside, pix):
-    """(θ, φ) of RING pixel centres, radians."""
-    z, phi, sth = _pix2loc(int(nside), pix)
-    have = ~np.isnan(sth)
-    theta = np.arccos(z)
-    theta[have] = np.arctan2(sth[have], z[have])
-    return theta, phi
+    """(θ, φ) of RING pixel centres, radians (healpix_cxx's ``pix2ang``: a numba kernel)."""
+    from ._healpix_kernels import pix2ang_ring
+
+    pix = np.asarray(pix, np.int64)
+    flat = np.ascontiguousarray(pix.ravel())
+    theta, phi = np.empty(flat.size), np.empty(flat.size)
+    pix2ang_ring(int(nside), flat, theta, phi)
+    return theta.reshape(pix.shape), phi.reshape(pix.shape)
+
+
+def pix2vec(nside, pix):
+    """Unit vectors of RING pixel centres, as healpy's tuple (x, y, z)."""
+    from ._healpix_kernels import pix2vec_ring
+
+    pix = np.asarray(pix, np.int64)
+    flat = np.ascontiguousarray(pix.ravel())
+    out = np.empty((flat.size, 3))
+    pix2vec_ring(int(nside), flat, out)
+    return tuple(out[:, k].reshape(pix.shape) for k in range(3))
 
 
 def _loc2vec(z, phi, sth):
@@ -182,12 +150,6 @@ def _loc2vec(z, phi, sth):
     have = ~np.isnan(sth)
     s = np.where(have, sth, np.sqrt((1.0 - z) * (1.0 + z)))
     return np.stack([s * np.cos(phi), s * np.sin(phi), z], axis=-1)
-
-
-def pix2vec(nside, pix):
-    """Unit vectors of RING pixel centres, as healpy's tuple (x, y, z)."""
-    v = _loc2vec(*_pix2loc(int(nside), pix))
-    return v[..., 0], v[..., 1], v[..., 2]
 
 
 def ang2vec(theta, phi):
