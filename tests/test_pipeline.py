@@ -317,26 +317,53 @@ def test_hartlap_corrected_chi2_has_mean_dof():
 
 
 def test_run_synthesises_q_u_beside_the_search(tmp_path, monkeypatch):
-    """A simulated run searches T while Q, U are synthesised in a background thread. Its sky
+    """A simulated run searches T while Q, U are synthesised in a background thread, and builds the
+    theory's kernels while it waits for them. Its sky
     file must be the direct simulation of its seed bit for bit, its catalogues must name that
     sky (their fingerprint was first taken while Q, U were still zero: the synthesis is held
-    back here until the search is surely done), and its stacks must be those of its catalogue
+    back here until the search is done), and its stacks must be those of its catalogue
     on that sky (same hits exactly; images to rounding: the run sums its 48 regions' chunks in
     another order)."""
-    import time
+    import threading
 
     from saddlestack import pipeline
     from saddlestack.pipeline import RunConfig, run_pipeline
     from saddlestack.sky import sky_fingerprint
     from saddlestack.spectra import camb_spectra
 
+    # The synthesis is held back until the run, done with the search, has built the theory's
+    # radial kernels while waiting for it (at most 60 s: a run that skips them fails below). They
+    # must be all those the theory step then needs: no kernel is built after that (an empty
+    # cache first: other tests fill it).
+    released = threading.Event()
     real = pipeline._idle_priority
-    monkeypatch.setattr(pipeline, "_idle_priority", lambda fn, *args: (time.sleep(3.0), real(fn, *args)))
+    monkeypatch.setattr(pipeline, "_idle_priority", lambda fn, *args: (released.wait(60), real(fn, *args)))
+    import importlib
+    from collections import OrderedDict
+
+    compare = importlib.import_module("saddlestack.theory.compare")  # (the package's `compare` is a function)
+    profiles = importlib.import_module("saddlestack.theory.profiles")
+
+    monkeypatch.setattr(profiles, "_kernel_cache", OrderedDict())
+    phase, builds = ["search"], []
+    real_build, real_prepare = profiles._Kernels._build, compare.prepare_models
+    monkeypatch.setattr(profiles._Kernels, "_build",
+                        lambda self, *a: (builds.append(phase[0]), real_build(self, *a))[1])
+
+    def prepare(*args, **kwargs):
+        phase[0] = "prepare"
+        real_prepare(*args, **kwargs)
+        phase[0] = "after"
+        released.set()
+
+    monkeypatch.setattr(compare, "prepare_models", prepare)
 
     config = RunConfig(out=str(tmp_path / "run"), nside=64, fwhm=np.radians(1.5), lmax=128, size=np.radians(6),
                        npix=16, seed=3)
     summary = run_pipeline(config)
     assert "polarization_background" in summary["timings_s"]
+    assert "theory_kernels" in summary["timings_s"]
+    assert "prepare" in builds and "after" not in builds and "search" not in builds
     sky = ss.read_sky(tmp_path / "run" / "sky.fits")
     direct = ss.simulate_sky(camb_spectra("scalar", lmax=128), 64, fwhm=np.radians(1.5), rng=3, lmax=128)
     np.testing.assert_array_equal(sky.maps, direct.maps)

@@ -6,11 +6,12 @@ run's first step. These functions give healpy's results **bit for bit** (``tests
 compares them on every pixel of several Nside and on random angles):
 
 * integer pixel maps (``ang2pix``, ``ring2nest``, ``nest2ring``, ``xyf2pix``, ``pix2xyf``,
-  ``get_all_neighbours``, and ``reorder_n2r``: healpy's ``reorder(n2r=True)``) are ducc0's ``Healpix_Base``, which agrees with healpy exactly;
+  ``get_all_neighbours``, and ``reorder_n2r``: healpy's ``reorder(n2r=True)``) are ducc0's
+  ``Healpix_Base``, which agrees with healpy exactly;
 * the floating-point ones (``pix2ang``, ``pix2vec``: :mod:`saddlestack._healpix_kernels`;
-  ``boundaries``) follow healpix_cxx's ``pix2loc``/``xyf2loc`` and ``locToVec`` operation by operation (ducc0's own ``pix2ang`` rounds
-  φ differently, by up to one ulp), and ``ang2vec``, ``vec2ang``, ``gauss_beam`` are healpy's numpy
-  code.
+  ``boundaries``) follow healpix_cxx's ``pix2loc``/``xyf2loc`` and ``locToVec`` operation by
+  operation (ducc0's own ``pix2ang`` and ``pix2vec`` round differently, by up to one ulp), and
+  ``ang2vec``, ``vec2ang``, ``gauss_beam`` are healpy's numpy code.
 
 Inputs are trusted (the public functions check them first): RING order unless ``nest``; angles
 in radians, θ in [0, π].
@@ -197,8 +198,10 @@ def boundaries(nside, pix, step: int = 1):
     i = np.arange(step)[None, :] * d
     xc, yc, face = xc[:, None], yc[:, None], face[:, None]
     shape = (xc.size, step)
-    xs = np.concatenate([xc + dc - i, np.broadcast_to(xc - dc, shape), xc - dc + i, np.broadcast_to(xc + dc, shape)], axis=1)
-    ys = np.concatenate([np.broadcast_to(yc + dc, shape), yc + dc - i, np.broadcast_to(yc - dc, shape), yc - dc + i], axis=1)
+    xs = np.concatenate([xc + dc - i, np.broadcast_to(xc - dc, shape), xc - dc + i, np.broadcast_to(xc + dc, shape)],
+                        axis=1)
+    ys = np.concatenate([np.broadcast_to(yc + dc, shape), yc + dc - i, np.broadcast_to(yc - dc, shape), yc - dc + i],
+                        axis=1)
     v = _loc2vec(*_xyf2loc(xs, ys, np.broadcast_to(face, xs.shape)))
     out = np.moveaxis(v, -1, 1)  # (N, 3, 4 step)
     return out[0] if scalar else out

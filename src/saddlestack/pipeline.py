@@ -388,6 +388,10 @@ class _Background:
 
         return result
 
+    def running(self, name: str) -> bool:
+        """True while the job ``name`` is still at work."""
+        return any(n == name and t.is_alive() for n, t, _ in self.jobs)
+
     def wait_for(self, name: str) -> None:
         """Wait for the job ``name`` alone (booked as the step ``name``), raising its error."""
         mine = [job for job in self.jobs if job[0] == name]
@@ -803,6 +807,7 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
         with timer("eb_maps"):  # (maps without a_lm: from the search's analysed E, B)
             common["_eb"] = eb_maps(sky if search_alm is None else search, fields)
     unoriented = dict(orientation="random", rng=config.seed)
+    unoriented_meta = {"orientation": "random"}  # (the stacks' meta of it, for the theory: prepare_models)
     margin = config.mask_margin if config.mask_margin is not None else 0.5 * sky.fwhm
     sigma = float(np.std(derivs.value[usable])) if usable is not None else None
     with timer("critical_points"):
@@ -828,6 +833,15 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
             points, mask_stats["points"] = _mask_rule(points, usable, margin, sigma, sky.nside)
             mask_stats["margin_arcmin"] = math.degrees(margin) * 60
     if background.has("polarization"):  # the Q, U maps, synthesised beside the search
+        if background.running("polarization"):
+            # while the run waits for them, on the core their synthesis leaves idle, the theory's
+            # radial kernels: they need only the spectra, the band limit and the patch
+            from .theory.compare import prepare_models
+
+            with timer("theory_kernels"):
+                metas = {"saddle": {"orientation": "hessian"}, "max": unoriented_meta, "min": unoriented_meta}
+                prepare_models(spec, sky, {k: dict(m, catalogue_field=config.field) for k, m in metas.items()},
+                               size=size, npix=config.npix, fields=fields)
         background.wait_for("polarization")
         # the catalogues name their sky by a hash of its maps, taken while Q, U were still
         # being written: now that of the whole sky, as a search on the finished sky records

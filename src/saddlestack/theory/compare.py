@@ -315,6 +315,34 @@ class StackComparison:
         return out
 
 
+def _model_of(spectra, sky, x, y, size, fields, meta, nu_min=None, nu_max=None) -> ModelStack:
+    """The model :func:`compare_stack` compares a stack with: its kind, orientation, beam, radial
+    sign and catalogue field from the stack's ``meta``, the band limit and pixel window from ``sky``."""
+    method = meta.get("method", "pixel")
+    bin_average = PIXEL_BIN_AVERAGE if method == "pixel" else int(meta.get("oversample", 1))
+    return model_stack(spectra, x, y, kind=meta["kind"], oriented=meta.get("orientation", "hessian") == "hessian",
+                       fields=fields, fwhm=float(meta.get("fwhm", sky.fwhm)), flat=size <= FLAT_MAX_SIZE,
+                       lmax=min(sky.lmax or spectra.lmax, spectra.lmax), nu_min=nu_min, nu_max=nu_max,
+                       pixwin_nside=sky.nside if sky.meta.get("pixwin") else None,
+                       point_field=meta.get("catalogue_field") or "T", bin_average=bin_average,
+                       radial_sign=meta.get("radial_sign", RADIAL_SIGN))
+
+
+def prepare_models(spectra, sky, metas: dict, *, size: float, npix: int, fields) -> None:
+    """Compute (and so cache) the radial kernels that :func:`compare_stack` will need for pixel-sampler
+    stacks of ``size`` (radians) and ``npix`` bins a side on ``sky``, one per kind: ``metas`` maps each
+    kind to the meta its stack will have (``kind``, ``orientation``, ``fwhm``, ``radial_sign``,
+    ``catalogue_field``). The kernels depend on the spectra, the band limit and the patch alone, so
+    ``saddlestack run`` builds them while it waits for the sky's Q, U maps; the models themselves
+    are recomputed with the stacks (they take ~0.06 s each once the kernels are cached)."""
+    from ..stacking import _bin_centres
+
+    centres = _bin_centres(size, npix)
+    for kind, meta in metas.items():
+        _model_of(spectra, sky, centres, centres.copy(), size, fields, dict(meta, kind=kind),
+                  **SPOT_THRESHOLDS.get(kind, {}))
+
+
 def compare_stack(stack, spectra, sky, *, nu_min: float | None = None, nu_max: float | None = None,
                   map_rms: dict | None = None) -> StackComparison:
     """Compare a stack (µK) with the model of its own settings: the analysis of ``saddlestack run``.
@@ -362,16 +390,7 @@ def compare_stack(stack, spectra, sky, *, nu_min: float | None = None, nu_max: f
         raise InputError("the stack is empty (n_points = 0): there is nothing to compare")
     if meta.get("sky") is not None and meta["sky"] != sky_fingerprint(sky):
         raise InputError("the stack was not made on this sky (its meta['sky'] fingerprint differs)")
-    method = meta.get("method", "pixel")
-    bin_average = PIXEL_BIN_AVERAGE if method == "pixel" else int(meta.get("oversample", 1))
-    model = model_stack(spectra, stack.x, stack.y, kind=kind,
-                        oriented=meta.get("orientation", "hessian") == "hessian",
-                        fields=stack.fields, fwhm=float(meta.get("fwhm", sky.fwhm)),
-                        flat=stack.size <= FLAT_MAX_SIZE, lmax=min(sky.lmax or spectra.lmax, spectra.lmax),
-                        nu_min=nu_min, nu_max=nu_max,
-                        pixwin_nside=sky.nside if sky.meta.get("pixwin") else None,
-                        point_field=meta.get("catalogue_field") or "T", bin_average=bin_average,
-                        radial_sign=meta.get("radial_sign", RADIAL_SIGN))
+    model = _model_of(spectra, sky, stack.x, stack.y, stack.size, stack.fields, meta, nu_min, nu_max)
     rms = map_rms
     if rms is None:
         usable = np.ones(sky.npix, bool) if sky.mask is None else sky.mask
