@@ -125,7 +125,7 @@ BUDGET = [
     ("critical points", ("critical_points",), 10.0),
     ("writing the points", ("write_points",), None),
     ("stacks", ("eb_maps", "stacks", "stacks_neighbour"), 10.0),
-    ("theory, FB, chi2, figures, summary", ("write_stacks_and_figures", "theory", "figures"), 2.0),
+    ("theory, FB, chi2, figures, summary", ("theory_kernels", "write_stacks_and_figures", "theory", "figures"), 2.0),
 ]
 
 
@@ -186,6 +186,9 @@ def table(title, wall, summary, peak, args, base=None):
         if label == "writing the sky" and "write_sky_background" in t:
             note = (f"the wait for it; written in a background thread in {t['write_sky_background']:.2f} s while "
                     "the next steps ran")
+        if label.startswith("theory") and "theory_kernels" in t:
+            note = (f"of which the radial kernels {t['theory_kernels']:.2f} s, built while the run waited for "
+                    "Q, U (the simulate row's wait is shorter by as much)")
         if base and label == "stacks":
             n = sum(s["n_points"] for s in summary["stacks"].values())
             extra = base["interp_per_point"][0] * n
