@@ -26,6 +26,8 @@ import numpy as np
 #: healpy's sentinel of a bad pixel
 UNSEEN = -1.6375e30
 
+#: HEALPix base-face tables (healpix_base.cc): ring of each face's southern corner, in units of
+#: Nside, and longitude of its corner, in units of π/4.
 _JRLL = np.array([2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4], np.int64)
 _JPLL = np.array([1, 3, 5, 7, 0, 2, 4, 6, 1, 3, 5, 7], np.int64)
 
@@ -186,6 +188,12 @@ def _xyf2loc(x, y, face):
     return z, phi, sth
 
 
+def face_vec(x, y, face):
+    """(..., 3) unit vectors at face coordinates x, y in [0, 1] of base faces ``face``: healpix_cxx's
+    ``xyf2loc`` and ``locToVec``, as ``boundaries`` places its points."""
+    return _loc2vec(*_xyf2loc(x, y, face))
+
+
 def boundaries(nside, pix, step: int = 1):
     """Points along the boundary of RING pixels, healpy's ``boundaries``: (3, 4 step) for one
     pixel, (N, 3, 4 step) for an array; from the corner (x+1, y+1), the sides y+1, x, y, x+1."""
@@ -202,8 +210,7 @@ def boundaries(nside, pix, step: int = 1):
                         axis=1)
     ys = np.concatenate([np.broadcast_to(yc + dc, shape), yc + dc - i, np.broadcast_to(yc - dc, shape), yc - dc + i],
                         axis=1)
-    v = _loc2vec(*_xyf2loc(xs, ys, np.broadcast_to(face, xs.shape)))
-    out = np.moveaxis(v, -1, 1)  # (N, 3, 4 step)
+    out = np.moveaxis(face_vec(xs, ys, np.broadcast_to(face, xs.shape)), -1, 1)  # (N, 3, 4 step)
     return out[0] if scalar else out
 
 

@@ -17,6 +17,8 @@ from numba import njit, prange
 
 from .hessian import hessian_eigenvalues
 
+from ._healpix import _JPLL, _JRLL
+
 _eigenvalues = njit(cache=True, inline="always")(hessian_eigenvalues)
 
 #: ``newton_update`` status codes.
@@ -598,10 +600,6 @@ def polygon_areas(pts, out):
 
 
 # -- the dual complex's cells ---------------------------------------------------------------------
-#: HEALPix base-face tables (healpix_base.cc): ring of each face's southern corner, in units of
-#: Nside, and longitude of its corner, in units of π/4.
-_JRLL = np.array([2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4], np.int64)
-_JPLL = np.array([1, 3, 5, 7, 0, 2, 4, 6, 1, 3, 5, 7], np.int64)
 
 
 @njit(cache=True, inline="always")

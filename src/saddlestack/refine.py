@@ -39,7 +39,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import _healpix as hpx
-from ._refine_kernels import (_JPLL, _JRLL, ACTIVE, CONVERGED, LOST, cell_centroids, cell_indices, classify_seeds,
+from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_centroids, cell_indices, classify_seeds,
                               first_occurrences, locate_in_cells, loop_turns, move_points, newton_record, newton_update,
                               north_vertex_cells, pair_turns, polygon_areas, ring_tangent_gradients, tangent_vectors,
                               vec_angles)
@@ -71,13 +71,6 @@ class Roots(NamedTuple):
 def _vec(theta, phi) -> np.ndarray:
     """Unit vectors (N, 3), C-contiguous for the kernels."""
     return np.ascontiguousarray(hpx.ang2vec(theta, phi))
-
-
-def _ang2pix(nside: int, theta, phi) -> np.ndarray:
-    """``healpy.ang2pix`` (RING, int64), on the run's threads (ducc0: the same pixels)."""
-    import ducc0
-
-    return ducc0.healpix.Healpix_Base(nside, "RING").ang2pix(np.stack([theta, phi], axis=-1), nthreads=n_threads())
 
 
 def move(theta, phi, d_theta, d_phi):
@@ -195,7 +188,7 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
             # than a fine pixel are both kept
             still = np.flatnonzero(active)
             grid = dedupe_nside if np.ndim(dedupe_nside) == 0 else dedupe_nside[min(iterations, len(dedupe_nside)) - 1]
-            fine = _ang2pix(int(grid), theta[still], phi[still])
+            fine = hpx.ang2pix(int(grid), theta[still], phi[still])
             fine = 2 * fine + positive[still]
             first = np.empty(still.size, bool)
             first_occurrences(fine, first)
@@ -472,21 +465,6 @@ def _tangent(ev, vec, *, ordered: bool = False):
     return out
 
 
-def _face_vec(x, y, face):
-    """Unit vectors at face coordinates x, y ∈ [0, 1] of base faces ``face`` (HEALPix's
-    ``xyf2loc`` and ``locToVec``, as ``healpy.boundaries`` places its points)."""
-    jr = _JRLL[face] - x - y
-    nr = np.where(jr < 1, jr, np.where(jr > 3, 4 - jr, 1.0))
-    tmp = nr * nr / 3.0
-    z = np.where(jr < 1, 1 - tmp, np.where(jr > 3, tmp - 1, (2 - jr) * 2.0 / 3.0))
-    polar = np.abs(z) > 0.99  # sin θ from tmp there, without the cancellation in 1 − z²
-    sth = np.where(polar, np.sqrt(np.maximum(tmp * (2.0 - tmp), 0.0)), np.sqrt(np.maximum((1 - z) * (1 + z), 0.0)))
-    t = _JPLL[face] * nr + x - y
-    t = np.where(t < 0, t + 8, np.where(t >= 8, t - 8, t))
-    phi = np.where(nr < 1e-15, 0.0, 0.25 * np.pi * t / np.where(nr < 1e-15, 1.0, nr))
-    return np.stack([sth * np.cos(phi), sth * np.sin(phi), z], axis=-1)
-
-
 def _shared_boundaries(ev, nside_low: int, per_side: int):
     """The boundary polygons of every pixel of Nside ``nside_low`` (RING; the vertices of
     ``healpy.boundaries(step=per_side)``, in its order) and ∇f at their vertices as tangent
@@ -500,7 +478,7 @@ def _shared_boundaries(ev, nside_low: int, per_side: int):
     face = np.arange(12)[:, None, None]
     # lattice[d, f, L, j]: d = 0 the lines y = L/n (x = j/(n s)), d = 1 the lines x = L/n
     hx, hy = np.broadcast_to(line, (12, n + 1, m)), np.broadcast_to(level[:, None], (12, n + 1, m))
-    lattice = np.stack([_face_vec(hx, hy, face), _face_vec(hy, hx, face)]).reshape(-1, 3)
+    lattice = np.stack([hpx.face_vec(hx, hy, face), hpx.face_vec(hy, hx, face)]).reshape(-1, 3)
     g_lattice = _tangent(ev, lattice, ordered=True)
     x, y, f = (a.astype(np.int64)[:, None] for a in hpx.pix2xyf(n, np.arange(12 * n * n)))
     i = np.arange(s)[None, :]
