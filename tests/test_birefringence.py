@@ -1,7 +1,6 @@
 """Birefringence from stacks (ss.birefringence): Fisher bound, templates, fits, weights, CLI."""
 import json
 import math
-import warnings
 
 import healpy as hp
 import numpy as np
@@ -234,11 +233,13 @@ def test_fit_bad_input(scalar_spectra):
 # -- real skies ------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def sky_points(scalar_spectra):
-    """A 256 sky's T critical points; T does not change with α, so they serve every rotation."""
+    """A 256 sky's T critical points; T does not change with α, so they serve every rotation.
+    The grid catalogue (``refine=False``): the test needs saddles whose T is fixed, not the
+    complete catalogue, whose search for a 10′ beam at Nside 256 (0.73 pixels) took 63 s of the
+    suite against 3.6 s. Its margins with these 46,897 saddles: shift errors 0.005 and 0.012 σ
+    (allowed 0.25), the sign at 10.0 σ (needed 5), α = 0 at 0.5 σ (allowed 8)."""
     sky = ss.simulate_sky(scalar_spectra, 256, fwhm=FWHM, rng=5, pol_noise=13.4)
-    with warnings.catch_warnings():  # a 10′ beam is 0.73 pixels at Nside 256, so the refinement
-        warnings.simplefilter("ignore", ss.PerformanceWarning)  # says its search runs long: known here
-        return sky, ss.find_critical_points(sky, refine=True)
+    return sky, ss.find_critical_points(sky, refine=False)
 
 
 def _saddle_alpha(spectra, points, alpha, noise=13.4, seed=5):
