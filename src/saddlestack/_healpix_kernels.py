@@ -49,13 +49,18 @@ def _loc(nside, npix, ncap, fact1, fact2, p):
     return z, (iphi - 0.5) * halfpi / iring, sth
 
 
+@njit(cache=True, inline="always")
+def _grid(nside):
+    """healpix_cxx's npix, ncap, fact1, fact2 of ``nside``."""
+    npix = 12 * nside * nside
+    fact2 = 4.0 / npix
+    return npix, 2 * nside * (nside - 1), (nside << 1) * fact2, fact2
+
+
 @njit(parallel=True, cache=True)
 def pix2ang_ring(nside, pix, theta, phi):
     """θ, φ of RING pixels ``pix`` (int64, any order) into ``theta``, ``phi``."""
-    npix = 12 * nside * nside
-    ncap = 2 * nside * (nside - 1)
-    fact2 = 4.0 / npix
-    fact1 = (nside << 1) * fact2
+    npix, ncap, fact1, fact2 = _grid(nside)
     for i in prange(pix.size):
         z, ph, sth = _loc(nside, npix, ncap, fact1, fact2, pix[i])
         theta[i] = math.atan2(sth, z) if sth >= 0.0 else math.acos(z)
@@ -65,10 +70,7 @@ def pix2ang_ring(nside, pix, theta, phi):
 @njit(parallel=True, cache=True)
 def pix2vec_ring(nside, pix, out):
     """Unit vectors (healpix_cxx's ``locToVec``) of RING pixels ``pix`` into ``out`` (n, 3)."""
-    npix = 12 * nside * nside
-    ncap = 2 * nside * (nside - 1)
-    fact2 = 4.0 / npix
-    fact1 = (nside << 1) * fact2
+    npix, ncap, fact1, fact2 = _grid(nside)
     for i in prange(pix.size):
         z, ph, sth = _loc(nside, npix, ncap, fact1, fact2, pix[i])
         if sth < 0.0:
