@@ -1,8 +1,9 @@
 """Numba kernel of :mod:`saddlestack._healpix`: healpix_cxx's ``pix2loc`` for RING pixels, per pixel.
 
 The same operations in the same order as healpix_cxx (no fast-math: no contraction into fused
-multiply-adds), so the angles and vectors are healpy's bit for bit (``tests/test_healpix.py``);
-3x faster than the same formulas as numpy passes over masks, on one thread (2M pixels at Nside 1024).
+multiply-adds), so the angles and vectors are healpy's bit for bit (``tests/test_healpix.py``).
+``pix2ang`` of 2M pixels at Nside 1024, 2 threads: 0.039 s, against 0.26 s for the same formulas as
+numpy passes over masks and 0.06 s for healpy.
 """
 import math
 

@@ -807,7 +807,6 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
         with timer("eb_maps"):  # (maps without a_lm: from the search's analysed E, B)
             common["_eb"] = eb_maps(sky if search_alm is None else search, fields)
     unoriented = dict(orientation="random", rng=config.seed)
-    unoriented_meta = {"orientation": "random"}  # (the stacks' meta of it, for the theory: prepare_models)
     margin = config.mask_margin if config.mask_margin is not None else 0.5 * sky.fwhm
     sigma = float(np.std(derivs.value[usable])) if usable is not None else None
     with timer("critical_points"):
@@ -839,9 +838,9 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
             from .theory.compare import prepare_models
 
             with timer("theory_kernels"):
-                metas = {"saddle": {"orientation": "hessian"}, "max": unoriented_meta, "min": unoriented_meta}
-                prepare_models(spec, sky, {k: dict(m, catalogue_field=config.field) for k, m in metas.items()},
-                               size=size, npix=config.npix, fields=fields)
+                orientation = {"saddle": "hessian", "max": unoriented["orientation"], "min": unoriented["orientation"]}
+                prepare_models(spec, sky, {k: {"orientation": o, "catalogue_field": config.field}
+                                           for k, o in orientation.items()}, size=size, npix=config.npix, fields=fields)
         background.wait_for("polarization")
         # the catalogues name their sky by a hash of its maps, taken while Q, U were still
         # being written: now that of the whole sky, as a search on the finished sky records
