@@ -97,6 +97,82 @@ def test_polarization_later_fills_the_same_maps(scalar_spectra):
         ss.sims.polarization_later(sky.alm, 64, fwhm=FWHM, meta={}, t_map=np.zeros(3072))
 
 
+def test_polarization_chunks_shared_by_threads(scalar_spectra, monkeypatch):
+    """The Q, U synthesis in ring chunks (from Nside 2048 the main thread joins the background
+    one when the search ends): the chunks cover every ring once; two threads calling it at once
+    share them and give the maps of the same chunks done in turn bit for bit, each returning only
+    when every chunk is done; a chunk's error reaches both callers."""
+    import threading
+
+    import ducc0
+
+    from saddlestack._legendre import ring_info
+    from saddlestack.sims import POL_CHUNKS, _pol_chunk_count, _pol_chunk_rings, _PolarizationChunks
+
+    assert _pol_chunk_count(1024) == 1 and _pol_chunk_count(2048) == POL_CHUNKS
+    for nside in (1, 2, 64, 256):
+        chunks = _pol_chunk_rings(nside, POL_CHUNKS)
+        rings = np.concatenate(chunks)
+        assert np.array_equal(np.sort(rings), np.arange(4 * nside - 1)), nside
+        assert len(chunks) == min(POL_CHUNKS, 2 * nside)
+    sizes = [ring_info(256)["nphi"][c].sum() for c in _pol_chunk_rings(256, POL_CHUNKS)]
+    assert max(sizes) < 1.3 * 12 * 256**2 / POL_CHUNKS  # about equal pixel counts
+
+    kw = dict(fwhm=FWHM, rng=5, lmax=150)
+    sky = ss.simulate_sky(scalar_spectra, 64, **kw)
+    # the reference: the same 16 chunks, one after the other in this thread (one call over all
+    # rings differs in the last bits, ~1e-15 of the rms: ducc0 groups the rings it is given)
+    ref = sky.maps.copy()
+    ref[1:] = 0
+    _PolarizationChunks(sky.alm, 64, ref, 1, POL_CHUNKS)()
+    np.testing.assert_allclose(ref, sky.maps, rtol=0, atol=1e-12 * np.abs(sky.maps[1:]).max())
+    later, _ = ss.sims.polarization_later(sky.alm, 64, fwhm=FWHM, meta={}, t_map=sky.maps[0], nthreads=1)
+    fill = _PolarizationChunks(sky.alm, 64, later.maps, 1, POL_CHUNKS)
+    who, returned = [], []
+    real = ducc0.sht.synthesis
+
+    def spy(**kwargs):
+        who.append(threading.current_thread().name)
+        threading.Event().wait(0.002)  # (so that both threads get chunks)
+        return real(**kwargs)
+
+    monkeypatch.setattr(ducc0.sht, "synthesis", spy)
+
+    def call():
+        fill()
+        returned.append(later.maps[1:].copy())
+
+    threads = [threading.Thread(target=call, name=f"t{i}") for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(set(who)) == ["t0", "t1"] and len(who) == POL_CHUNKS
+    np.testing.assert_array_equal(later.maps, ref)
+    for maps in returned:  # each caller saw the finished maps
+        np.testing.assert_array_equal(maps, ref[1:])
+
+    def boom(**kwargs):
+        raise RuntimeError("chunk failed")
+
+    monkeypatch.setattr(ducc0.sht, "synthesis", boom)
+    fill = _PolarizationChunks(sky.alm, 64, later.maps.copy(), 1, POL_CHUNKS)
+    errors = []
+
+    def failing():
+        try:
+            fill()
+        except RuntimeError as exc:
+            errors.append(str(exc))
+
+    threads = [threading.Thread(target=failing) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert errors == ["chunk failed"] * 2
+
+
 def test_t_map_with_uneven_ring_blocks(scalar_spectra, monkeypatch):
     """The same with blocks of 37 rings (one ends next to the equator ring)."""
     monkeypatch.setattr("saddlestack._legendre.RING_BLOCK", 37)

@@ -357,10 +357,12 @@ class _Background:
         self.timer = timer
         self.jobs: list = []
 
-    def submit(self, name: str, fn, *args) -> None:
+    def submit(self, name: str, fn, *args, share=None) -> None:
+        """Run ``fn(*args)`` in a new thread. ``share``: a function that another thread may call
+        to take part in the job's work, returning when the job is done (:meth:`share`)."""
         import threading
 
-        box: dict = {}
+        box: dict = {"share": share}
 
         def work():
             t0 = time.perf_counter()
@@ -391,6 +393,13 @@ class _Background:
     def running(self, name: str) -> bool:
         """True while the job ``name`` is still at work."""
         return any(n == name and t.is_alive() for n, t, _ in self.jobs)
+
+    def share(self, name: str) -> None:
+        """Take part, in this thread, in the work of the job ``name`` while it runs (if it was
+        submitted with a ``share`` function); returns when the job's work is done."""
+        for n, thread, box in self.jobs:
+            if n == name and thread.is_alive() and box.get("share") is not None:
+                box["share"]()
 
     def wait_for(self, name: str) -> None:
         """Wait for the job ``name`` alone (booked as the step ``name``), raising its error."""
@@ -521,7 +530,7 @@ def _get_sky(config: RunConfig, out: Path, timer: _Timer, background: _Backgroun
             # serial parts leave idle, and the run waits for them after it (_run_steps)
             sky, derivs, fill = simulate_with_derivatives(spec, config.nside, timer=timer, defer_polarization=True,
                                                           **kw)
-            background.submit("polarization", _idle_priority, fill)
+            background.submit("polarization", _idle_priority, fill, share=fill)
             # the sky's file after them, at idle priority too: at normal priority its write ran
             # beside the stacks, which seemed to cost them 0.5-1 s (35.0-36.4 s in three runs,
             # 34.3-34.7 s in two at idle priority: within the machine's noise, but no worse)
@@ -841,6 +850,10 @@ def _run_steps(config: RunConfig, out: Path, timer: _Timer, background: _Backgro
                 orientation = {"saddle": "hessian", "max": unoriented["orientation"], "min": unoriented["orientation"]}
                 prepare_models(spec, sky, {k: {"orientation": o, "catalogue_field": config.field}
                                            for k, o in orientation.items()}, size=size, npix=config.npix, fields=fields)
+            # then the chunks of the synthesis not yet started, on this thread's core (the
+            # background thread, at idle priority, does one chunk at a time on the other)
+            with timer("polarization"):
+                background.share("polarization")
         background.wait_for("polarization")
         # the catalogues name their sky by a hash of its maps, taken while Q, U were still
         # being written: now that of the whole sky, as a search on the finished sky records

@@ -7,6 +7,7 @@ Transforms use ducc0.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -89,17 +90,103 @@ def synthesize(alm: np.ndarray, nside: int, *, nthreads: int | None = None) -> n
 
 def _synthesize_into(alm: np.ndarray, nside: int, maps: np.ndarray, nthreads: int, *, temperature: bool = True) -> None:
     """T (by :func:`saddlestack._legendre.synthesize_scalar`: bit for bit the value row of
-    :func:`saddlestack.hessian.derivatives`) and, for 3 rows, Q, U (spin 2) into ``maps``;
-    ``temperature=False`` leaves row 0 alone."""
-    import ducc0
-
-    from ._legendre import ring_info, synthesize_scalar
+    :func:`saddlestack.hessian.derivatives`) and, for 3 rows, Q, U (spin 2, :class:`_PolarizationChunks`)
+    into ``maps``; ``temperature=False`` leaves row 0 alone."""
+    from ._legendre import synthesize_scalar
 
     lmax = lmax_of_alm(alm.shape[-1])
     if temperature:
         synthesize_scalar(np.ascontiguousarray(alm[0]), lmax, nside, nthreads, out=maps[0])
     if alm.shape[0] == 3:
-        ducc0.sht.synthesis(alm=alm[1:], map=maps[1:], lmax=lmax, spin=2, nthreads=nthreads, **ring_info(nside))
+        _PolarizationChunks(alm, nside, maps, nthreads)()
+
+
+#: Ring chunks of the Q, U synthesis (:class:`_PolarizationChunks`) from this Nside on, one call
+#: below. The main job's thread takes the chunks not yet started when its search ends: at Nside
+#: 2048 (5', lmax 6000) its wait for Q, U fell from 41.0 to 29.5 s (one run each, the same day).
+#: At Nside 1024 the background is then within ~2 s of done, and 16 calls cost it more than the
+#: sharing gains (a wait of 2.8-2.9 s against 1.7-2.0 s for one call; two interleaved pairs).
+POL_CHUNK_NSIDE = 2048
+POL_CHUNKS = 16
+
+
+def _pol_chunk_count(nside: int) -> int:
+    return POL_CHUNKS if nside >= POL_CHUNK_NSIDE else 1
+
+
+@functools.lru_cache(maxsize=4)
+def _pol_chunk_rings(nside: int, nchunks: int) -> tuple:
+    """The rings of each Q, U chunk: ``nchunks`` runs of mirrored ring pairs from the poles to
+    the equator, of about equal pixel counts; every ring in exactly one."""
+    from ._legendre import ring_info
+
+    nphi = np.asarray(ring_info(nside)["nphi"], np.int64)
+    nring = nphi.size
+    npair = (nring + 1) // 2
+    north = np.arange(npair)
+    south = nring - 1 - north
+    pixels = nphi[north] + np.where(south != north, nphi[south], 0)
+    cum = np.cumsum(pixels) / pixels.sum()
+    edges = np.unique(np.concatenate([[0], np.searchsorted(cum, np.arange(1, nchunks) / nchunks) + 1,
+                                      [npair]]))
+    return tuple(np.unique(np.concatenate([north[a:b], south[a:b]])) for a, b in zip(edges[:-1], edges[1:]))
+
+
+class _PolarizationChunks:
+    """The spin-2 synthesis of Q, U (``alm`` rows 1, 2) into ``maps`` rows 1, 2, one ducc0 call
+    per ring chunk (:func:`_pol_chunk_rings`; ``nchunks`` by default :func:`_pol_chunk_count`),
+    each on ``nthreads`` threads.
+
+    Calling the object does chunks until none is left to start, then waits until every chunk is
+    done (or raises the first chunk's error). Several threads may call it at once and share the
+    chunks: the main job's background thread starts it beside the search in T, and the main
+    thread joins in when the search ends (:func:`saddlestack.pipeline.run_pipeline`). Each chunk
+    writes its own rings, so the maps are the same bit for bit whoever does which chunk, and
+    whatever the number of threads. (Against one call on every ring they differ in the last bits:
+    ducc0 groups the rings it is given, measured 2e-12 µK on maps of rms 1.2e3 at lmax 3000.)
+    """
+
+    def __init__(self, alm: np.ndarray, nside: int, maps: np.ndarray, nthreads: int, nchunks: int | None = None):
+        import threading
+
+        self.alm, self.nside, self.maps, self.nthreads = alm, nside, maps, nthreads
+        self.rings = _pol_chunk_rings(nside, _pol_chunk_count(nside) if nchunks is None else nchunks)
+        self._next = 0
+        self._done = 0
+        self._error = None
+        self._cond = threading.Condition()
+
+    def _take(self):
+        with self._cond:
+            if self._error is not None or self._next == len(self.rings):
+                return None
+            self._next += 1
+            return self._next - 1
+
+    def __call__(self) -> None:
+        import ducc0
+
+        from ._legendre import ring_info
+
+        info = ring_info(self.nside)
+        lmax = lmax_of_alm(self.alm.shape[-1])
+        while (k := self._take()) is not None:
+            try:
+                rings = self.rings[k]
+                ducc0.sht.synthesis(alm=self.alm[1:], map=self.maps[1:], lmax=lmax, spin=2, nthreads=self.nthreads,
+                                    **{key: np.ascontiguousarray(v[rings]) for key, v in info.items()})
+            except BaseException as exc:
+                with self._cond:
+                    self._error = self._error or exc
+                    self._cond.notify_all()
+                raise
+            with self._cond:
+                self._done += 1
+                self._cond.notify_all()
+        with self._cond:
+            self._cond.wait_for(lambda: self._error is not None or self._done == len(self.rings))
+            if self._error is not None:
+                raise self._error
 
 
 #: Highest band limit, in units of nside, at which the least-squares analysis of a HEALPix map is well
@@ -311,21 +398,17 @@ def _sky_alm(alm) -> np.ndarray:
 def polarization_later(alm: np.ndarray, nside: int, *, fwhm: float, meta: dict, t_map: np.ndarray,
                        nthreads: int | None = None):
     """:func:`sky_from_alm` with ``t_map`` in two parts: the :class:`Sky` now, its Q, U rows zero,
-    and ``fill()``, which synthesises them into it (the ducc0 call of :func:`sky_from_alm`, so
-    the same maps bit for bit). Until ``fill()`` has returned, the sky serves only work on T:
-    the main job searches T meanwhile (:func:`saddlestack.pipeline.run_pipeline`)."""
+    and ``fill()``, which synthesises them into it (the chunks of :class:`_PolarizationChunks`, as
+    :func:`sky_from_alm` does, so the same maps bit for bit; several threads may call it at once
+    and share the work). Until ``fill()`` has returned, the sky serves only work on T: the main
+    job searches T meanwhile (:func:`saddlestack.pipeline.run_pipeline`)."""
     nside, fwhm, alm = check_nside(nside), check_fwhm(fwhm), _sky_alm(alm)
     t_map = np.asarray(t_map, np.float64)
     if t_map.shape != (12 * nside * nside,):
         raise InputError(f"t_map has shape {t_map.shape}, not ({12 * nside * nside},) (a RING map of nside {nside})")
     maps = np.zeros((3, t_map.size))  # zero pages: the synthesis writes Q, U in place later
     maps[0] = t_map
-    nth = n_threads(nthreads)
-
-    def fill() -> None:
-        _synthesize_into(alm, nside, maps, nth, temperature=False)
-
-    return Sky(maps=maps, fwhm=fwhm, alm=alm, meta=meta), fill
+    return Sky(maps=maps, fwhm=fwhm, alm=alm, meta=meta), _PolarizationChunks(alm, nside, maps, n_threads(nthreads))
 
 
 def simulate_alm(spectra: Spectra, nside: int, *, fwhm: float, rng=None, lmax: int | None = None,
