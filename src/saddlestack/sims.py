@@ -143,7 +143,8 @@ class _PolarizationChunks:
     thread joins in when the search ends (:func:`saddlestack.pipeline.run_pipeline`). Each chunk
     writes its own rings, so the maps are the same bit for bit whoever does which chunk, and
     whatever the number of threads. (Against one call on every ring they differ in the last bits:
-    ducc0 groups the rings it is given, measured 2e-12 µK on maps of rms 1.2e3 at lmax 3000.)
+    ducc0 groups the rings it is given: at most 2e-12 on maps of rms 1.2e3, from unit-variance
+    random a_ℓm at lmax 3000 in 4 and 8 chunks.)
     """
 
     def __init__(self, alm: np.ndarray, nside: int, maps: np.ndarray, nthreads: int, nchunks: int | None = None):
