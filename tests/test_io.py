@@ -159,6 +159,9 @@ def test_read_sky_plain_healpy_file(tmp_path):
     hp.write_map(path, hp.reorder(sky.maps, r2n=True), nest=True, column_units="uK_CMB")
     back = read_sky(path)
     np.testing.assert_array_equal(back.maps, sky.maps)
+    # reordered from NESTED, yet C order like every Sky's maps: the stacking kernel is compiled
+    # for that one layout (Fortran-order maps cost a second 50 s compilation on a cold cache)
+    assert back.maps.flags.c_contiguous
     assert back.fwhm == 0 and back.alm is None and back.mask is None
     # healpy writes no POLCCONV: COSMO is assumed, and meta says so
     assert back.meta == {"source": str(path), "polcconv_in": "COSMO (assumed)", "polcconv": "COSMO"}

@@ -10,7 +10,8 @@ def derivative_rows(f, d, sin_theta, cos_theta, rows):
     coefficients F_m(θ) of f and G_m(θ) of sin θ ∂_θ f (complex (nring, mmax + 1)):
 
     rows[0] = G sin θ, rows[1] = i m F sin θ, rows[2] = −m² F + G cos θ,
-    rows[3] = i m (G − F cos θ), written into ``rows`` (4, nring, mmax + 1) in one pass.
+    rows[3] = i m (G − F cos θ), written into the first nring rings of ``rows``
+    (4, >= nring, mmax + 1) in one pass.
     """
     nring, nm = f.shape
     for r in prange(nring):

@@ -297,7 +297,9 @@ def _legendre_derivatives(alm: np.ndarray, lmax: int, nside: int, nthreads: int)
         # Four ring transforms, each divided by sin²θ at the end: (sin θ ∂_θ f) sin θ and
         # (∂_φ f) sin θ give ∇f; ∂²_φ f + cos θ (sin θ ∂_θ f) gives H_φφ and
         # (sin θ ∂_θ∂_φ f) − cos θ ∂_φ f gives H_θφ.
-        derivative_rows(f[0], d[0], np.sin(th), np.cos(th), r)
+        # the whole buffer (the kernel fills its first n rings): one array layout, so one
+        # compiled signature whatever the block sizes (a slice of it would be 'A' when short)
+        derivative_rows(f[0], d[0], np.sin(th), np.cos(th), rows)
         factor = 1.0 / np.sin(th) ** 2
         ducc0.sht.leg2map(leg=r[0:2], ringfactor=factor, map=grad, **geom)
         ducc0.sht.leg2map(leg=r[2:4], ringfactor=factor, map=hess[1:3], **geom)

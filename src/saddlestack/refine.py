@@ -77,7 +77,8 @@ def move(theta, phi, d_theta, d_phi):
     """Follow the great circle from (θ, φ) along the tangent vector d_θ e_θ + d_φ e_φ
     (radians of arc); return the new (θ, φ), θ in [0, π], φ in [0, 2π)."""
     shape = np.broadcast(theta, phi, d_theta, d_phi).shape
-    t, p, dt, dp = (np.ascontiguousarray(np.broadcast_to(np.asarray(x, np.float64), shape)).ravel()
+    # writable C copies: the kernel then compiles for one signature (a read-only view is another)
+    t, p, dt, dp = (np.require(np.broadcast_to(np.asarray(x, np.float64), shape), requirements=("C", "W")).ravel()
                     for x in (theta, phi, d_theta, d_phi))
     out_t, out_p = np.empty_like(t), np.empty_like(p)
     move_points(t, p, dt, dp, out_t, out_p)
@@ -296,7 +297,7 @@ def poincare_hopf(derivs: Derivatives) -> Cells:
                            info["ringstart"].astype(np.int64), np.ascontiguousarray(derivs.grad), vec, gvec)
     index = np.empty(corners.shape[0], np.int8)
     # below Nside 8 a cell's area is not small against π: the exact geodesic areas
-    cell_indices(corners, vec, gvec, index, nside < 8)
+    cell_indices(corners, vec, gvec, index, nside < 8, False)  # (every argument given: one compiled signature)
     return Cells(corners=corners, index=index, vec=vec, south=south)
 
 
@@ -335,7 +336,7 @@ def _merge(theta, phi, radius, hessian=None):
     sign = np.zeros(n, np.int64) if hessian is None else \
         np.sign(hessian[0] * hessian[1] - hessian[2] ** 2).astype(np.int64)
     first = np.empty(n, bool)
-    cluster_firsts(hpx.ang2vec(theta, phi), sign, float(radius), first)
+    cluster_firsts(_vec(theta, phi), sign, float(radius), first)
     return np.flatnonzero(first)
 
 

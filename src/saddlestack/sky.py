@@ -44,7 +44,9 @@ class Sky:
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
-        maps = np.asarray(self.maps, dtype=np.float64)
+        # C order (rows T, Q, U): the layout the kernels read a row at a time, and one compiled
+        # signature for them (a NESTED file reordered to RING arrives in Fortran order)
+        maps = np.ascontiguousarray(self.maps, dtype=np.float64)
         if maps.ndim != 2 or maps.shape[0] != 3:
             raise InputError(f"Sky maps must have shape (3, npix) for T, Q, U; got {maps.shape}")
         nside_from_npix(maps.shape[1], "Sky maps")
