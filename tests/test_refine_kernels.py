@@ -128,6 +128,50 @@ def test_newton_finds_the_known_critical_points(rotation, full_iters):
     assert np.allclose(np.abs(np.einsum("ni,ni->n", u, R.T[j_plus])), 1.0, rtol=0, atol=1e-8)
 
 
+def test_newton_stops_the_points_heading_for_known_roots():
+    """``known`` roots: a point entering the dedupe pixel of a known root of its det H sign
+    stops; merged with the known roots (as the search rounds do), the catalogue is bit for
+    bit the one of the points left to converge. A known root of the other sign stops nothing."""
+    alm, R = _quadratic_field((40.0, 25.0, 70.0))
+    rng = np.random.default_rng(6)
+    roots = np.concatenate([R.T, -R.T])  # the six critical points, as in the test above
+    which = np.repeat(np.arange(6), 20)
+    rt, rp = hp.vec2ang(roots[which])
+    st, sp = refine.move(rt, rp, *rng.normal(0, 0.1 / np.sqrt(2), (2, which.size)))
+    kw = dict(max_step=0.05, max_travel=0.5, tol=1e-9, max_iter=30, dedupe_nside=1 << 20)
+    t0, p0, g0, h0, s0 = refine.newton(alm, st, sp, **kw)
+    # each root once (merged), and which of the six it is
+    k = refine._merge(t0, p0, 1e-6, h0)
+    t0, p0, g0, h0 = t0[k], p0[k], g0[:, k], h0[:, k]
+    axis = np.argmax(hp.ang2vec(t0, p0) @ roots.T, axis=1)
+    assert np.array_equal(np.sort(axis), np.arange(6)) and s0["known"] == 0
+    mine = np.isin(axis, [0, 4])  # the maximum R e_x and the saddle −R e_y are known
+    known = (t0[mine], p0[mine], h0[:, mine])
+    t1, p1, g1, h1, s1 = refine.newton(alm, st, sp, known=known, **kw)
+    # the 40 seeds of the known roots stop (some after the dedupe kept one of them)
+    assert 0 < s1["known"] <= 40 and s1["lost"] == 0
+    assert not np.isin(np.argmax(hp.ang2vec(t1, p1) @ roots.T, axis=1), [0, 4]).any()
+    # merged into the known roots, the catalogue of the plain run, bit for bit
+    old = (t0[mine], p0[mine], g0[:, mine], h0[:, mine])
+    cat = refine._add_roots(old, (t1, p1, g1, h1), 1e-6)
+    ref = refine._add_roots(old, refine.newton(alm, st, sp, **kw)[:4], 1e-6)
+    for x, y in zip(cat, ref):
+        np.testing.assert_array_equal(x, y)
+    # and the new roots are those of the plain run (the points kept followed the same path)
+    k1 = refine._merge(t1, p1, 1e-6, h1)
+    order = np.argsort(np.argmax(hp.ang2vec(t1[k1], p1[k1]) @ roots.T, axis=1))
+    np.testing.assert_array_equal(t1[k1][order], t0[~mine])
+    np.testing.assert_array_equal(h1[:, k1][:, order], h0[:, ~mine])
+    # the known roots with the opposite det H sign: nothing stops, the run is the plain one
+    det = known[2][0] * known[2][1] - known[2][2] ** 2
+    flipped = (known[0], known[1], np.where(det > 0, [[1.0], [-1.0], [0.0]], [[1.0], [1.0], [0.0]]))
+    t2, p2, g2, h2, s2 = refine.newton(alm, st, sp, known=flipped, **kw)
+    assert s2["known"] == 0
+    k2 = refine._merge(t2, p2, 1e-6, h2)
+    np.testing.assert_array_equal(t2[k2], t0)
+    np.testing.assert_array_equal(h2[:, k2], h0)
+
+
 def test_newton_update_statuses_and_trust_region():
     rng = np.random.default_rng(1)
     n = 3000

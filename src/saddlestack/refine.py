@@ -88,7 +88,7 @@ def move(theta, phi, d_theta, d_phi):
 @with_numba_threads
 def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 1e-9, max_iter: int = 6,
            dedupe_nside: int | None = None, full_iters: int | None = None, patience: int | None = None,
-           nthreads=None):
+           known=None, nthreads=None):
     """Newton-iterate points to zeros of ∇f on the sphere.
 
     Parameters
@@ -118,6 +118,11 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
         Abandon a point whose |∇f| has not halved in this many iterations (``stats["stalled"]``):
         a point cycling in a trust region, far from any root, would otherwise iterate to
         ``max_iter``. Newton's convergence near a root halves |∇f| at every step.
+    known : tuple of ndarray, optional
+        ``(theta, phi, hessian)`` of roots already found. With ``dedupe_nside``, an active
+        point that enters the dedupe pixel of a known root of its det H sign is heading for
+        that root, by the dedupe's own rule: it stops there (``stats["known"]``) instead of
+        converging on a root that a merge with the known ones would then drop.
 
     Returns
     -------
@@ -150,6 +155,16 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
     per_iter = []
     active_per_iter = []
     iterations = 0
+    dropped_known = 0
+    known_keys = {}  # dedupe grid -> sorted keys (pixel, sign) of the known roots
+
+    def keys_of_known(grid):
+        if grid not in known_keys:
+            kt, kp, kh = known
+            pos = (kh[0] * kh[1] - kh[2] ** 2) > 0
+            known_keys[grid] = np.sort(2 * hpx.ang2pix(grid, kt, kp) + pos)
+        return known_keys[grid]
+
     # The points in the evaluator's fastest order, found once: they move by a pixel at most,
     # so each iteration's active points, taken in this order, stay (nearly) in it, and the
     # evaluator need not sort them again (every update below is per point: the order changes
@@ -191,6 +206,13 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
             grid = dedupe_nside if np.ndim(dedupe_nside) == 0 else dedupe_nside[min(iterations, len(dedupe_nside)) - 1]
             fine = hpx.ang2pix(int(grid), theta[still], phi[still])
             fine = 2 * fine + positive[still]
+            if known is not None and known[0].size:
+                ref = keys_of_known(int(grid))
+                at = np.minimum(np.searchsorted(ref, fine), ref.size - 1)
+                hit = ref[at] == fine
+                active[still[hit]] = False
+                dropped_known += int(np.count_nonzero(hit))
+                still, fine = still[~hit], fine[~hit]
             first = np.empty(still.size, bool)
             first_occurrences(fine, first)
             active[still[~first]] = False
@@ -198,7 +220,7 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
            if full_iters is not None else np.zeros(0))
     stats = {"iterations": iterations, "seeds": n, "lost": int(lost.sum()),
              "unconverged": int((~converged & ~lost).sum()), "converged_per_iteration": per_iter,
-             "active_per_iteration": active_per_iter, "stalled": stalled,
+             "active_per_iteration": active_per_iter, "stalled": stalled, "known": dropped_known,
              "hessian_lag_max": float(lag.max()) if lag.size else 0.0,
              "n_hessian_lagged": int(np.count_nonzero(lag > 0))}
     return theta[converged], phi[converged], grad[:, converged], hess[:, converged], stats
@@ -820,7 +842,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
             st, sp = _pixel_seeds(nside, pix, pixsize, offsets)
             t2, p2, g2, h2, s2 = newton(ev, st, sp, max_step=step * pixsize, max_travel=3 * pixsize, tol=tol,
                                         max_iter=iters, dedupe_nside=fine, patience=SEARCH_PATIENCE,
-                                        full_iters=None if full_iters is None else iters - 1)
+                                        known=(theta, phi, h), full_iters=None if full_iters is None else iters - 1)
             clock(f"search_{r}")
             record.update(pixels=int(pix.size), seeds=int(st.size), converged=int(t2.size))
             search.append(record)
@@ -875,7 +897,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
             mt, mp = _pairs_midpoints(theta[inside], phi[inside], sign[inside], pixsize)
             st, sp = np.concatenate([st, mt]), np.concatenate([sp, mp])
             found = newton(ev, st, sp, max_step=0.05 * pixsize, max_travel=3 * pixsize, tol=tol, max_iter=100,
-                           dedupe_nside=fine, patience=SEARCH_PATIENCE,
+                           dedupe_nside=fine, patience=SEARCH_PATIENCE, known=(theta, phi, h),
                            full_iters=None if full_iters is None else 99)[:4]
             theta, phi, g, h = _add_roots((theta, phi, g, h), found, MERGE_RADIUS * pixsize)
             record.update(leaves=len(leaves), pixels=int(pix.size), pixels_searched_before=int(pix.size - fresh.size),
