@@ -296,7 +296,16 @@ def _pieces(coef, nder, t, s, kt, kp):
 @njit(cache=True, parallel=True, fastmath=True)
 def _interpolate(grid, coef, nder, h, band, theta, phi, out):
     """The sums of the module docstring at each point: ``out`` rows f, f_θ, f_φ and, if
-    ``nder`` = 3, f_θθ, f_θφ, f_φφ (reductions reordered by fastmath: ~1e-16 relative)."""
+    ``nder`` = 3, f_θθ, f_θφ, f_φφ (reductions reordered by fastmath: ~1e-16 relative).
+
+    The window's rows are first combined with the θ weights ψ, ψ′ (ψ″) into w-vectors, and
+    each vector is dotted once with the φ weights at the end: no reduction per row. Against
+    three dot products per row, 16-18% less time with the Hessian and 21-24% for the gradient
+    alone (the best and median of 7 interleaved runs, 5·10⁵ random points at ℓ_max 3000, 2
+    threads); the sums differ in their rounding only (at most 1.5e-15 of the largest, f_φφ).
+    The two loops over the window's columns are written out for a segment of the row and for
+    a window that wraps round in φ: one name for both (a view or the copy) made the sums 13%
+    slower."""
     w = coef.shape[2]
     n = grid.shape[1]
     inv_h = 1.0 / h
@@ -305,6 +314,9 @@ def _interpolate(grid, coef, nder, h, band, theta, phi, out):
     for c in prange(nchunk):
         kt = np.empty((3, w))
         kp = np.empty((3, w))
+        a0 = np.empty(w)
+        a1 = np.empty(w)
+        a2 = np.empty(w)
         vals = np.empty(w)
         for p in range(c * npts // nchunk, (c + 1) * npts // nchunk):
             u = theta[p] * inv_h
@@ -314,33 +326,49 @@ def _interpolate(grid, coef, nder, h, band, theta, phi, out):
             _pieces(coef, nder, u - fu, v - fv, kt, kp)
             r0 = int(fu) - w // 2 + 1 + band
             c0 = (int(fv) - w // 2 + 1) % n
-            f = ft = fp = ftt = ftp = fpp = 0.0
+            for j in range(w):
+                a0[j] = 0.0
+                a1[j] = 0.0
+                a2[j] = 0.0
+            wrap = c0 + w > n
             for i in range(w):
                 # a view and unsigned indices: numba's wrap-around of negative indices would
                 # otherwise load the window element by element (24% slower, same sums)
                 row = grid[np.uint64(r0 + i)]
-                if c0 + w <= n:
+                t0 = kt[0, i]
+                t1 = kt[1, i]
+                t2 = kt[2, i] if nder == 3 else 0.0  # (row 2 is not filled for the gradient alone)
+                if not wrap:
                     seg = row[c0:c0 + w]
-                    for j in range(w):
-                        vals[j] = seg[j]
+                    if nder == 3:
+                        for j in range(w):
+                            g = seg[j]
+                            a0[j] += t0 * g
+                            a1[j] += t1 * g
+                            a2[j] += t2 * g
+                    else:
+                        for j in range(w):
+                            g = seg[j]
+                            a0[j] += t0 * g
+                            a1[j] += t1 * g
                 else:
                     for j in range(w):
                         vals[j] = row[np.uint64((c0 + j) % n)]
-                s0 = 0.0
-                s1 = 0.0
-                for j in range(w):
-                    s0 += vals[j] * kp[0, j]
-                    s1 += vals[j] * kp[1, j]
-                f += kt[0, i] * s0
-                ft += kt[1, i] * s0
-                fp += kt[0, i] * s1
-                if nder == 3:
-                    s2 = 0.0
                     for j in range(w):
-                        s2 += vals[j] * kp[2, j]
-                    ftt += kt[2, i] * s0
-                    ftp += kt[1, i] * s1
-                    fpp += kt[0, i] * s2
+                        g = vals[j]
+                        a0[j] += t0 * g
+                        a1[j] += t1 * g
+                        a2[j] += t2 * g
+            f = ft = fp = ftt = ftp = fpp = 0.0
+            for j in range(w):
+                f += a0[j] * kp[0, j]
+                ft += a1[j] * kp[0, j]
+                fp += a0[j] * kp[1, j]
+            if nder == 3:
+                for j in range(w):
+                    ftt += a2[j] * kp[0, j]
+                    ftp += a1[j] * kp[1, j]
+                    fpp += a0[j] * kp[2, j]
             # The window's argument is in grid units: each derivative brings 1/h.
             out[0, p] = f
             out[1, p] = ft * inv_h
