@@ -1,4 +1,9 @@
 """Shared fixtures: CAMB spectra computed once per session, in a private cache."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -6,6 +11,22 @@ import saddlestack as ss
 
 #: Band limit of the session spectra: enough for Nside <= 256 skies.
 TEST_LMAX = 800
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _search_kernels_compiled_beside():
+    """On a cold numba cache the first tests compile for about 2 min, on one core: the search's
+    kernels are compiled meanwhile in a second process (``_compile_search.py``), and the tests
+    that need them load them from the cache. (A clean clone's suite: see the README.)"""
+    env = dict(os.environ, SADDLESTACK_THREADS="1")
+    proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("_compile_search.py"))], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    yield
+    try:
+        proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 @pytest.fixture(scope="session", autouse=True)
