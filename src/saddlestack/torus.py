@@ -300,9 +300,9 @@ def _interpolate(grid, coef, nder, h, band, theta, phi, out):
 
     The window's rows are first combined with the θ weights ψ, ψ′ (ψ″) into w-vectors, and
     each vector is dotted once with the φ weights at the end: no reduction per row. Against
-    three dot products per row, 16-18% less time with the Hessian and 21-24% for the gradient
-    alone (the best and median of 7 interleaved runs, 5·10⁵ random points at ℓ_max 3000, 2
-    threads); the sums differ in their rounding only (at most 1.5e-15 of the largest, f_φφ).
+    three dot products per row, 14-18% less time with the Hessian and 16-24% for the gradient
+    alone (the best and median of 7 interleaved runs, in two such sets; 5·10⁵ random points at
+    ℓ_max 3000, 2 threads); the sums differ in their rounding only (at most 1.5e-15 of the largest, f_φφ).
     The two loops over the window's columns are written out for a segment of the row and for
     a window that wraps round in φ: one name for both (a view or the copy) made the sums 13%
     slower."""
