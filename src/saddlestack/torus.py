@@ -304,8 +304,8 @@ def _interpolate(grid, coef, nder, h, band, theta, phi, out):
     alone (the best and median of 7 interleaved runs, in two such sets; 5·10⁵ random points at
     ℓ_max 3000, 2 threads); the sums differ in their rounding only (at most 1.5e-15 of the largest, f_φφ).
     The two loops over the window's columns are written out for a segment of the row and for
-    a window that wraps round in φ: one name for both (a view or the copy) made the sums 13%
-    slower."""
+    a window that wraps round in φ: one name for both (a view or the copy) made the sums 2-17%
+    slower (two sets of the runs above)."""
     w = coef.shape[2]
     n = grid.shape[1]
     inv_h = 1.0 / h
