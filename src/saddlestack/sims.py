@@ -88,15 +88,14 @@ def synthesize(alm: np.ndarray, nside: int, *, nthreads: int | None = None) -> n
     return maps[0] if single else maps
 
 
-def _synthesize_into(alm: np.ndarray, nside: int, maps: np.ndarray, nthreads: int, *, temperature: bool = True) -> None:
+def _synthesize_into(alm: np.ndarray, nside: int, maps: np.ndarray, nthreads: int) -> None:
     """T (by :func:`saddlestack._legendre.synthesize_scalar`: bit for bit the value row of
     :func:`saddlestack.hessian.derivatives`) and, for 3 rows, Q, U (spin 2, :class:`_PolarizationChunks`)
-    into ``maps``; ``temperature=False`` leaves row 0 alone."""
+    into ``maps``."""
     from ._legendre import synthesize_scalar
 
     lmax = lmax_of_alm(alm.shape[-1])
-    if temperature:
-        synthesize_scalar(np.ascontiguousarray(alm[0]), lmax, nside, nthreads, out=maps[0])
+    synthesize_scalar(np.ascontiguousarray(alm[0]), lmax, nside, nthreads, out=maps[0])
     if alm.shape[0] == 3:
         _PolarizationChunks(alm, nside, maps, nthreads)()
 
