@@ -753,6 +753,7 @@ def run_pipeline(config: RunConfig) -> dict:
     names the step and the error, and the exception propagates (its ``step`` attribute
     names the step).
     """
+    from . import _compile_ahead
     from ._figures import figure_jobs
     from .threads import n_threads
 
@@ -763,6 +764,8 @@ def run_pipeline(config: RunConfig) -> dict:
     # figures in worker processes, started now (or by the command line, before its imports):
     # they import matplotlib while the steps run
     jobs = figure_jobs(2 if n_threads() >= 2 else 1)
+    # on a cold numba cache (a first run), the stack kernel compiles in a second process meanwhile
+    _compile_ahead.start()
     try:
         summary = _run_steps(config, out, timer, background, jobs)
         with timer("report"):

@@ -603,6 +603,7 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
                 pair, groups, ngroups, eb=None):
     """Sums of the pixel sampler, per group of points (``groups``: 0..ngroups−1 per point):
     sums, hits, wsum, plain with a leading group axis; used per point."""
+    from . import _compile_ahead
     from ._stack_kernels import asin_ratio_coefficients, pixel_stack, ring_layout
 
     rings = tuple(ring_layout(sky.nside))  # a plain tuple for the kernel (see RingLayout)
@@ -635,6 +636,8 @@ def _pixel_sums(sky, points, angle, fields, usable, size, npix, sign, min_usable
     bounds, owner = _chunk_bounds(np.bincount(groups, minlength=ngroups), nth, batch)
     max_chunks = max(1, (256 << 20) // (8 * nbin2 * nslot))  # 256 MB of accumulators at most
     steps = list(_batches(bounds, batch, max_chunks))
+
+    _compile_ahead.wait()  # a first run's second process compiling this kernel, if it is at it
 
     def run(c0, c1, count_only, acc):
         pixel_stack(theta0, phi0, angle, keep, rings, sky.maps, eb, mask, slots, 0.5 * size, npix, float(sign),

@@ -1,0 +1,84 @@
+"""The stack kernel compiled ahead in a second process on a cold numba cache (saddlestack._compile_ahead).
+
+Its child is useful only if it compiles the signature the run then asks numba for, and only if the
+cold-cache test says "cold" exactly when the kernel would be compiled: both are checked here
+against numba itself (its typing of the arguments, a cache directory of its own).
+"""
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from saddlestack import _compile_ahead, _stack_kernels
+from saddlestack.sky import Sky
+from saddlestack.stacking import stack, stack_weighted_and_plain
+
+from test_stack import make_points
+
+
+_PIXEL_STACK = _stack_kernels.pixel_stack
+
+
+def _signatures(monkeypatch, calls):
+    """numba's type signature of every pixel_stack call the callables in ``calls`` make."""
+    real = _PIXEL_STACK
+    seen = []
+
+    def recorder(*args):
+        seen.append(tuple(real.typeof_pyval(a) for a in args))
+        return real(*args)
+
+    monkeypatch.setattr(_stack_kernels, "pixel_stack", recorder)
+    for call in calls:
+        call()
+    return seen
+
+
+def test_the_child_compiles_the_signature_of_every_pixel_stack(monkeypatch):
+    # the child's one call against the run's kinds of stacks: T, Q, U, Qr, Ur (the run), Q_r, U_r
+    # alone (birefringence), E, B, a mask with its coverage pass, weights and the weighted pair
+    nside = 16
+    rng = np.random.default_rng(1)
+    sky = Sky(maps=rng.standard_normal((3, 12 * nside * nside)))
+    masked = Sky(maps=sky.maps, mask=rng.random(sky.npix) > 0.1)
+    pts = make_points([0.4, 1.2, 2.5], [0.2, 2.0, 4.0], [0.1, 0.5, 2.0])
+    kw = dict(size=np.radians(10.0), npix=8)
+    runs = [lambda: stack(sky, pts, **kw),
+            lambda: stack(sky, pts, fields=("Qr", "Ur"), orientation="random", rng=0, **kw),
+            lambda: stack(sky, pts, fields=("T", "E", "B"), **kw),
+            lambda: stack(masked, pts, min_patch_usable=0.5, **kw),
+            lambda: stack(sky, pts, weights=np.array([1.0, 2.0, 0.5]), **kw),
+            lambda: stack_weighted_and_plain(sky, pts, np.array([1.0, 2.0, 0.5]), **kw)]
+    child = _signatures(monkeypatch, [_compile_ahead._compile])
+    runs_seen = _signatures(monkeypatch, runs)
+    assert len(child) == 1 and len(runs_seen) >= len(runs) + 1  # (the masked stack's coverage pass)
+    assert set(runs_seen) == set(child)
+
+
+def test_cold_cache_is_told_from_a_warm_one(tmp_path):
+    # warm: this session has stacked (the child's stack, here) into the package's cache
+    _compile_ahead._compile()
+    assert _compile_ahead.is_cached(_stack_kernels.pixel_stack)
+    assert not _compile_ahead.start()  # nothing to compile: no process
+    # cold: a process whose numba cache is an empty directory (numba's own setting for it)
+    code = ("from saddlestack import _compile_ahead as c, _stack_kernels as k; "
+            "print(c.is_cached(k.pixel_stack))")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("exits", [True, False])
+def test_wait_for_the_child(monkeypatch, exits):
+    # a stand-in child: one that ends in 0.3 s is waited for; one that would outlast the
+    # timeout is stopped (the caller then compiles itself); either way it is forgotten
+    sleep = 0.3 if exits else 60.0
+    proc = subprocess.Popen([sys.executable, "-c", f"import time; time.sleep({sleep})"])
+    proc.started = __import__("time").perf_counter()
+    monkeypatch.setattr(_compile_ahead, "_proc", proc)
+    _compile_ahead.wait(timeout=10.0 if exits else 1.0)
+    assert proc.returncode == (0 if exits else -9)
+    assert _compile_ahead._proc is None
+    _compile_ahead.wait()  # nothing left to wait for
