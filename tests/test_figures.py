@@ -3,6 +3,7 @@ and a figure that fails raises in the caller."""
 import numpy as np
 import pytest
 
+from saddlestack import plots
 from saddlestack._figures import FigureJobs
 
 
@@ -166,3 +167,17 @@ def test_figure_workers_start_without_healpy_or_scipy_stats():
             "if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_fb_power_drops_minor_ticks_only_over_many_decades():
+    # minor log ticks over eight decades are unreadable (and cost 40% of the figure); over two
+    # they help reading the values, and stay
+    m = np.arange(-8, 9)
+    wide = plots.plot_fb_power({"T": (m, 10.0 ** -np.abs(m))}, n_points=10)
+    narrow = plots.plot_fb_power({"T": (m, 1.0 + np.abs(m) * 10.0)}, n_points=10)
+    wide.figure.canvas.draw()
+    narrow.figure.canvas.draw()
+    assert len(wide.yaxis.get_minorticklocs()) == 0
+    assert len(narrow.yaxis.get_minorticklocs()) > 0
+    for ax in (wide, narrow):
+        plots._pyplot().close(ax.figure)

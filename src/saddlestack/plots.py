@@ -345,6 +345,13 @@ def plot_fb_power(spectra: dict, path=None, *, axis="m", title=None, n_points=No
     if axis == "m":
         index = np.concatenate([np.asarray(i) for i, _ in spectra.values()]) if spectra else np.arange(1)
         ax.set_xticks(np.arange(int(index.min()), int(index.max()) + 1, 2 if index.max() - index.min() > 10 else 1))
+    lo, hi = ax.get_ylim()
+    if hi > 1e4 * lo:
+        # over more than four decades the minor ticks are too dense to read (and their ~70 Ticks
+        # took 40% of the figure's time: 0.41-0.53 s against 0.78-0.87 s, the default run's)
+        from matplotlib.ticker import NullLocator
+
+        ax.yaxis.set_minor_locator(NullLocator())
     how_many = f" on {n_points:,} saddles" if n_points is not None else ""
     ax.set_title(title or f"Fourier–Bessel power by {axis} of the stacks{how_many}", fontsize=10)
     ax.legend(fontsize=8)
