@@ -8,6 +8,8 @@ stack kernel meanwhile in a child process (``python -m saddlestack._compile_ahea
 few points of a tiny sky through :func:`saddlestack.stacking._pixel_sums`, the call the run makes,
 so that it compiles the very signature the run needs and numba's cache keeps it. The first stack
 of the run calls :func:`wait`: loading the child's result is faster than compiling it again.
+``run_pipeline``, ``reproduce`` and the ``birefringence`` command call :func:`start` before their
+first search.
 
 Nothing happens when the cache already holds the kernel (every run after the first), when there
 is no core to spare, or when numba's cache internals are not the ones this module knows (then the

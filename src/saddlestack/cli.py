@@ -581,6 +581,7 @@ def _birefringence(args) -> int:
     import time
     from pathlib import Path
 
+    from . import _compile_ahead
     from . import birefringence as bf
     from ._atomic import atomic_path
     from .critical import find_critical_points
@@ -619,6 +620,7 @@ def _birefringence(args) -> int:
         raise InputError(f"--local-workers {args.local_workers}: must be >= 0")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    _compile_ahead.start()  # on a cold numba cache, the stack kernel beside the search
     timings = {}
     t0 = time.perf_counter()
     if args.sky is None:

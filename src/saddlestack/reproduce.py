@@ -199,6 +199,7 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
     progress : bool
         Progress bars on the long stacks.
     """
+    from . import _compile_ahead
     from ._figures import FigureJobs
     from .threads import n_threads
 
@@ -211,6 +212,7 @@ def reproduce(out, *, quick: bool = False, planck: str | None = None, seed: int 
     out.mkdir(parents=True, exist_ok=True)
     # the figures render in worker processes while the next skies are simulated and searched
     jobs = FigureJobs(2 if n_threads() >= 2 else 1)
+    _compile_ahead.start()  # on a cold numba cache, the stack kernel beside the first search
     try:
         return _reproduce(cfg, out, jobs, progress)
     finally:
