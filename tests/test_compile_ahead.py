@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 
+import saddlestack
 from saddlestack import _compile_ahead, _stack_kernels
 from saddlestack.sky import Sky
 from saddlestack.stacking import stack, stack_weighted_and_plain
@@ -68,6 +69,15 @@ def test_cold_cache_is_told_from_a_warm_one(tmp_path):
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_the_child_imports_this_package(tmp_path):
+    # from another folder, with the environment start() gives it
+    code = "import saddlestack, os; print(os.path.realpath(saddlestack.__file__))"
+    out = subprocess.run([sys.executable, "-c", code], env=_compile_ahead._child_env(), cwd=tmp_path,
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == os.path.realpath(saddlestack.__file__)
+    assert _compile_ahead._child_env()["SADDLESTACK_THREADS"] == "1"
 
 
 @pytest.mark.parametrize("exits", [True, False])

@@ -23,6 +23,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +47,14 @@ def is_cached(dispatcher) -> bool:
         return False
 
 
+def _child_env() -> dict:
+    """The child's environment: one thread, and this very package first on its path (a script
+    may have put it on ``sys.path`` by hand, where the child would not find it)."""
+    here = str(Path(__file__).resolve().parent.parent)
+    path = os.environ.get("PYTHONPATH")
+    return dict(os.environ, SADDLESTACK_THREADS="1", PYTHONPATH=here + (os.pathsep + path if path else ""))
+
+
 def start() -> bool:
     """Start compiling the stack kernel in a child process if numba's cache lacks it and a
     second core is there (:func:`saddlestack.threads.n_threads`); True if it started."""
@@ -56,9 +65,8 @@ def start() -> bool:
     with _lock:
         if _proc is not None or n_threads() < 2 or is_cached(pixel_stack):
             return False
-        env = dict(os.environ, SADDLESTACK_THREADS="1")
         try:
-            _proc = subprocess.Popen([sys.executable, "-m", "saddlestack._compile_ahead"], env=env,
+            _proc = subprocess.Popen([sys.executable, "-m", "saddlestack._compile_ahead"], env=_child_env(),
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         except OSError as exc:  # no process to spare: the run compiles the kernel itself
             log.debug("could not start the stack kernel's compilation: %s", exc)
