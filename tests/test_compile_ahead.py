@@ -92,3 +92,12 @@ def test_wait_for_the_child(monkeypatch, exits):
     assert proc.returncode == (0 if exits else -9)
     assert _compile_ahead._proc is None
     _compile_ahead.wait()  # nothing left to wait for
+
+
+def test_a_child_left_at_exit_is_stopped(monkeypatch):
+    # what the exit handler does when a command ends before its first stack (an error, Ctrl-C)
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    monkeypatch.setattr(_compile_ahead, "_proc", proc)
+    _compile_ahead._stop()
+    assert proc.returncode == -9 and _compile_ahead._proc is None
+    _compile_ahead._stop()  # nothing left to stop

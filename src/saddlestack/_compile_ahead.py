@@ -17,6 +17,7 @@ run compiles in its own process, as before).
 """
 from __future__ import annotations
 
+import atexit
 import logging
 import os
 import subprocess
@@ -72,6 +73,7 @@ def start() -> bool:
             log.debug("could not start the stack kernel's compilation: %s", exc)
             return False
         _proc.started = time.perf_counter()
+        atexit.register(_stop)  # a command that fails or is interrupted leaves no process behind
     log.info("numba's cache lacks the stack kernel (a first run): compiling it in a second process")
     return True
 
@@ -95,6 +97,15 @@ def wait(timeout: float = 900.0) -> None:
             log.warning("the stack kernel's compilation in a second process failed (exit status %s): "
                         "compiling it here", proc.returncode)
         _proc = None
+
+
+def _stop() -> None:
+    """Stop the child if it still runs (at exit: the run ended before its first stack)."""
+    global _proc
+    proc, _proc = _proc, None
+    if proc is not None and proc.poll() is None:
+        proc.kill()
+        proc.wait()
 
 
 def _compile() -> None:
