@@ -5,8 +5,11 @@ cold-cache test says "cold" exactly when the kernel would be compiled: both are 
 against numba itself (its typing of the arguments, a cache directory of its own).
 """
 import os
+import shutil
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -72,11 +75,17 @@ def test_cold_cache_is_told_from_a_warm_one(tmp_path):
 
 
 def test_the_child_imports_this_package(tmp_path):
-    # from another folder, with the environment start() gives it
-    code = "import saddlestack, os; print(os.path.realpath(saddlestack.__file__))"
-    out = subprocess.run([sys.executable, "-c", code], env=_compile_ahead._child_env(), cwd=tmp_path,
+    # a copy of the package that a script puts on sys.path by hand (the installed one is
+    # elsewhere): the child, started with _child_env() from another folder, imports the copy
+    src = Path(saddlestack.__file__).parent
+    shutil.copytree(src, tmp_path / "pkg" / "saddlestack", ignore=shutil.ignore_patterns("__pycache__"))
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import subprocess, saddlestack._compile_ahead as c; "
+            "print(subprocess.run([sys.executable, '-c', 'import saddlestack; print(saddlestack.__file__)'], "
+            "env=c._child_env(), cwd=sys.argv[2], capture_output=True, text=True).stdout)")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "pkg"), str(tmp_path)], env=env,
                          capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == os.path.realpath(saddlestack.__file__)
+    assert Path(out.stdout.strip()).resolve() == (tmp_path / "pkg" / "saddlestack" / "__init__.py").resolve()
     assert _compile_ahead._child_env()["SADDLESTACK_THREADS"] == "1"
 
 
@@ -86,7 +95,7 @@ def test_wait_for_the_child(monkeypatch, exits):
     # timeout is stopped (the caller then compiles itself); either way it is forgotten
     sleep = 0.3 if exits else 60.0
     proc = subprocess.Popen([sys.executable, "-c", f"import time; time.sleep({sleep})"])
-    proc.started = __import__("time").perf_counter()
+    proc.started = time.perf_counter()
     monkeypatch.setattr(_compile_ahead, "_proc", proc)
     _compile_ahead.wait(timeout=10.0 if exits else 1.0)
     assert proc.returncode == (0 if exits else -9)

@@ -1,9 +1,9 @@
 """The stack kernel compiled in a second process while the main job searches (cold numba cache only).
 
 On a fresh install numba compiles each kernel at its first call, on one core. The first
-``saddlestack run`` compiled the search's kernels for about 40 s inside its critical-points step
-and then the stack kernel (:func:`saddlestack._stack_kernels.pixel_stack`) for about 45 s inside
-its stacks step, one after the other, with the second core mostly idle. :func:`start` compiles the
+``saddlestack run`` compiled the search's kernels for about 48 s inside its critical-points step
+and then the stack kernel (:func:`saddlestack._stack_kernels.pixel_stack`) for about 50 s inside
+its stacks step, one after the other, with the second core mostly idle (numba's compile events). :func:`start` compiles the
 stack kernel meanwhile in a child process (``python -m saddlestack._compile_ahead``) that stacks a
 few points of a tiny sky through :func:`saddlestack.stacking._pixel_sums`, the call the run makes,
 so that it compiles the very signature the run needs and numba's cache keeps it. The first stack
