@@ -72,6 +72,11 @@ def test_cold_cache_is_told_from_a_warm_one(tmp_path):
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+    # without the JIT (for a debugger) the package imports, and there is nothing to compile
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1", SADDLESTACK_THREADS="2")
+    code = "from saddlestack import _compile_ahead as c; print(c.start())"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
 
 
 def test_the_child_imports_this_package(tmp_path):

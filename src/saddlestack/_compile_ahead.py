@@ -37,8 +37,11 @@ def is_cached(dispatcher) -> bool:
 
     Reads the cache's index as numba does (:class:`numba.core.caching.IndexDataCacheFile`: an
     index of another numba version or of an edited source file counts as empty), and compares
-    each entry's machine and bytecode hashes with this process's. False when that fails.
+    each entry's machine and bytecode hashes with this process's. False when that fails; True
+    for a plain function (``NUMBA_DISABLE_JIT``).
     """
+    if not hasattr(dispatcher, "_cache"):  # NUMBA_DISABLE_JIT: a plain function, nothing to compile
+        return True
     try:
         cache = dispatcher._cache
         index = cache._cache_file._load_index()

@@ -454,7 +454,7 @@ def _deposit_pixel(acc, b, k, pix, w, maps, eb, slots, need_pol, centre_rot, cen
 
 
 #: :func:`_deposit_pixel` as an ordinary call, for the rare central pixel of the dense paths (see the note above)
-_deposit_centre = njit(cache=True)(_deposit_pixel.py_func)
+_deposit_centre = njit(cache=True)(getattr(_deposit_pixel, "py_func", _deposit_pixel))  # (NUMBA_DISABLE_JIT: no py_func)
 
 
 @njit(cache=True, inline="always")
