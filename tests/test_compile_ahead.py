@@ -95,7 +95,7 @@ def test_the_child_imports_this_package(tmp_path):
 
 
 @pytest.mark.parametrize("exits", [True, False])
-def test_wait_for_the_child(monkeypatch, exits):
+def test_wait_for_the_child(monkeypatch, caplog, exits):
     # a stand-in child: one that ends in 0.3 s is waited for; one that would outlast the
     # timeout is stopped (the caller then compiles itself); either way it is forgotten
     sleep = 0.3 if exits else 60.0
@@ -105,6 +105,9 @@ def test_wait_for_the_child(monkeypatch, exits):
     _compile_ahead.wait(timeout=10.0 if exits else 1.0)
     assert proc.returncode == (0 if exits else -9)
     assert _compile_ahead._proc is None
+    # the log says which: nothing for a child that ended well, "took over" (not "failed") for one stopped
+    said = " ".join(r.getMessage() for r in caplog.records)
+    assert ("took over 1 s" in said and "failed" not in said) if not exits else said.count("failed") == 0
     _compile_ahead.wait()  # nothing left to wait for
 
 

@@ -96,6 +96,10 @@ def wait(timeout: float = 900.0) -> None:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+                log.warning("the stack kernel's compilation in a second process took over %.0f s: stopped, "
+                            "compiling it here", timeout)
+                _proc = None
+                return
         if proc.returncode:
             log.warning("the stack kernel's compilation in a second process failed (exit status %s): "
                         "compiling it here", proc.returncode)
