@@ -66,12 +66,36 @@ class RingLayout(NamedTuple):
     nphi: np.ndarray    #: int64 (nring,): pixels in each ring
     start: np.ndarray   #: int64 (nring,): RING index of each ring's first pixel
     trig: np.ndarray    #: int64 (nring,): offset of each ring's rows in ``cos``, ``sin``
-    cos: np.ndarray     #: float64 (ntab,): cos(2πj/nphi), j < nphi, for every distinct nphi
-    sin: np.ndarray     #: float64 (ntab,): sin(2πj/nphi), likewise
+    cos: np.ndarray     #: float64 (ntab + RUN_PAD,): cos(2πj/nphi), j < nphi, for every distinct nphi, then padding
+    sin: np.ndarray     #: float64 (ntab + RUN_PAD,): sin(2πj/nphi), likewise
     sin_theta: np.ndarray  #: float64 (nring,): sin θ of each ring
     cos_theta: np.ndarray  #: float64 (nring,): cos θ of each ring
     cos_phi0: np.ndarray   #: float64 (nring,): cos φ₀ of each ring
     sin_phi0: np.ndarray   #: float64 (nring,): sin φ₀ of each ring
+
+
+#: The projection passes run over a ring run's length rounded up to a multiple of this, so that
+#: AVX-512's vector loop (8 doubles, unrolled twice) covers the whole run instead of leaving up
+#: to 15 pixels of a ~45-pixel run to its scalar remainder. The extra pixels read the next
+#: entries of the tables and maps and write the scratch buffers' padding; no pass reads their
+#: outputs (the accumulation stops at the run's length); the sums are bit for bit the same
+#: (masked or not, points at the poles included). Measured on a Zen 5 EPYC, random points at
+#: Nside 1024, interleaved pairs, CPU-ns a visit:
+#: - one thread, 20k points, a fast period: the five fields 9.5-10.7 against 10.3-11.5, Q_r, U_r
+#:   7.3-7.6 against 7.4-7.9, T alone 9.0-9.4 against 9.6-11.2;
+#: - two threads, 40k points, a period twice as slow: the five fields 18.5-19.1 against
+#:   19.5-19.8, Q_r, U_r 12.6-13.4 against 14.0-14.4, but T alone (the general path) 20.0-20.9
+#:   against 19.2-19.8.
+#: (On the AVX2 Zen 1 of earlier sessions, padding to 16 was slower.)
+RUN_PAD = 16
+
+
+@njit(cache=True, inline="always")
+def _padded(n, p0, size):
+    """n rounded up to a multiple of :data:`RUN_PAD`, or n itself where the padded pixels from
+    map pixel ``p0`` on would run past the end of a map row of ``size`` pixels."""
+    npd = (n + RUN_PAD - 1) // RUN_PAD * RUN_PAD
+    return npd if p0 + npd <= size else n
 
 
 @functools.lru_cache(maxsize=2)
@@ -85,6 +109,8 @@ def ring_layout(nside: int) -> RingLayout:
     offsets = np.concatenate([[0], np.cumsum(distinct)[:-1]])
     j = np.arange(int(distinct.sum())) - np.repeat(offsets, distinct)
     ang = 2.0 * np.pi * j / np.repeat(distinct, distinct)
+    # RUN_PAD entries past the last row, read by the padded projection passes and never used
+    ang = np.concatenate([ang, np.zeros(RUN_PAD)])
     theta = np.ascontiguousarray(info["theta"], np.float64)
     phi0 = np.ascontiguousarray(info["phi0"], np.float64)
     return RingLayout(theta=theta, phi0=phi0, nphi=nphi,
@@ -208,8 +234,9 @@ def _project(tc, ts, t0, k0, n, geom, grid, rcoef, bidx):
     run once, in a harness). (Projecting a block of runs per call instead, the accumulation
     after it, was slower: the accumulation lost 1 ns a pixel, presumably because its stores
     no longer overlap the next run's projection.)"""
-    tcs, tss, bs = tc[t0:t0 + n], ts[t0:t0 + n], bidx[k0:k0 + n]
-    for k in range(n):
+    npd = (n + RUN_PAD - 1) // RUN_PAD * RUN_PAD  # (the tables are padded: see ring_layout)
+    tcs, tss, bs = tc[t0:t0 + npd], ts[t0:t0 + npd], bidx[k0:k0 + npd]
+    for k in range(npd):
         _, _, xx, yy = _frame(tcs, tss, k, geom)
         bs[k] = _bin(xx, yy, grid, rcoef)
 
@@ -222,10 +249,11 @@ def _project_stokes(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, 
     bins, w0, w1 = (Q, U) in the patch frame and w2, w3 = (Q_r, U_r) with ``sign``.
     Not finite at the patch centre (bin −2), where the caller uses its own limit. Four 1-D
     outputs (not one 2-D array) let LLVM vectorise the loop."""
-    tcs, tss, bs = tc[t0:t0 + n], ts[t0:t0 + n], bidx[k0:k0 + n]
-    qs, us = qrow[p0:p0 + n], urow[p0:p0 + n]
-    v0, v1, v2, v3 = w0[k0:k0 + n], w1[k0:k0 + n], w2[k0:k0 + n], w3[k0:k0 + n]
-    for k in range(n):
+    npd = _padded(n, p0, qrow.size)
+    tcs, tss, bs = tc[t0:t0 + npd], ts[t0:t0 + npd], bidx[k0:k0 + npd]
+    qs, us = qrow[p0:p0 + npd], urow[p0:p0 + npd]
+    v0, v1, v2, v3 = w0[k0:k0 + npd], w1[k0:k0 + npd], w2[k0:k0 + npd], w3[k0:k0 + npd]
+    for k in range(npd):
         cd, sd, xx, yy = _frame(tcs, tss, k, geom)
         bs[k] = _bin(xx, yy, grid, rcoef)
         c2g, s2g, inv = _geodesic_phase(cd, sd, xx, yy, geom)
@@ -244,9 +272,10 @@ def _project_stokes(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, 
 def _project_radial(tc, ts, t0, k0, n, geom, grid, rcoef, bidx, qrow, urow, p0, sign, w2, w3):
     """:func:`_project_stokes` for the radial Stokes parameters alone (w2, w3): the patch-frame
     rotation e^{−2iβ} that Q and U need is skipped (the Q_r, U_r fast path)."""
-    tcs, tss, bs = tc[t0:t0 + n], ts[t0:t0 + n], bidx[k0:k0 + n]
-    qs, us, v2, v3 = qrow[p0:p0 + n], urow[p0:p0 + n], w2[k0:k0 + n], w3[k0:k0 + n]
-    for k in range(n):
+    npd = _padded(n, p0, qrow.size)
+    tcs, tss, bs = tc[t0:t0 + npd], ts[t0:t0 + npd], bidx[k0:k0 + npd]
+    qs, us, v2, v3 = qrow[p0:p0 + npd], urow[p0:p0 + npd], w2[k0:k0 + npd], w3[k0:k0 + npd]
+    for k in range(npd):
         cd, sd, xx, yy = _frame(tcs, tss, k, geom)
         bs[k] = _bin(xx, yy, grid, rcoef)
         c2g, s2g, _ = _geodesic_phase(cd, sd, xx, yy, geom)
