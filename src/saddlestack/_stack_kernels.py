@@ -92,8 +92,8 @@ RUN_PAD = 16
 
 @njit(cache=True, inline="always")
 def _padded(n, p0, size):
-    """n rounded up to a multiple of :data:`RUN_PAD`, or n itself where the padded pixels from
-    map pixel ``p0`` on would run past the end of a map row of ``size`` pixels."""
+    """n rounded up to a multiple of :data:`RUN_PAD`, or n itself where the padded elements from
+    index ``p0`` on would run past the end of an array (a map row, a table) of ``size``."""
     npd = (n + RUN_PAD - 1) // RUN_PAD * RUN_PAD
     return npd if p0 + npd <= size else n
 
@@ -234,7 +234,7 @@ def _project(tc, ts, t0, k0, n, geom, grid, rcoef, bidx):
     run once, in a harness). (Projecting a block of runs per call instead, the accumulation
     after it, was slower: the accumulation lost 1 ns a pixel, presumably because its stores
     no longer overlap the next run's projection.)"""
-    npd = (n + RUN_PAD - 1) // RUN_PAD * RUN_PAD  # (the tables are padded: see ring_layout)
+    npd = _padded(n, t0, tc.size)  # (the tables are padded, so that their last row is too: ring_layout)
     tcs, tss, bs = tc[t0:t0 + npd], ts[t0:t0 + npd], bidx[k0:k0 + npd]
     for k in range(npd):
         _, _, xx, yy = _frame(tcs, tss, k, geom)
