@@ -1116,6 +1116,26 @@ def test_ring_run_arccos_is_within_its_stated_bound():
     assert err > 1e-9  # it is an approximation: the widening is needed, and it is what is tested
     assert _acos_approx(1.0) == 0.0 and abs(_acos_approx(-1.0) - math.pi) < ACOS_ERR
 
+
+def test_projection_padding_stays_inside_its_arrays():
+    """The projection passes run to a multiple of RUN_PAD pixels: the trigonometric tables carry
+    RUN_PAD entries past their last row, and a run whose padding would pass the end of a map row
+    keeps its own length (the last rings at the south pole). Reads past an array's end would not
+    change a sum (the extra outputs are never read), so this pins the rule itself."""
+    from saddlestack._stack_kernels import RUN_PAD, _padded, ring_layout
+
+    layout = ring_layout(16)
+    ntab = int(np.unique(layout.nphi).sum())
+    assert layout.cos.size == layout.sin.size == ntab + RUN_PAD
+    assert np.all(np.isfinite(layout.cos)) and np.all(np.isfinite(layout.sin))  # (the padding: cos, sin of 0)
+    # every ring's table row, padded, stays inside the tables
+    assert np.all(layout.trig + layout.nphi + RUN_PAD - 1 <= layout.cos.size)
+    npix = 12 * 16**2
+    assert _padded(45, 0, npix) == 48 and _padded(48, 0, npix) == 48 and _padded(1, 0, npix) == RUN_PAD
+    assert _padded(4, npix - 4, npix) == 4          # the last ring: 4 pixels, no room for padding
+    assert _padded(3, npix - RUN_PAD, npix) == RUN_PAD  # padding that ends exactly at the row's end
+    assert _padded(3, npix - RUN_PAD + 1, npix) == 3
+
 @pytest.mark.parametrize("fields", [FIELDS, ("Qr", "Ur"), ("Ur", "T", "Qr")])
 def test_weighted_and_plain_pair_equals_two_stacks(sky, saddles, fields):
     """One pass for the weighted and the plain stack (the kernel's third weighting mode, on
