@@ -109,7 +109,7 @@ def ring_layout(nside: int) -> RingLayout:
     offsets = np.concatenate([[0], np.cumsum(distinct)[:-1]])
     j = np.arange(int(distinct.sum())) - np.repeat(offsets, distinct)
     ang = 2.0 * np.pi * j / np.repeat(distinct, distinct)
-    # RUN_PAD entries past the last row, read by the padded projection passes and never used
+    # RUN_PAD entries past the last row, for the padded projection passes (their outputs there are discarded)
     ang = np.concatenate([ang, np.zeros(RUN_PAD)])
     theta = np.ascontiguousarray(info["theta"], np.float64)
     phi0 = np.ascontiguousarray(info["phi0"], np.float64)
@@ -635,10 +635,12 @@ def pixel_stack(theta0, phi0, angle, keep, rings, maps, eb, usable, slots, half,
     ring_theta, ring_phi0, ring_nphi, ring_start, ring_trig, tc, ts, ring_st, ring_ct, ring_cp, ring_sp = rings
     maxn = ring_nphi.max()
     for c in prange(nchunk):
-        # scratch for one ring run; rows padded off multiples of 4 KiB (avoids 4K aliasing stalls)
-        bidx = np.empty(maxn + 40, np.int64)  # bin codes, written through a float64 view (BIN_CODE)
+        # scratch for one ring run, with room for the projection's padding (RUN_PAD); rows padded
+        # off multiples of 4 KiB (avoids 4K aliasing stalls)
+        room = maxn + RUN_PAD
+        bidx = np.empty(room + 40, np.int64)  # bin codes, written through a float64 view (BIN_CODE)
         bidx_f = bidx.view(np.float64)
-        w = (np.empty(maxn + 24), np.empty(maxn + 56), np.empty(maxn + 88), np.empty(maxn + 120))
+        w = (np.empty(room + 24), np.empty(room + 56), np.empty(room + 88), np.empty(room + 120))
         lo = bounds[c]
         hi = bounds[c + 1]
         for i in range(lo, hi):
