@@ -99,6 +99,27 @@ def test_vector_amplitude_follows_camb_definition(tmp_path):
         assert np.max(np.abs(got - want) / scale) < 0.01, name
 
 
+def test_spectra_do_not_depend_on_the_number_of_threads(tmp_path):
+    """CAMB in a process with 1 and with 2 OpenMP threads: the same spectra bit for bit.
+    With CAMB on its default (every OpenMP thread) EE differed by 4e-19 of its peak and BB by
+    6e-16 (TT, TE equal), and a Dask worker (OMP_NUM_THREADS=1) then stacked other Q, U than
+    the process that started it (CI of 2026-12-24). Exact equality is the point: an ensemble
+    compares its executors bit for bit (tests/test_ensemble.py)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np, saddlestack as ss; s = ss.camb_spectra('scalar', lmax=95, cache=False); "
+            "np.save(sys.argv[1], np.stack([s.tt, s.ee, s.bb, s.te]))")
+    out = []
+    for threads in ("1", "2"):
+        path = tmp_path / f"omp{threads}.npy"
+        env = dict(os.environ, OMP_NUM_THREADS=threads)
+        subprocess.run([sys.executable, "-c", code, str(path)], env=env, check=True)
+        out.append(np.load(path))
+    np.testing.assert_array_equal(out[0], out[1])
+
+
 def test_cache_hit_skips_camb(spectra_cache, scalar_spectra, monkeypatch):
     def boom(*args):
         raise AssertionError("CAMB must not run on a cache hit")

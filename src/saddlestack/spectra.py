@@ -55,7 +55,7 @@ FIDUCIAL_PARAMS: dict[str, float] = {
     "TCMB": 2.7255,
 }
 DEFAULT_R = 0.1
-_CACHE_FORMAT = 2  # 2: CAMB noise clipped (_clip_camb_noise)
+_CACHE_FORMAT = 3  # 2: CAMB noise clipped (_clip_camb_noise); 3: CAMB on CAMB_THREADS threads
 
 
 @dataclass(frozen=True, eq=False)
@@ -406,8 +406,29 @@ def _camb_params(mode: str, lmax: int, lensed: bool, cosmo: dict):
     return pars
 
 
+#: CAMB's OpenMP threads. Its EE and BB come out different in the last bits with the number of
+#: threads (lmax 95, scalar, lensed: EE by 4e-19 of its peak, BB by 6e-16, with 1 and with 2
+#: OpenMP threads; TT and TE bit for bit the same), and an ensemble must not depend on which
+#: process computed its spectra: a Dask worker runs with OMP_NUM_THREADS=1, the process that
+#: starts it with every core. One thread makes them the same everywhere
+#: (tests/test_spectra.py::test_spectra_do_not_depend_on_the_number_of_threads); it costs a
+#: first run ~0.6 s (lmax 3100: 1.62 s against 1.01 s on two cores), then the cache has them.
+CAMB_THREADS = 1
+
+
 def _run_camb(mode: str, lmax: int, lensed: bool, cosmo: dict) -> np.ndarray:
-    """C_ℓ in µK², shape (lmax+1, 4): TT, EE, BB, TE."""
+    """C_ℓ in µK², shape (lmax+1, 4): TT, EE, BB, TE, computed on :data:`CAMB_THREADS` threads."""
+    import camb
+
+    old = camb.config.ThreadNum
+    camb.config.ThreadNum = CAMB_THREADS
+    try:
+        return _run_camb_threads(mode, lmax, lensed, cosmo)
+    finally:
+        camb.config.ThreadNum = old  # CAMB's setting is the caller's again
+
+
+def _run_camb_threads(mode: str, lmax: int, lensed: bool, cosmo: dict) -> np.ndarray:
     import camb
 
     pars = _camb_params(mode, lmax, lensed, cosmo)
@@ -445,7 +466,8 @@ def _run_ini(pars, lmax: int, tcmb: float, mode: str) -> np.ndarray:
         pars.write_ini(str(ini))
         scale = (tcmb * 1e6) ** 2  # D_ℓ output in µK²
         with open(ini, "a") as fh:
-            fh.write(f"\noutput_root = {tmp}/out\nCMB_outputscale = {scale!r}\n")
+            fh.write(f"\noutput_root = {tmp}/out\nCMB_outputscale = {scale!r}\n"
+                     f"number_of_threads = {CAMB_THREADS}\n")
         camb.run_ini(str(ini))
         out = Path(tmp) / f"out_{name}.dat"
         if not out.exists():
