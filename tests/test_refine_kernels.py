@@ -316,12 +316,13 @@ def test_cell_indices_with_small_triangle_areas_are_the_geodesic_ones(nside, lma
 
     d = derivatives(_random_alm(np.random.default_rng(nside), lmax), nside)
     cells = refine.poincare_hopf(d)
-    vec, gvec = _pixel_vectors(d)
+    vec = _pixel_vectors(d)
     # the pixel centres are healpy's to rounding (sin, cos of θ and φ: a few ulp, 1.8e-15 seen)
     np.testing.assert_allclose(vec, np.array(hp.pix2vec(nside, np.arange(vec.shape[0]))).T, rtol=0, atol=4e-15)
     exact, small = (np.empty(cells.corners.shape[0], np.int8) for _ in range(2))
-    cell_indices(cells.corners, vec, gvec, exact, True)
-    cell_indices(cells.corners, vec, gvec, small, False)
+    grad = np.ascontiguousarray(d.grad)
+    cell_indices(cells.corners, vec, grad, exact, True)
+    cell_indices(cells.corners, vec, grad, small, False)
     np.testing.assert_array_equal(small, exact)
     np.testing.assert_array_equal(cells.index, exact)
     assert int(exact.sum(dtype=np.int64)) == 2
@@ -364,9 +365,9 @@ def test_cell_indices_with_approximate_turns_are_the_exact_ones(nside, lmax):
 
     d = derivatives(_random_alm(np.random.default_rng(nside + 1), lmax), nside)
     cells = refine.poincare_hopf(d)
-    vec, gvec = _pixel_vectors(d)
+    vec = _pixel_vectors(d)
     exact = np.empty(cells.corners.shape[0], np.int8)
-    cell_indices(cells.corners, vec, gvec, exact, False, True)
+    cell_indices(cells.corners, vec, np.ascontiguousarray(d.grad), exact, False, True)
     np.testing.assert_array_equal(cells.index, exact)
     assert np.count_nonzero(exact) > 0
 
@@ -391,16 +392,38 @@ def test_cell_centroids_are_the_numpy_ones_bit_for_bit(nside):
 
 
 def _pixel_vectors(d):
-    """Pixel centres and gradients as 3-d vectors (ring_tangent_gradients), from healpy's
-    ring layout: the vectors cell_indices takes."""
-    from saddlestack._refine_kernels import ring_tangent_gradients
+    """Pixel centres as 3-d vectors (ring_vectors), from healpy's ring layout: the vectors
+    cell_indices takes."""
+    from saddlestack._refine_kernels import ring_vectors
 
     theta, phi = hp.pix2ang(d.nside, np.arange(12 * d.nside * d.nside))
     info = {"theta": np.unique(theta), "nphi": np.unique(theta, return_counts=True)[1]}
     start = np.concatenate([[0], np.cumsum(info["nphi"])[:-1]])
-    vec, gvec = np.empty((2, theta.size, 3))
-    ring_tangent_gradients(info["theta"], phi[start], info["nphi"], start, np.ascontiguousarray(d.grad), vec, gvec)
-    return vec, gvec
+    vec = np.empty((theta.size, 3))
+    ring_vectors(info["theta"], phi[start], info["nphi"], start, vec)
+    return vec
+
+
+@pytest.mark.parametrize("nside", [1, 16])
+def test_tangent_gradients_are_the_spherical_basis_ones(nside):
+    # The cells' turns take g_θ e_θ + g_φ e_φ from the pixel's unit vector (sin φ = y / sin θ
+    # ...): against e_θ, e_φ from healpy's θ, φ with NumPy's sin and cos, to rounding. 1e-14
+    # of |g|: a few ulp of each product (4e-16 seen); a swapped or sign-flipped basis vector,
+    # or g_θ and g_φ exchanged, is off by O(|g|). Every pixel, the polar rings included.
+    from numba import njit
+
+    from saddlestack._refine_kernels import _tangent_gradient
+
+    f = njit(lambda vec, g, i: _tangent_gradient(vec, g, i))
+    npix = 12 * nside * nside
+    theta, phi = hp.pix2ang(nside, np.arange(npix))
+    g = np.random.default_rng(nside).normal(size=(2, npix)) * 100.0
+    vec = np.ascontiguousarray(np.array(hp.pix2vec(nside, np.arange(npix))).T)
+    e_theta = np.stack([np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi), -np.sin(theta)], 1)
+    e_phi = np.stack([-np.sin(phi), np.cos(phi), np.zeros(npix)], 1)
+    want = g[0][:, None] * e_theta + g[1][:, None] * e_phi
+    got = np.array([f(vec, g, i) for i in range(npix)])
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-14 * np.abs(g).max())
 
 
 def _random_alm(rng, lmax):

@@ -222,6 +222,25 @@ def _turn(vec, gvec, i, j, approx=False):
     """Angle, in (−π, π], from the parallel transport of the tangent vector gvec[i] along the
     great circle from vec[i] to vec[j], to gvec[j] (positive anticlockwise about vec[j]);
     ``approx``: by :func:`_atan2_approx`."""
+    return _turn_between(vec, i, j, gvec[i, 0], gvec[i, 1], gvec[i, 2], gvec[j, 0], gvec[j, 1], gvec[j, 2], approx)
+
+
+@njit(cache=True, inline="always")
+def _tangent_gradient(vec, g, i):
+    """The gradient (g_θ, g_φ) = g[:, i] at the unit vector vec[i] as the 3-d tangent vector
+    g_θ e_θ + g_φ e_φ, with e_θ, e_φ from vec[i] itself (no pixel centre is at a pole, where
+    sin θ = 0). The cells' turns take it here rather than from an (npix, 3) array: that array
+    was 300 MB of fresh memory at Nside 1024 (2 GB at 2048), ~1 s of page faults on the
+    virtual machines of CI."""
+    x, y = vec[i, 0], vec[i, 1]
+    st = math.sqrt(x * x + y * y)
+    inv = 1.0 / st
+    return _tangent_vector(st, vec[i, 2], y * inv, x * inv, g[0, i], g[1, i])
+
+
+@njit(cache=True, inline="always")
+def _turn_between(vec, i, j, vx, vy, vz, ux, uy, uz, approx):
+    """:func:`_turn` of the tangent vectors v at vec[i] and u at vec[j]."""
     # Rodrigues rotation about A = vec[i] × vec[j] (|A| = sin, vec[i]·vec[j] = cos of the angle
     # between the points): w = v cos + A × v + A (A·v) / (1 + cos), since (1 − cos)/sin² =
     # 1/(1 + cos). Only w's direction matters, so w (1 + cos) (> 0) is taken: no division,
@@ -231,13 +250,11 @@ def _turn(vec, gvec, i, j, approx=False):
     az = vec[i, 0] * vec[j, 1] - vec[i, 1] * vec[j, 0]
     c = vec[i, 0] * vec[j, 0] + vec[i, 1] * vec[j, 1] + vec[i, 2] * vec[j, 2]
     c1 = 1.0 + c
-    vx, vy, vz = gvec[i, 0], gvec[i, 1], gvec[i, 2]
     ad = ax * vx + ay * vy + az * vz
     wx = (vx * c + (ay * vz - az * vy)) * c1 + ax * ad
     wy = (vy * c + (az * vx - ax * vz)) * c1 + ay * ad
     wz = (vz * c + (ax * vy - ay * vx)) * c1 + az * ad
     vx, vy, vz = wx, wy, wz
-    ux, uy, uz = gvec[j, 0], gvec[j, 1], gvec[j, 2]
     cx = vy * uz - vz * uy
     cy = vz * ux - vx * uz
     cz = vx * uy - vy * ux
@@ -283,11 +300,12 @@ def _present(corners, c):
 
 
 @njit(cache=True, parallel=True)
-def cell_indices(corners, vec, gvec, index, exact_area, exact_turns=False):
+def cell_indices(corners, vec, g, index, exact_area, exact_turns=False):
     """Poincaré–Hopf index of ∇f around each cell of pixel centres.
 
     ``corners`` (n, 4): the pixel indices of each cell in cyclic order, −1 for a missing
-    corner (a triangle). The index is (Σ turn + signed area) / 2π around the cell, taken
+    corner (a triangle); ``vec`` (npix, 3) the pixel centres, ``g`` (2, npix) the gradient
+    (g_θ, g_φ) there (:func:`_tangent_gradient`). The index is (Σ turn + signed area) / 2π around the cell, taken
     anticlockwise: the turns of the gradient between neighbouring corners, each measured
     against the parallel transport along the edge, plus the holonomy of that transport
     (the geodesic polygon's area, by Gauss–Bonnet). Each edge's turn is computed from its
@@ -314,10 +332,11 @@ def cell_indices(corners, vec, gvec, index, exact_area, exact_turns=False):
         total = 0.0
         for m in range(k):
             i, j = loop[m], loop[(m + 1) % k]
-            if i < j:
-                total += _turn(vec, gvec, i, j, approx)
-            else:
-                total -= _turn(vec, gvec, j, i, approx)
+            lo, hi = (i, j) if i < j else (j, i)
+            vx, vy, vz = _tangent_gradient(vec, g, lo)
+            ux, uy, uz = _tangent_gradient(vec, g, hi)
+            turn = _turn_between(vec, lo, hi, vx, vy, vz, ux, uy, uz, approx)
+            total += turn if i < j else -turn
         area = 0.0
         for m in range(1, k - 1):
             if exact_area:
@@ -360,19 +379,16 @@ def _tangent_vector(st, ct, sp, cp, gt, gp):
 
 
 @njit(cache=True, parallel=True)
-def ring_tangent_gradients(ring_theta, ring_phi0, ring_nphi, ring_start, g, vec, gvec):
-    """Unit vectors ``vec`` (npix, 3) of the pixel centres of a RING grid and their gradients
-    ``gvec`` (npix, 3) as 3-d tangent vectors g_θ e_θ + g_φ e_φ, from g (2, npix), ring by ring
-    from each ring's θ, φ₀ and length (φ_j = φ₀ + 2πj/nphi)."""
+def ring_vectors(ring_theta, ring_phi0, ring_nphi, ring_start, vec):
+    """Unit vectors ``vec`` (npix, 3) of the pixel centres of a RING grid, ring by ring from
+    each ring's θ, φ₀ and length (φ_j = φ₀ + 2πj/nphi)."""
     for r in prange(ring_theta.size):
         st, ct = math.sin(ring_theta[r]), math.cos(ring_theta[r])
         dphi = 2.0 * math.pi / ring_nphi[r]
         for j in range(ring_nphi[r]):
             i = ring_start[r] + j
             ph = ring_phi0[r] + j * dphi
-            sp, cp = math.sin(ph), math.cos(ph)
-            vec[i, 0], vec[i, 1], vec[i, 2] = st * cp, st * sp, ct
-            gvec[i, 0], gvec[i, 1], gvec[i, 2] = _tangent_vector(st, ct, sp, cp, g[0, i], g[1, i])
+            vec[i, 0], vec[i, 1], vec[i, 2] = st * math.cos(ph), st * math.sin(ph), ct
 
 
 @njit(cache=True, inline="always")

@@ -41,7 +41,7 @@ import numpy as np
 from . import _healpix as hpx
 from ._refine_kernels import (ACTIVE, CONVERGED, LOST, cell_centroids, cell_indices, classify_seeds,
                               first_occurrences, locate_in_cells, loop_turns, move_points, newton_record, newton_update,
-                              north_vertex_cells, pair_turns, polygon_areas, ring_tangent_gradients, tangent_vectors,
+                              north_vertex_cells, pair_turns, polygon_areas, ring_vectors, tangent_vectors,
                               vec_angles)
 from .hessian import Derivatives, PointEvaluator
 from .threads import n_threads, with_numba_threads
@@ -314,12 +314,10 @@ def poincare_hopf(derivs: Derivatives) -> Cells:
     corners, south = _dual_corners(nside)
     info = ring_info(nside)
     vec = np.empty((npix, 3))
-    gvec = np.empty((npix, 3))
-    ring_tangent_gradients(info["theta"], info["phi0"], info["nphi"].astype(np.int64),
-                           info["ringstart"].astype(np.int64), np.ascontiguousarray(derivs.grad), vec, gvec)
+    ring_vectors(info["theta"], info["phi0"], info["nphi"].astype(np.int64), info["ringstart"].astype(np.int64), vec)
     index = np.empty(corners.shape[0], np.int8)
     # below Nside 8 a cell's area is not small against π: the exact geodesic areas
-    cell_indices(corners, vec, gvec, index, nside < 8, False)  # (every argument given: one compiled signature)
+    cell_indices(corners, vec, np.ascontiguousarray(derivs.grad), index, nside < 8, False)  # (every argument given: one compiled signature)
     return Cells(corners=corners, index=index, vec=vec, south=south)
 
 
