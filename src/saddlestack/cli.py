@@ -339,9 +339,10 @@ def _progress(args) -> bool:
 
 
 def _run(args) -> int:
-    from . import _figures
+    from . import _allocator, _figures
     from .threads import n_threads
 
+    _allocator.keep_freed_memory()  # the job's large arrays reuse freed memory (fewer page faults)
     _figures.prestart(2 if n_threads() >= 2 else 1)  # their imports beside this process's
     try:
         return _run_prestarted(args)
