@@ -154,15 +154,19 @@ class TorusEvaluator:
         # rows, to 1e-13, as synthesising on m points and resampling by FFT, without that FFT
         # pair: 0.4-0.9 s at ℓ_max 3000 on 2 threads.)
         per_m = np.repeat(inv_ft, lmax + 1 - np.arange(lmax + 1))  # healpy order: m-major
-        rows = ducc0.sht.synthesis_2d(alm=(self.alm * per_m)[None], spin=0, lmax=lmax, geometry="CC",
-                                      ntheta=ntheta, nphi=n, nthreads=nt)[0]  # (ntheta, n)
+        nrow = n // 2 + 2 * band + 1
+        grid = np.empty((max(nrow, ntheta), n))
+        # The rings are synthesised into the grid's own first rows: each block of columns
+        # below is read whole before the same columns are written, so they need no array of
+        # their own (217 MB less at ℓ_max 3000, memory that was touched fresh on every build)
+        rows = grid[:ntheta]
+        ducc0.sht.synthesis_2d(alm=(self.alm * per_m)[None], spin=0, lmax=lmax, geometry="CC", ntheta=ntheta,
+                               nphi=n, nthreads=nt, map=rows[None])
         del per_m
         # Along θ, column by column: the doubled circle is rows 0..lmax+1 then, going on
         # past the south pole, rows lmax..1 of the column half a turn away in φ. The column
         # at φ + π is the same circle run backwards (f(θ, φ + π) = f(−θ, φ)), so only the
         # first half of the columns are transformed.
-        nrow = n // 2 + 2 * band + 1
-        grid = np.empty((nrow, n))
         half = n // 2
         for lo in range(0, half, 1024):
             hi = min(lo + 1024, half)
@@ -177,11 +181,11 @@ class TorusEvaluator:
             # (half + band < n; the same copies as indexing by those arrays, 0.2-0.3 s faster at
             # ℓ_max 3000)
             grid[:band, lo:hi] = full[n - band:]
-            grid[band:, lo:hi] = full[:half + band + 1]
+            grid[band:nrow, lo:hi] = full[:half + band + 1]
             grid[:band + 1, lo + half:hi + half] = full[band::-1]
-            grid[band + 1:, lo + half:hi + half] = full[n - 1:n - half - band - 1:-1]
+            grid[band + 1:nrow, lo + half:hi + half] = full[n - 1:n - half - band - 1:-1]
             del full
-        self._grid = grid
+        self._grid = grid if grid.shape[0] == nrow else grid[:nrow].copy()
 
     @property
     def nbytes(self) -> int:
