@@ -136,6 +136,21 @@ def test_default_refinement(sky, derivs, exact):
     assert grid.meta["refine"] is False and fast.meta["refine"] is True
 
 
+def test_newton_by_blocks_is_newton_at_once(sky, derivs, monkeypatch):
+    # Newton steps each point from its own derivatives, so iterating the seeds block by
+    # block (refine.NEWTON_BLOCK; a single block at this Nside) must give the same catalogue
+    # to the last bit: blocks of 1000 (~50 of them in the first pass) against one block.
+    from saddlestack import refine
+
+    monkeypatch.setattr(refine, "NEWTON_BLOCK", 1 << 40)
+    whole = find_critical_points(sky, refine=True, derivs=derivs)
+    monkeypatch.setattr(refine, "NEWTON_BLOCK", 1000)
+    blocks = find_critical_points(sky, refine=True, derivs=derivs)
+    assert whole.meta["newton"]["seeds"] > 20 * 1000
+    for name in ("theta", "phi", "hessian"):
+        np.testing.assert_array_equal(getattr(blocks, name), getattr(whole, name))
+
+
 def test_winding_counts_match_the_exhaustive_catalogue(sky, exact):
     # Two independent counts of the critical points in each pixel of an Nside-4 grid: the
     # exhaustive Newton search (Euler 2 on this sky) against the winding of the exact ∇f along

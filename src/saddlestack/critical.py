@@ -303,6 +303,7 @@ def find_critical_points(sky, *, field: str = "T", method: str = "gradient", ref
             "nu_min": nu_min, "nu_max": nu_max, "min_disc_usable": min_disc_usable,
             "disc_radius": disc_radius}
     if refine:
+        del grad2  # (the search does not need it: 0.1 GB at Nside 1024 it would hold)
         points = _refined(sky, field, lmax, derivs, pix, sigma, meta, nthreads, exhaustive=refine == "exhaustive")
     else:
         theta, phi = hpx.pix2ang(nside, pix)

@@ -85,6 +85,10 @@ def move(theta, phi, d_theta, d_phi):
     return out_t.reshape(shape), out_p.reshape(shape)
 
 
+#: Points a Newton iteration evaluates and steps at once (:func:`newton`).
+NEWTON_BLOCK = 1 << 18
+
+
 @with_numba_threads
 def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 1e-9, max_iter: int = 6,
            dedupe_nside: int | None = None, full_iters: int | None = None, patience: int | None = None,
@@ -172,33 +176,40 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
     perm = ev.locality_order(theta, phi) if hasattr(ev, "locality_order") else None
     fast = {} if perm is None else {"ordered": True}
     for iterations in range(1, max_iter + 1):
-        idx = np.flatnonzero(active) if perm is None else perm[active[perm]]
-        if idx.size == 0:
+        active_idx = np.flatnonzero(active) if perm is None else perm[active[perm]]
+        if active_idx.size == 0:
             break
-        active_per_iter.append(int(idx.size))
-        if full_iters is None or iterations <= full_iters:
-            _, g, h = ev(theta[idx], phi[idx], value=False, **fast)
-            if full_iters is not None:  # (the chord steps reuse every point's last H)
-                hess[:, idx] = h
-                hess_at[idx] = hpx.ang2vec(theta[idx], phi[idx])
-        else:
-            g = ev.gradient(theta[idx], phi[idx], **fast)
-            h = np.ascontiguousarray(hess[:, idx])
-        status = np.empty(idx.size, np.int8)
-        newton_update(theta, phi, idx, g, h, start, tol, max_step, max_travel, status)
-        if patience is not None:
-            g2 = g[0] ** 2 + g[1] ** 2
-            better = g2 < 0.25 * best[idx]
-            best[idx[better]] = g2[better]
-            improved_at[idx[better]] = iterations
-            stall = (status == ACTIVE) & (iterations - improved_at[idx] >= patience)
-            status[stall] = LOST
-            stalled += int(stall.sum())
-        # det H's sign, and by status: converged (keeping the derivatives of its last
-        # evaluation), lost, inactive; one pass (numpy's masked assignments took 0.40 s over
-        # the six iterations of the default Nside-1024 sky's first pass, this 0.08 s)
-        per_iter.append(int(newton_record(idx, status, g, np.ascontiguousarray(h), positive, converged, lost, active,
-                                          grad, hess)))
+        active_per_iter.append(int(active_idx.size))
+        n_conv = 0
+        # by blocks of the active points: each point's step depends on it alone, so the result
+        # is the same, and the iteration's temporaries (derivatives, partials, steps: ~140
+        # bytes a point) are a block's, not 0.3 GB of fresh memory for 2.2M seeds
+        for lo in range(0, active_idx.size, NEWTON_BLOCK):
+            idx = active_idx[lo:lo + NEWTON_BLOCK]
+            if full_iters is None or iterations <= full_iters:
+                _, g, h = ev(theta[idx], phi[idx], value=False, **fast)
+                if full_iters is not None:  # (the chord steps reuse every point's last H)
+                    hess[:, idx] = h
+                    hess_at[idx] = hpx.ang2vec(theta[idx], phi[idx])
+            else:
+                g = ev.gradient(theta[idx], phi[idx], **fast)
+                h = np.ascontiguousarray(hess[:, idx])
+            status = np.empty(idx.size, np.int8)
+            newton_update(theta, phi, idx, g, h, start, tol, max_step, max_travel, status)
+            if patience is not None:
+                g2 = g[0] ** 2 + g[1] ** 2
+                better = g2 < 0.25 * best[idx]
+                best[idx[better]] = g2[better]
+                improved_at[idx[better]] = iterations
+                stall = (status == ACTIVE) & (iterations - improved_at[idx] >= patience)
+                status[stall] = LOST
+                stalled += int(stall.sum())
+            # det H's sign, and by status: converged (keeping the derivatives of its last
+            # evaluation), lost, inactive; one pass (numpy's masked assignments took 0.40 s over
+            # the six iterations of the default Nside-1024 sky's first pass, this 0.08 s)
+            n_conv += int(newton_record(idx, status, g, np.ascontiguousarray(h), positive, converged, lost, active,
+                                        grad, hess))
+        per_iter.append(n_conv)
         if dedupe_nside is not None:
             # one point per fine pixel and Hessian sign: a saddle and an extremum closer
             # than a fine pixel are both kept
