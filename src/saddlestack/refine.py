@@ -153,8 +153,9 @@ def newton(alm, theta, phi, *, max_step: float, max_travel: float, tol: float = 
     hess = np.zeros((3, n))
     positive = np.zeros(n, bool)  # det H > 0 at each point's last evaluation (the dedupe's sign)
     hess_at = start.copy() if full_iters is not None else None  # where each H was last evaluated
-    best = np.full(n, np.inf)  # smallest |∇f|² so far (patience)
-    improved_at = np.zeros(n, np.int64)
+    if patience is not None:
+        best = np.full(n, np.inf)  # smallest |∇f|² so far
+        improved_at = np.zeros(n, np.int64)
     stalled = 0
     per_iter = []
     active_per_iter = []
