@@ -406,10 +406,10 @@ def _pixel_vectors(d):
 
 @pytest.mark.parametrize("nside", [1, 16])
 def test_tangent_gradients_are_the_spherical_basis_ones(nside):
-    # The cells' turns take g_θ e_θ + g_φ e_φ from the pixel's unit vector (sin φ = y / sin θ
-    # ...): against e_θ, e_φ from healpy's θ, φ with NumPy's sin and cos, to rounding. 1e-14
-    # of |g|: a few ulp of each product (4e-16 seen); a swapped or sign-flipped basis vector,
-    # or g_θ and g_φ exchanged, is off by O(|g|). Every pixel, the polar rings included.
+    # The cells' turns take sin θ (g_θ e_θ + g_φ e_φ) from the pixel's unit vector (sin θ cos φ
+    # = x ...): against e_θ, e_φ from healpy's θ, φ with NumPy's sin and cos, to rounding. 1e-14
+    # of |g|: a few ulp of each product; a swapped or sign-flipped basis vector, or g_θ and g_φ
+    # exchanged, is off by O(sin θ |g|). Every pixel, the polar rings included.
     from numba import njit
 
     from saddlestack._refine_kernels import _tangent_gradient
@@ -421,7 +421,7 @@ def test_tangent_gradients_are_the_spherical_basis_ones(nside):
     vec = np.ascontiguousarray(np.array(hp.pix2vec(nside, np.arange(npix))).T)
     e_theta = np.stack([np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi), -np.sin(theta)], 1)
     e_phi = np.stack([-np.sin(phi), np.cos(phi), np.zeros(npix)], 1)
-    want = g[0][:, None] * e_theta + g[1][:, None] * e_phi
+    want = np.sin(theta)[:, None] * (g[0][:, None] * e_theta + g[1][:, None] * e_phi)
     got = np.array([f(vec, g, i) for i in range(npix)])
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-14 * np.abs(g).max())
 

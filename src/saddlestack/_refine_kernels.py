@@ -227,15 +227,16 @@ def _turn(vec, gvec, i, j, approx=False):
 
 @njit(cache=True, inline="always")
 def _tangent_gradient(vec, g, i):
-    """The gradient (g_θ, g_φ) = g[:, i] at the unit vector vec[i] as the 3-d tangent vector
-    g_θ e_θ + g_φ e_φ, with e_θ, e_φ from vec[i] itself (no pixel centre is at a pole, where
-    sin θ = 0). The cells' turns take it here rather than from an (npix, 3) array: that array
-    was 300 MB of fresh memory at Nside 1024 (2 GB at 2048), ~1 s of page faults on the
-    virtual machines of CI."""
-    x, y = vec[i, 0], vec[i, 1]
-    st = math.sqrt(x * x + y * y)
-    inv = 1.0 / st
-    return _tangent_vector(st, vec[i, 2], y * inv, x * inv, g[0, i], g[1, i])
+    """The gradient (g_θ, g_φ) = g[:, i] at the unit vector vec[i] = (x, y, z) as a 3-d tangent
+    vector along g_θ e_θ + g_φ e_φ, times sin θ: (g_θ z x − g_φ y, g_θ z y + g_φ x, −g_θ sin²θ),
+    with sin²θ = x² + y² (no square root, no division; sin θ > 0 at every pixel centre). A turn
+    depends only on the two vectors' directions, so the factor is of no account. The cells'
+    turns take it here rather than from an (npix, 3) array: that array was 300 MB of fresh
+    memory at Nside 1024, about 1 s of page faults on the virtual machines of CI."""
+    x, y, z = vec[i, 0], vec[i, 1], vec[i, 2]
+    gt, gp = g[0, i], g[1, i]
+    a = gt * z
+    return a * x - gp * y, a * y + gp * x, -gt * (x * x + y * y)
 
 
 @njit(cache=True, inline="always")
