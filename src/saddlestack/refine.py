@@ -864,6 +864,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
                 if r > 0:
                     break
         stats["search"] = search
+        del cells, rows  # the rest needs neither (0.5 GB at Nside 1024, for the windings' arrays to reuse)
         # Global check: in every pixel of a coarse grid (64 × 64 pixels of this one), the roots'
         # index sum must equal the winding of the exact ∇f around its boundary. Where it does
         # not, localise by the same count on nested sub-pixels and search densely there.
