@@ -2,13 +2,13 @@
 
 glibc serves every allocation above 32 MB by its own ``mmap`` and unmaps it when freed, and it
 gives the top of its heap back to the system too. The main job allocates and frees gigabytes
-(the derivative maps, the search's interpolation rows and Newton arrays, the stack's scratch),
-so each large array is fresh memory, and its first touch is a page fault per page, zeroed by
+(the simulation's and the derivatives' temporaries, the search's grids, cells and Newton
+arrays), so each large array is fresh memory, and its first touch is a page fault per page, zeroed by
 the kernel (and on a virtual machine that returns freed pages to its host, backed by the host
 again). With mmap off (``M_MMAP_MAX`` 0) and no trimming (``M_TRIM_THRESHOLD`` 2³¹ − 1) freed
 blocks stay in the heap and the next arrays reuse them.
 
-Measured on ``saddlestack run`` (Nside 1024, 2 cores, Zen 5 VM), three interleaved pairs: minor
+Measured on ``saddlestack run`` at 9d7747b (Nside 1024, 2 cores, Zen 5 VM), three interleaved pairs: minor
 page faults 238-241 k against 341-352 k, system CPU 8.2-8.9 s against 8.0-10.3 s, the critical
 points 12.4-13.3 s against 14.4-16.7 s, the whole run 30.7-34.1 s against 33.1-35.5 s; peak
 memory 2.91-2.94 GB against 2.75-2.81 GB (what is freed is kept). At Nside 2048 (5', lmax

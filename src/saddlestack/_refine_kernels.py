@@ -306,8 +306,8 @@ def cell_indices(corners, vec, g, index, exact_area, exact_turns=False):
 
     ``corners`` (n, 4): the pixel indices of each cell in cyclic order, −1 for a missing
     corner (a triangle); ``vec`` (npix, 3) the pixel centres, ``g`` (2, npix) the gradient
-    (g_θ, g_φ) there (:func:`_tangent_gradient`). The index is (Σ turn + signed area) / 2π around the cell, taken
-    anticlockwise: the turns of the gradient between neighbouring corners, each measured
+    (g_θ, g_φ) there (:func:`_tangent_gradient`). The index is (Σ turn + signed area) / 2π
+    around the cell, taken anticlockwise: the turns of the gradient between neighbouring corners, each measured
     against the parallel transport along the edge, plus the holonomy of that transport
     (the geodesic polygon's area, by Gauss–Bonnet). Each edge's turn is computed from its
     lower-numbered end, so the two cells sharing an edge see exactly opposite turns and the

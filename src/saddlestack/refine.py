@@ -329,7 +329,8 @@ def poincare_hopf(derivs: Derivatives) -> Cells:
     ring_vectors(info["theta"], info["phi0"], info["nphi"].astype(np.int64), info["ringstart"].astype(np.int64), vec)
     index = np.empty(corners.shape[0], np.int8)
     # below Nside 8 a cell's area is not small against π: the exact geodesic areas
-    cell_indices(corners, vec, np.ascontiguousarray(derivs.grad), index, nside < 8, False)  # (every argument given: one compiled signature)
+    grad = np.ascontiguousarray(derivs.grad)
+    cell_indices(corners, vec, grad, index, nside < 8, False)  # (every argument given: one compiled signature)
     return Cells(corners=corners, index=index, vec=vec, south=south)
 
 
@@ -864,7 +865,7 @@ def refine_points(alm, derivs: Derivatives, *, nthreads=None, max_iter: int = 6,
                 if r > 0:
                     break
         stats["search"] = search
-        del cells, rows  # the rest needs neither (0.5 GB at Nside 1024, for the windings' arrays to reuse)
+        del cells, rows  # the rest needs neither (the pixel vectors: 0.3 GB at Nside 1024, for the windings to reuse)
         # Global check: in every pixel of a coarse grid (64 × 64 pixels of this one), the roots'
         # index sum must equal the winding of the exact ∇f around its boundary. Where it does
         # not, localise by the same count on nested sub-pixels and search densely there.
