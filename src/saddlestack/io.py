@@ -34,6 +34,7 @@ import contextlib
 import json
 import logging
 import math
+import os
 import re
 import warnings
 from dataclasses import dataclass
@@ -884,7 +885,27 @@ def _write_numeric_tables(path: Path, tables, *, block: int = TABLE_BLOCK_ROWS) 
                 for name, _, _, a in columns:
                     rows[name] = a[start:start + rows.size]
                 rows.tofile(out)
+                _drop_behind(out)
             out.write(bytes(-nrows * dtype.itemsize % 2880))  # FITS blocks of 2880 bytes
+
+
+def _drop_behind(out) -> None:
+    """Write what ``out`` holds to disk and drop it from the page cache, block by block, so that
+    a large file's pages are recycled instead of each one being fresh memory for the kernel.
+
+    The sky file of Nside 1024 (555 MB) spent 1.6 s of CPU in the kernel's page initialisation
+    (``perf``: ``init_pages_in_batches`` under ``write``, in the background writer thread,
+    while the critical points needed both cores). ``benchmarks/bench_write.py`` (that file, three
+    interleaved trials, Zen 5 VM, ext4): 0.54-1.00 s of wall and 0.20-0.61 s of system CPU this
+    way, against 0.91-2.04 s and 0.64-1.80 s through the page cache. Nothing is done where
+    ``posix_fadvise`` is missing (macOS).
+    """
+    if not hasattr(os, "posix_fadvise"):
+        return
+    out.flush()
+    fd = out.fileno()
+    os.fdatasync(fd)
+    os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
 
 
 def _fits_column_array(name: str, fmt: str, a) -> np.ndarray:
