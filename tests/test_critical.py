@@ -139,7 +139,7 @@ def test_default_refinement(sky, derivs, exact):
 def test_newton_by_blocks_is_newton_at_once(sky, derivs, monkeypatch):
     # Newton steps each point from its own derivatives, so iterating the seeds block by
     # block (refine.NEWTON_BLOCK; a single block at this Nside) must give the same catalogue
-    # to the last bit: blocks of 1000 (~50 of them in the first pass) against one block.
+    # to the last bit: blocks of 1000 (over 20 of them in the first pass) against one block.
     from saddlestack import refine
 
     monkeypatch.setattr(refine, "NEWTON_BLOCK", 1 << 40)
