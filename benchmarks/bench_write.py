@@ -1,12 +1,11 @@
 """Benchmark: writing a sky file with and without dropping its pages behind (saddlestack.io._drop_behind).
 
 Each trial is a fresh subprocess that writes the same Nside sky (T, Q, U and a_lm; 555 MB at
-Nside 1024) with ``write_sky``, once as the package does (each 24 MB block synced to disk and
-dropped from the page cache) and once through the page cache alone (``_drop_behind`` replaced
-by a no-op). It prints wall and system CPU of the write, and their ratios, for interleaved
-trials: on a virtual machine whose fresh pages are slow the page cache costs CPU in the
-kernel; on one with a slow disk, the syncs cost wall time instead (in the main job the writer
-is a background thread).
+Nside 1024) with ``write_sky``, once as the package does (after each 24 MB block, what is on
+disk is dropped from the page cache) and once through the page cache alone (``_drop_behind``
+replaced by a no-op). It prints wall and system CPU of the write, and their ratios, for
+interleaved trials: on a virtual machine whose fresh pages are slow, the page cache costs CPU
+in the kernel.
 
     python benchmarks/bench_write.py [--nside 1024] [--trials 3] [--out DIR]
 """

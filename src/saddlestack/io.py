@@ -890,22 +890,24 @@ def _write_numeric_tables(path: Path, tables, *, block: int = TABLE_BLOCK_ROWS) 
 
 
 def _drop_behind(out) -> None:
-    """Write what ``out`` holds to disk and drop it from the page cache, block by block, so that
-    a large file's pages are recycled instead of each one being fresh memory for the kernel.
+    """Drop what ``out`` has written from the page cache, block by block, so that a large
+    file's pages are recycled instead of each one being fresh memory for the kernel.
 
-    The sky file of Nside 1024 (555 MB) spent 1.6 s of CPU in the kernel's page initialisation
-    (``perf``: ``init_pages_in_batches`` under ``write``, in the background writer thread,
-    while the critical points needed both cores). ``benchmarks/bench_write.py`` (that file, three
-    interleaved trials, Zen 5 VM, ext4): 0.54-1.00 s of wall and 0.20-0.61 s of system CPU this
-    way, against 0.91-2.04 s and 0.64-1.80 s through the page cache. Nothing is done where
-    ``posix_fadvise`` is missing (macOS).
+    ``POSIX_FADV_DONTNEED`` over the whole file starts the writeback of its dirty pages and
+    drops those already on disk: each call frees the blocks written back since the last one,
+    without waiting for the disk (an ``fdatasync`` per block did as well here, 0.47-0.52 s of
+    wall for 600 MB, but would wait on a slow or network disk). The sky file of Nside 1024
+    (555 MB) spent 1.6 s of CPU in the kernel's page initialisation (``perf``:
+    ``init_pages_in_batches`` under ``write``, in the background writer thread, while the
+    critical points needed both cores); 600 MB of 24 MB blocks took 0.29-0.41 s of wall and
+    0.19-0.28 s of system CPU this way, against 1.78-2.49 s and 1.66-2.40 s through the page
+    cache (Zen 5 VM, ext4; ``benchmarks/bench_write.py`` times the sky file itself). Nothing is
+    done where ``posix_fadvise`` is missing (macOS).
     """
     if not hasattr(os, "posix_fadvise"):
         return
     out.flush()
-    fd = out.fileno()
-    os.fdatasync(fd)
-    os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+    os.posix_fadvise(out.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
 
 
 def _fits_column_array(name: str, fmt: str, a) -> np.ndarray:
