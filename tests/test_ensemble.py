@@ -275,6 +275,25 @@ def test_dask_cluster_equals_serial(serial, client, tmp_path):
     files_once(tmp_path, N)
 
 
+def test_dask_workers_computing_their_own_spectra_equal_serial(serial, client, tmp_path):
+    """Workers that run CAMB themselves (an empty spectra cache, nothing memoised) under Dask's
+    OMP_NUM_THREADS=1: the same aggregates bit for bit. CAMB's EE and BB once depended on its
+    OpenMP thread count, so such workers stacked other Q, U than the serial run (CI, stop 37)."""
+    def own_spectra(cache):
+        os.environ["SADDLESTACK_CACHE"] = cache
+        ensemble._SPECTRA_CACHE.clear()
+
+    old = os.environ["SADDLESTACK_CACHE"]
+    client.run(own_spectra, str(tmp_path / "camb"))
+    try:
+        res = ensemble.run(TASK, ensemble.spawn_seeds(ROOT, N), executor=client, out_dir=tmp_path / "run",
+                           progress=False)
+    finally:
+        client.run(own_spectra, old)
+    assert list((tmp_path / "camb").glob("camb-scalar-*.npz"))  # the workers did compute them
+    assert_same(res, serial[1])
+
+
 def test_dask_survives_a_killed_worker(serial, client, tmp_path):
     pid = next(iter(client.run(os.getpid).values()))
     watcher = kill_when_started(tmp_path, pid)
