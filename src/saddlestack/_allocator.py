@@ -14,7 +14,8 @@ points 12.4-13.3 s against 14.4-16.7 s, the whole run 30.7-34.1 s against 33.1-3
 memory 2.91-2.94 GB against 2.75-2.81 GB (what is freed is kept). At Nside 2048 (5', lmax
 6000), two interleaved pairs in a noisy hour: 141.7 s (CAMB's 2.5 s included) and 129.0 s
 against 122.0 and 134.7 s, system CPU 34.3 and 24.7 s against 27.5 and 36.7 s: no gain there
-that the noise shows, and 10.2-10.3 GB of peak memory against 9.3 GB.
+that the noise shows, and 10.2-10.3 GB of peak memory against 9.3 GB. (After the search's own
+arrays were cut, at 5c0de0c: 9.20 GB with this setting, 100.7 s in a fast period.)
 
 ``$SADDLESTACK_RETURN_MEMORY=1`` leaves the allocator as it is. Not glibc (macOS, musl):
 nothing is done.
